@@ -1,0 +1,79 @@
+"""CamVid loading and the paper's augmentation (section 6.1.1): random scale from
+{0.5, 0.75, 1.0, 1.25, 1.5}, random crop (padded with the ignore label), color jitter,
+horizontal flip. numpy + Pillow; torch only for the Dataset wrapper."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageEnhance
+
+from .labels import CAMVID_IGNORE
+
+SCALES = (0.5, 0.75, 1.0, 1.25, 1.5)
+JITTER = 0.4  # brightness, contrast and saturation factors drawn from [1 - J, 1 + J]
+
+
+def camvid_root() -> Path:
+    """`CHIRO_DATA_DIR/camvid`, else `../shared/data/camvid` from the repository root."""
+    env = os.environ.get("CHIRO_DATA_DIR")
+    if env:
+        return Path(env) / "camvid"
+    return Path(__file__).resolve().parents[3] / "shared" / "data" / "camvid"
+
+
+def camvid_pairs(root: Path, split: str) -> list[tuple[Path, Path]]:
+    """(image, label) pairs of `split` ("train" or "val"), sorted by name."""
+    images = sorted((root / split).glob("*.png"))
+    pairs = [(p, root / f"{split}annot" / p.name) for p in images]
+    missing = [str(lbl) for _, lbl in pairs if not lbl.exists()]
+    if missing:
+        raise FileNotFoundError(f"labels missing for {len(missing)} images, e.g. {missing[0]}")
+    if not pairs:
+        raise FileNotFoundError(f"no images under {root / split}")
+    return pairs
+
+
+def load_pair(img: Path, lbl: Path) -> tuple[np.ndarray, np.ndarray]:
+    rgb = np.asarray(Image.open(img).convert("RGB"))
+    label = np.asarray(Image.open(lbl))
+    if label.ndim != 2 or label.shape != rgb.shape[:2]:
+        raise ValueError(f"{lbl}: label {label.shape} does not match image {rgb.shape}")
+    return rgb, label
+
+
+def resize_pair(rgb: np.ndarray, label: np.ndarray, w: int, h: int):
+    r = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR))
+    l = np.asarray(Image.fromarray(label).resize((w, h), Image.NEAREST))
+    return r, l
+
+
+def augment(rgb: np.ndarray, label: np.ndarray, crop_hw: tuple[int, int], base_hw: tuple[int, int],
+            rng: np.random.Generator):
+    """One training sample: scale (relative to `base_hw`), pad + crop to `crop_hw`, jitter,
+    flip. Returns (H x W x 3 uint8, H x W uint8)."""
+    s = SCALES[rng.integers(len(SCALES))]
+    h, w = max(1, round(base_hw[0] * s)), max(1, round(base_hw[1] * s))
+    rgb, label = resize_pair(rgb, label, w, h)
+    ch, cw = crop_hw
+    ph, pw = max(ch - h, 0), max(cw - w, 0)
+    if ph or pw:
+        rgb = np.pad(rgb, ((0, ph), (0, pw), (0, 0)))
+        label = np.pad(label, ((0, ph), (0, pw)), constant_values=CAMVID_IGNORE)
+    y = rng.integers(rgb.shape[0] - ch + 1)
+    x = rng.integers(rgb.shape[1] - cw + 1)
+    rgb, label = rgb[y:y + ch, x:x + cw], label[y:y + ch, x:x + cw]
+    img = Image.fromarray(np.ascontiguousarray(rgb))
+    for enhance in (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color):
+        img = enhance(img).enhance(rng.uniform(1 - JITTER, 1 + JITTER))
+    rgb = np.asarray(img)
+    if rng.random() < 0.5:
+        rgb, label = rgb[:, ::-1], label[:, ::-1]
+    return np.ascontiguousarray(rgb), np.ascontiguousarray(label)
+
+
+def to_chw_float(rgb: np.ndarray) -> np.ndarray:
+    """H x W x 3 uint8 -> 3 x H x W float32 in [0, 1]: the network's input."""
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0
