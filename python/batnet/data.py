@@ -77,3 +77,13 @@ def augment(rgb: np.ndarray, label: np.ndarray, crop_hw: tuple[int, int], base_h
 def to_chw_float(rgb: np.ndarray) -> np.ndarray:
     """H x W x 3 uint8 -> 3 x H x W float32 in [0, 1]: the network's input."""
     return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0
+
+
+def synthetic_image(h: int, w: int) -> np.ndarray:
+    """A deterministic smooth test input, 3 x H x W float32 in [0, 1], that needs no data
+    set (the reference tests compare ONNX Runtime with PyTorch on it)."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    r = 0.5 + 0.5 * np.sin(x / w * 2 * np.pi * 1.5)
+    g = 0.5 + 0.5 * np.cos(y / h * 2 * np.pi * 1.25)
+    b = 0.5 + 0.5 * np.sin((x + y) / (w + h) * 2 * np.pi * 2.0)
+    return np.stack([r, g, b]).astype(np.float32)

@@ -1,0 +1,33 @@
+//! LDMF state estimation (paper section 3): camera, IMU and raw GNSS tightly coupled in a
+//! sliding-window factor graph.
+//!
+//! This crate holds the numerics only: it takes `chiro-types` values and returns estimates; it
+//! knows nothing of transports or file formats beyond the GNSS text/binary formats it parses.
+//!
+//! Built so far: [`so3`], the rotation group's exponential and logarithm with their right
+//! Jacobians, on which IMU preintegration rests.
+//!
+//! ```
+//! use chiro_estimator::so3;
+//! use nalgebra::Vector3;
+//!
+//! let phi = Vector3::new(0.1, -0.2, 0.3);
+//! let r = so3::exp(&phi);
+//! assert!((so3::log(&r) - phi).norm() < 1e-12);
+//! ```
+#![warn(missing_docs)]
+
+pub mod so3;
+
+/// What can go wrong in estimation.
+#[derive(Debug, thiserror::Error)]
+pub enum EstimatorError {
+    /// A measurement was not finite or out of its physical range.
+    #[error("invalid measurement at {stamp}: {what}")]
+    InvalidMeasurement {
+        /// When.
+        stamp: chiro_types::Stamp,
+        /// What was wrong.
+        what: String,
+    },
+}

@@ -1,0 +1,91 @@
+//! The configuration file: one table per crate, every field with a documented default.
+
+use std::path::Path;
+
+use chiro_tsdf::TsdfConfig;
+
+/// Why a configuration is unusable.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Malformed TOML, an unknown field or a wrong type (the message names line and field).
+    #[error("config {source_name}: {error}")]
+    Parse {
+        /// Where the text came from.
+        source_name: String,
+        /// The parse error.
+        error: toml::de::Error,
+    },
+    /// A value out of range.
+    #[error("config {source_name}: {error}")]
+    Invalid {
+        /// Where the text came from.
+        source_name: String,
+        /// What is wrong.
+        error: String,
+    },
+}
+
+/// The whole configuration of a `chiro run`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// chiro-tsdf.
+    pub tsdf: TsdfConfig,
+}
+
+impl Config {
+    /// Parses and validates TOML text; `source_name` names the input in errors.
+    pub fn from_toml_str(text: &str, source_name: &str) -> Result<Self, ConfigError> {
+        let cfg: Config =
+            toml::from_str(text).map_err(|error| ConfigError::Parse { source_name: source_name.to_owned(), error })?;
+        cfg.tsdf
+            .validate()
+            .map_err(|e| ConfigError::Invalid { source_name: source_name.to_owned(), error: e.to_string() })?;
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The effective configuration as TOML.
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip() {
+        let cfg = Config::default();
+        let text = cfg.to_toml_string();
+        assert!(text.contains("voxel_size_m"), "{text}");
+        assert_eq!(Config::from_toml_str(&text, "t").unwrap(), cfg);
+        assert_eq!(Config::from_toml_str("", "empty").unwrap(), cfg);
+    }
+
+    #[test]
+    fn errors_name_the_place() {
+        let e = Config::from_toml_str("[tsdf]\nvoxel_sise_m = 0.1\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("voxel_sise_m"), "{e}");
+        let e = Config::from_toml_str("[tsfd]\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("tsfd"), "{e}");
+        let e = Config::from_toml_str("[tsdf]\nvoxel_size_m = -1.0\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("voxel_size_m"), "{e}");
+        assert!(matches!(Config::load(Path::new("/nonexistent.toml")), Err(ConfigError::Io { .. })));
+    }
+}

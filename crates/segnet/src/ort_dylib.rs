@@ -1,0 +1,75 @@
+//! Finding `libonnxruntime` for `ort`'s `load-dynamic` mode.
+
+use std::path::{Path, PathBuf};
+
+/// The environment variable that names the library file.
+pub const ENV_VAR: &str = "ORT_DYLIB_PATH";
+
+/// How to get the library, for error messages.
+pub const HOW_TO_GET: &str = "run `make setup` (creates .venv/ with the PyPI onnxruntime wheel), \
+     or set ORT_DYLIB_PATH to a libonnxruntime.so.1.x (on Jetson: the one from JetPack's onnxruntime-gpu)";
+
+/// Candidate library paths in search order: `ORT_DYLIB_PATH` when set, then every
+/// `libonnxruntime.so.1.*` in `project_root/.venv/lib/python3*/site-packages/onnxruntime/capi/`
+/// (newest name first).
+pub fn candidates(project_root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Some(p) = std::env::var_os(ENV_VAR).filter(|p| !p.is_empty()) {
+        out.push(PathBuf::from(p));
+    }
+    let lib = project_root.join(".venv").join("lib");
+    let Ok(pythons) = std::fs::read_dir(&lib) else { return out };
+    let mut found = Vec::new();
+    for py in pythons.flatten() {
+        let capi = py.path().join("site-packages").join("onnxruntime").join("capi");
+        let Ok(files) = std::fs::read_dir(&capi) else { continue };
+        for f in files.flatten() {
+            let name = f.file_name();
+            if name.to_string_lossy().starts_with("libonnxruntime.so.1") {
+                found.push(f.path());
+            }
+        }
+    }
+    found.sort();
+    found.reverse();
+    out.extend(found);
+    out
+}
+
+/// The first candidate that exists, or an error that lists where it looked and how to get it.
+pub fn locate(project_root: &Path) -> Result<PathBuf, crate::SegnetError> {
+    let c = candidates(project_root);
+    if let Some(p) = c.iter().find(|p| p.is_file()) {
+        return Ok(p.clone());
+    }
+    let looked: Vec<String> = c.iter().map(|p| p.display().to_string()).collect();
+    Err(crate::SegnetError::Runtime(format!(
+        "libonnxruntime not found (looked in: {}; and {}/.venv/lib/python3*/site-packages/onnxruntime/capi/): {HOW_TO_GET}",
+        if looked.is_empty() { "-".to_owned() } else { looked.join(", ") },
+        project_root.display()
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finds_a_wheel_layout_and_reports_absence() {
+        let dir = std::env::temp_dir().join(format!("chiro-ortdylib-{}", std::process::id()));
+        let capi = dir.join(".venv/lib/python3.11/site-packages/onnxruntime/capi");
+        std::fs::create_dir_all(&capi).unwrap();
+        // Absent: the error names the place and the remedy.
+        if std::env::var_os(ENV_VAR).is_none() {
+            let e = locate(&dir).unwrap_err().to_string();
+            assert!(e.contains("make setup") && e.contains(&dir.display().to_string()), "{e}");
+        }
+        std::fs::write(capi.join("libonnxruntime.so.1.20.1"), b"").unwrap();
+        let c = candidates(&dir);
+        assert!(c.iter().any(|p| p.ends_with("libonnxruntime.so.1.20.1")));
+        if std::env::var_os(ENV_VAR).is_none() {
+            assert!(locate(&dir).unwrap().ends_with("libonnxruntime.so.1.20.1"));
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
