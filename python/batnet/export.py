@@ -171,6 +171,12 @@ def export(model: BatNet, out: Path, hw: tuple[int, int], fp16: bool, meta: dict
                          "fold_batchnorms missed: the fp16 reference would not be exact")
     if fp16:
         weights_to_fp16(proto)
+    # The exporter leaves the output's class and spatial dims symbolic; consumers validate
+    # them against the label map, so they are written out.
+    out_dims = proto.graph.output[0].type.tensor_type.shape.dim
+    for d, v in zip(out_dims[1:], (model.cfg.num_classes, *hw)):
+        d.ClearField("dim_param")
+        d.dim_value = v
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, str(v)
