@@ -93,8 +93,12 @@ def main(argv=None) -> None:
     last = args.run_dir / "last.pt"
     if last.exists():
         ck = torch.load(last, map_location=device, weights_only=False)
-        if ck["config"] != asdict(cfg) or ck["total_iters"] != total_iters:
-            raise SystemExit(f"{last} was made with another model or schedule; use a new --run-dir")
+        if ck["config"] != asdict(cfg):
+            raise SystemExit(f"{last} was made with another model; use a new --run-dir")
+        if ck["total_iters"] != total_iters:
+            # Lengthening or shortening a running schedule: the poly decay continues from
+            # the current iteration towards the new end (the rate jumps once).
+            log(f"schedule changed from {ck['total_iters']} to {total_iters} iterations")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         state = ck["state"]
