@@ -79,11 +79,17 @@ def to_chw_float(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0
 
 
+def synthetic_rgb(h: int, w: int) -> np.ndarray:
+    """A deterministic test image, H x W x 3 uint8, that needs no data set, in integer
+    arithmetic only so that any language builds the same bytes (chiro-segnet's tests do):
+    red ramps along x, green along y, blue is a 40-pixel checkerboard."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.int64)
+    r = x * 255 // max(w - 1, 1)
+    g = y * 255 // max(h - 1, 1)
+    b = ((x // 40 + y // 40) % 2) * 200 + 27
+    return np.stack([r, g, b], axis=-1).astype(np.uint8)
+
+
 def synthetic_image(h: int, w: int) -> np.ndarray:
-    """A deterministic smooth test input, 3 x H x W float32 in [0, 1], that needs no data
-    set (the reference tests compare ONNX Runtime with PyTorch on it)."""
-    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
-    r = 0.5 + 0.5 * np.sin(x / w * 2 * np.pi * 1.5)
-    g = 0.5 + 0.5 * np.cos(y / h * 2 * np.pi * 1.25)
-    b = 0.5 + 0.5 * np.sin((x + y) / (w + h) * 2 * np.pi * 2.0)
-    return np.stack([r, g, b]).astype(np.float32)
+    """`synthetic_rgb` as network input (3 x H x W float32 in [0, 1])."""
+    return to_chw_float(synthetic_rgb(h, w))

@@ -50,7 +50,47 @@ pub fn locate(project_root: &Path) -> Result<PathBuf, crate::SegnetError> {
     )))
 }
 
+/// Directories that may hold the project's `.venv/`: the current directory and its
+/// ancestors, then the running executable's ancestors (`target/debug/chiro` sits two levels
+/// under the project root), without repeats.
+pub fn search_roots() -> Vec<PathBuf> {
+    let mut roots: Vec<PathBuf> = Vec::new();
+    let mut push_ancestors = |start: &Path| {
+        for dir in start.ancestors() {
+            if !roots.iter().any(|r| r == dir) {
+                roots.push(dir.to_owned());
+            }
+        }
+    };
+    if let Ok(cwd) = std::env::current_dir() {
+        push_ancestors(&cwd);
+    }
+    if let Some(dir) = std::env::current_exe().ok().as_deref().and_then(Path::parent) {
+        push_ancestors(dir);
+    }
+    roots
+}
+
+/// [`locate`] over every [`search_roots`] directory: the first library found, or an error that
+/// lists where it looked and how to get one.
+pub fn locate_from_search_roots() -> Result<PathBuf, crate::SegnetError> {
+    let roots = search_roots();
+    for root in &roots {
+        if let Ok(p) = locate(root) {
+            return Ok(p);
+        }
+    }
+    let env = std::env::var_os(ENV_VAR).map(|p| PathBuf::from(p).display().to_string());
+    let looked: Vec<String> = roots.iter().map(|r| r.join(".venv").display().to_string()).collect();
+    Err(crate::SegnetError::Runtime(format!(
+        "libonnxruntime not found ({ENV_VAR}: {}; no onnxruntime wheel in any of: {}): {HOW_TO_GET}",
+        env.as_deref().unwrap_or("unset"),
+        looked.join(", ")
+    )))
+}
+
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 
