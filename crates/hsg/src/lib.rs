@@ -2,15 +2,147 @@
 //! stairs → constructions (walls, floors, ceilings) → entities (furniture, agents, pets,
 //! persons), built incrementally from the semantic TSDF.
 //!
-//! Built so far: the layer vocabulary and typed vertex ids, readable as `R3` or `O12`.
+//! Built so far:
+//! - [`SceneGraph`]: vertices and edges in generational arenas ([`arena::Arena`], typed
+//!   `#[repr(transparent)]` handles), layers by [`LayerId`] insertable and removable at run
+//!   time, stable ids readable as `R3` or `O12`, parent–child edges between layers apart from
+//!   relation edges within a layer ([`EdgeKind`]), each with its last-seen time, per-layer
+//!   attributes ([`Attributes`]), a [`ChangeSet`] drained by consumers, sorted iteration.
+//!   A construction may have several rooms as parents (a slab that is the ceiling of one story
+//!   and the floor of the next, a wall between two rooms: the paper's C3/C4/C6/C7 rule).
 //!
 //! ```
-//! use chiro_hsg::{LayerId, NodeId};
-//! let id: NodeId = "R3".parse().unwrap();
-//! assert_eq!(id.layer(), LayerId::ROOMS);
-//! assert_eq!(id.to_string(), "R3");
+//! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};
+//! use chiro_types::{Role, Stamp};
+//! let mut g = SceneGraph::new();
+//! let story = g.add_vertex(LayerId::STORIES, Attributes::story(Common::default(), 0.0, 3.0)).unwrap();
+//! let room = g.add_vertex(LayerId::ROOMS, Attributes::room(Common::default().named("kitchen"), RoomKind::Room)).unwrap();
+//! g.add_parent(story, room, Stamp::ZERO).unwrap();
+//! assert_eq!(room.to_string(), "R0");
+//! assert_eq!(g.parent(room), Some(story));
+//! let id: NodeId = "R0".parse().unwrap();
+//! assert_eq!(g.attributes(id).unwrap().common().name, "kitchen");
+//! let changes = g.drain_changes();
+//! assert_eq!(changes.vertices_added.len(), 2);
 //! ```
 #![warn(missing_docs)]
+
+pub mod arena;
+mod attributes;
+mod graph;
+
+pub use attributes::{Aabb, Attributes, Common, Edge, EdgeKind, RoomKind, Track, TrackSample};
+pub use graph::{ChangeSet, EdgeHandle, EdgeKey, LayerInfo, LayerKind, SceneGraph, Vertex, VertexHandle};
+
+use chiro_types::Stamp;
+
+/// What can go wrong in the scene graph and its file formats.
+#[derive(Debug, thiserror::Error)]
+pub enum HsgError {
+    /// No layer with this id.
+    #[error("no layer {0:?}")]
+    UnknownLayer(LayerId),
+    /// A layer with this id already exists.
+    #[error("layer {0:?} already exists")]
+    LayerExists(LayerId),
+    /// No vertex with this id.
+    #[error("no vertex {0}")]
+    UnknownVertex(NodeId),
+    /// A vertex with this id already exists.
+    #[error("vertex {0} already exists")]
+    VertexExists(NodeId),
+    /// Attributes of the wrong kind for the layer.
+    #[error("vertex {id}: a {layer:?} layer cannot hold {got:?} attributes")]
+    WrongAttributes {
+        /// The vertex.
+        id: NodeId,
+        /// The layer's kind.
+        layer: LayerKind,
+        /// The attributes' kind.
+        got: LayerKind,
+    },
+    /// A vertex's attributes are invalid.
+    #[error("vertex {id}: {why}")]
+    Vertex {
+        /// The vertex.
+        id: NodeId,
+        /// What is wrong.
+        why: Box<HsgError>,
+    },
+    /// An edge from a vertex to itself.
+    #[error("edge from {0} to itself")]
+    SelfEdge(NodeId),
+    /// An edge whose endpoint does not exist.
+    #[error("edge {from} - {to}: vertex {missing} does not exist")]
+    MissingEndpoint {
+        /// Source.
+        from: NodeId,
+        /// Target.
+        to: NodeId,
+        /// The missing one.
+        missing: NodeId,
+    },
+    /// An edge breaking a layer rule.
+    #[error("edge {from} - {to}: {why}")]
+    Edge {
+        /// Source.
+        from: NodeId,
+        /// Target.
+        to: NodeId,
+        /// The rule.
+        why: String,
+    },
+    /// A second parent for a vertex of a single-parent layer.
+    #[error("{child} already has parent {existing}; its layer allows one (refused {new})")]
+    SecondParent {
+        /// The child.
+        child: NodeId,
+        /// Its parent.
+        existing: NodeId,
+        /// The refused one.
+        new: NodeId,
+    },
+    /// No edge between the two.
+    #[error("no edge between {0} and {1}")]
+    UnknownEdge(NodeId, NodeId),
+    /// Time went backwards.
+    #[error("time went backwards: {got:?} after {last:?}")]
+    TimeBackwards {
+        /// The later time seen first.
+        last: Stamp,
+        /// The earlier one seen after.
+        got: Stamp,
+    },
+    /// A value that must be finite or in range is not.
+    #[error("invalid {what}")]
+    NonFinite {
+        /// Which value.
+        what: &'static str,
+    },
+    /// A broken internal invariant (a bug; reported by `check_invariants`).
+    #[error("scene graph invariant broken: {0}")]
+    Invariant(String),
+    /// A file could not be read or written.
+    #[error("{file}: {source}")]
+    Io {
+        /// The file.
+        file: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A file's content is malformed.
+    #[error("{file}:{line}: {field}: {why}")]
+    Parse {
+        /// The file (or `<input>`).
+        file: String,
+        /// 1-based line (0 where unknown).
+        line: usize,
+        /// The field, record or id concerned.
+        field: String,
+        /// What is wrong.
+        why: String,
+    },
+}
 
 use std::fmt;
 use std::str::FromStr;
@@ -106,6 +238,7 @@ impl FromStr for NodeId {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 
