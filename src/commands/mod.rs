@@ -21,3 +21,12 @@ pub mod sim;
 pub fn not_built(command: &str, what: &str) -> anyhow::Error {
     anyhow::anyhow!("`chiro {command}` is not built yet ({what}); see README.md for what works today")
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn not_built_names_the_command_and_the_work() {
+        let e = super::not_built("replay", "the iceoryx2 pipeline, issue 8").to_string();
+        assert!(e.contains("`chiro replay`") && e.contains("not built yet") && e.contains("issue 8"), "{e}");
+    }
+}

@@ -258,11 +258,7 @@ mod tests {
         // A 7-Scenes style pose: 90° about z and a translation.
         let m = [0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0, 0.0, 0.0, 0.0, 1.0];
         let t = Transform::<World, Camera>::from_row_major_4x4(&m).unwrap();
-        assert_relative_eq!(
-            t.transform_point(&Point3::new(1.0, 0.0, 0.0)),
-            Point3::new(1.0, 3.0, 3.0),
-            epsilon = 1e-9
-        );
+        assert_relative_eq!(t.transform_point(&Point3::new(1.0, 0.0, 0.0)), Point3::new(1.0, 3.0, 3.0), epsilon = 1e-9);
         let mut bad = m;
         bad[0] = 2.0;
         assert!(Transform::<World, Camera>::from_row_major_4x4(&bad).is_none());
