@@ -4,8 +4,14 @@
 //! This crate holds the numerics only: it takes `chiro-types` values and returns estimates; it
 //! knows nothing of transports or file formats beyond the GNSS text/binary formats it parses.
 //!
-//! Built so far: [`so3`], the rotation group's exponential and logarithm with their right
-//! Jacobians, on which IMU preintegration rests.
+//! Built so far:
+//! - [`so3`]: the rotation group's exponential and logarithm with their right Jacobians.
+//! - [`gnss`]: RINEX 2.1x/3.0x observation and navigation readers ([`gnss::rinex`]),
+//!   broadcast-ephemeris satellite states with group delay ([`gnss::EphemerisStore`]), the
+//!   Klobuchar and Saastamoinen models ([`gnss::models`]), and single-point positioning with
+//!   Doppler velocity ([`gnss::solve_epoch`]).
+//!
+//! Not built yet: the UBX reader, IMU preintegration, the sliding-window factor graph.
 //!
 //! ```
 //! use chiro_estimator::so3;
@@ -16,7 +22,9 @@
 //! assert!((so3::log(&r) - phi).norm() < 1e-12);
 //! ```
 #![warn(missing_docs)]
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod gnss;
 pub mod so3;
 
 /// What can go wrong in estimation.

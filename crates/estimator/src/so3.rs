@@ -29,9 +29,37 @@ pub fn exp(phi: &Vector3<f64>) -> Rotation3<f64> {
     Rotation3::from_matrix_unchecked(Matrix3::identity() + k * a + k * k * b)
 }
 
+/// Below this sine of the angle, near π, the axis comes from the symmetric part of `R`.
+const NEAR_PI_SIN: f64 = 1e-3;
+
 /// `Log(R)`: the rotation vector of `R`, with angle in [0, π].
+///
+/// The angle is `atan2(sin θ, cos θ)` from the skew and the trace, accurate to machine
+/// precision at every angle (an `acos` of the trace, as in nalgebra's `scaled_axis`, loses half
+/// the digits near the identity: about 1e-8 rad, far too coarse for preintegration residuals).
 pub fn log(r: &Rotation3<f64>) -> Vector3<f64> {
-    r.scaled_axis()
+    let m = r.matrix();
+    let cos = ((m.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
+    // vee((R − Rᵀ)/2) = sin θ · axis.
+    let s = vee(m);
+    let sin = s.norm();
+    let theta = sin.atan2(cos);
+    if sin < NEAR_PI_SIN && cos < 0.0 {
+        // (R + Rᵀ)/2 = I + (1 − cos θ)(a aᵀ − I): take the best-conditioned column of a aᵀ.
+        let sym = (m + m.transpose()) * 0.5;
+        let aat = (sym - Matrix3::identity()) / (1.0 - cos) + Matrix3::identity();
+        let k = (0..3).max_by(|&i, &j| aat[(i, i)].total_cmp(&aat[(j, j)])).unwrap_or(0);
+        let mut axis = aat.column(k).into_owned() / aat[(k, k)].max(f64::MIN_POSITIVE).sqrt();
+        if axis.dot(&s) < 0.0 {
+            axis = -axis;
+        }
+        return axis.normalize() * theta;
+    }
+    if theta < SMALL_ANGLE {
+        // θ / sin θ = 1 + θ²/6 + …
+        return s * (1.0 + theta * theta / 6.0);
+    }
+    s * (theta / sin)
 }
 
 /// The right Jacobian `Jr(φ)`: `Exp(φ + δφ) ≈ Exp(φ) Exp(Jr(φ) δφ)`.
@@ -74,6 +102,9 @@ mod tests {
             .collect();
         v.push(Vector3::zeros());
         v.push(Vector3::new(1e-10, 0.0, -2e-10));
+        v.push(Vector3::new(3e-7, 1e-7, 0.0));
+        v.push(Vector3::new(0.0, 0.0, std::f64::consts::PI - 1e-5));
+        v.push(Vector3::new(1.0, -2.0, 0.5).normalize() * (std::f64::consts::PI - 1e-9));
         v
     }
 
