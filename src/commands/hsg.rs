@@ -1,11 +1,34 @@
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand};
+use anyhow::Context;
+use chiro_hsg::io::{self, Format};
+use clap::{Args, Subcommand, ValueEnum};
 
 #[derive(Debug, Args)]
 pub struct HsgArgs {
     #[command(subcommand)]
     pub tool: HsgTool,
+}
+
+/// A scene-graph file format on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FormatArg {
+    /// chiro's own JSON.
+    Chiro,
+    /// Spark-DSG JSON (Hydra).
+    SparkDsg,
+    /// Matterport3D `.house` (input only).
+    Mp3dHouse,
+}
+
+impl From<FormatArg> for Format {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Chiro => Format::Chiro,
+            FormatArg::SparkDsg => Format::SparkDsg,
+            FormatArg::Mp3dHouse => Format::Mp3dHouse,
+        }
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -15,12 +38,45 @@ pub enum HsgTool {
     Convert {
         /// Input file.
         input: PathBuf,
-        /// Output file.
+        /// Output file (`.json`: chiro; `*dsg*.json` or `*spark*.json`: Spark-DSG).
         #[arg(short, long)]
         output: PathBuf,
+        /// Input format (default: from the content, then the extension).
+        #[arg(long, value_enum)]
+        from: Option<FormatArg>,
+        /// Output format (default: from the extension).
+        #[arg(long, value_enum)]
+        to: Option<FormatArg>,
     },
 }
 
-pub fn run(_args: HsgArgs) -> anyhow::Result<()> {
-    Err(super::not_built("hsg", "the scene graph, issue 7"))
+pub fn run(args: HsgArgs) -> anyhow::Result<()> {
+    match args.tool {
+        HsgTool::Convert { input, output, from, to } => {
+            let (graph, read_as) = io::read_file(&input, from.map(Format::from))
+                .with_context(|| format!("reading scene graph {}", input.display()))?;
+            let write_as = match to.map(Format::from).or_else(|| Format::from_extension(&output)) {
+                Some(f) => f,
+                None => anyhow::bail!(
+                    "cannot tell the output format of {} (give --to chiro|spark-dsg)",
+                    output.display()
+                ),
+            };
+            io::write_file(&graph, &output, write_as)
+                .with_context(|| format!("writing scene graph {}", output.display()))?;
+            let layers: Vec<String> = graph
+                .layers()
+                .map(|l| format!("{} {}", l.name, graph.layer_vertices(l.id).count()))
+                .collect();
+            println!(
+                "{} ({read_as:?}) -> {} ({write_as:?}): {} vertices, {} edges [{}]",
+                input.display(),
+                output.display(),
+                graph.num_vertices(),
+                graph.num_edges(),
+                layers.join(", ")
+            );
+            Ok(())
+        }
+    }
 }

@@ -10,6 +10,16 @@
 //!   attributes ([`Attributes`]), a [`ChangeSet`] drained by consumers, sorted iteration.
 //!   A construction may have several rooms as parents (a slab that is the ceiling of one story
 //!   and the floor of the next, a wall between two rooms: the paper's C3/C4/C6/C7 rule).
+//! - Files ([`io`]): chiro's own JSON (schema in [`io::chiro`], exact round trip), Spark-DSG
+//!   JSON in and out ([`io::spark`], the format Hydra writes and the `spark-dsg` package reads),
+//!   Matterport3D `.house` import ([`io::mp3d`]); malformed input gives an error naming the
+//!   file, line or record and field.
+//! - Queries: room/story of a point or a vertex ([`SceneGraph::room_of_point`],
+//!   [`SceneGraph::room_of`], [`SceneGraph::story_of`]), entities in a room at a time
+//!   ([`SceneGraph::entities_in_room_at`]), a room's mesh blocks, the path of rooms between two
+//!   vertices ([`SceneGraph::room_path`]), "what is on" a vertex, vertices in a radius, and
+//!   discarding time-varying vertices with the mesh blocks they own
+//!   ([`SceneGraph::discard_time_varying`], paper Figs. 14–15).
 //!
 //! ```
 //! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};
@@ -30,9 +40,12 @@
 pub mod arena;
 mod attributes;
 mod graph;
+pub mod io;
+mod query;
 
 pub use attributes::{Aabb, Attributes, Common, Edge, EdgeKind, RoomKind, Track, TrackSample};
 pub use graph::{ChangeSet, EdgeHandle, EdgeKey, LayerInfo, LayerKind, SceneGraph, Vertex, VertexHandle};
+pub use query::Discarded;
 
 use chiro_types::Stamp;
 
@@ -183,8 +196,8 @@ impl LayerId {
 #[error("`{0}` is not a vertex id (expected a layer letter B, S, R, C or O and a number, like R3)")]
 pub struct NodeIdParseError(pub String);
 
-/// A vertex id: its layer and its index within the layer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+/// A vertex id: its layer and its index within the layer. Serialized as its text form (`R3`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct NodeId {
     layer: LayerId,
     index: u32,
@@ -234,6 +247,19 @@ impl FromStr for NodeId {
             _ => return Err(err()),
         };
         Ok(NodeId::new(layer, chars.as_str().parse().map_err(|_| err())?))
+    }
+}
+
+impl serde::Serialize for NodeId {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for NodeId {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = <std::borrow::Cow<'de, str>>::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
     }
 }
 
