@@ -203,11 +203,19 @@ def main(argv=None) -> None:
     ap.add_argument("--size", type=int, nargs=2, default=(360, 480), metavar=("H", "W"))
     ap.add_argument("--weights", choices=("fp16", "fp32"), default="fp16")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--torch-weights", type=Path, default=None,
+                    help="also write the PyTorch weights (fp16 state dict with config, no optimizer) "
+                         "here, for continuing training later with train --init")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     model = load_inference_model(args.checkpoint)
     ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    if args.torch_weights is not None:
+        half = {k: (v.half() if v.is_floating_point() else v) for k, v in ck["model"].items()}
+        keep = {k: ck[k] for k in ("config", "epoch", "val_miou", "train_seconds") if k in ck}
+        torch.save({"model": half, **keep}, args.torch_weights)
+        print(f"wrote {args.torch_weights} (fp16 PyTorch weights, epoch {ck.get('epoch', '?')})")
     folded = fold_batchnorms(model)
     if args.weights == "fp16":
         round_weights_fp16(model)

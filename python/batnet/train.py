@@ -111,7 +111,8 @@ def main(argv=None) -> None:
         torch.manual_seed(args.seed)
         if args.init is not None:
             ck = torch.load(args.init, map_location=device, weights_only=False)
-            model.load_state_dict(ck.get("model", ck), strict=False)
+            state = {k: v.float() if v.is_floating_point() else v for k, v in ck.get("model", ck).items()}
+            model.load_state_dict(state)
             log(f"initialised from {args.init}")
 
     log(f"{args.model} ablation={args.ablation} params={count_parameters(model) / 1e6:.2f} M "

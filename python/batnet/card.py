@@ -1,0 +1,107 @@
+"""Write a model card (`models/NAME.md`) from a training run and the ONNX evaluation.
+
+    python -m batnet.card --run-dir RUN --onnx ../models/batnet-tiny-camvid.onnx \
+        --status "training continues" [--fp32-onnx-miou 0.4123]
+
+Every figure in the card is read from files (the run's history and args, the checkpoint, the
+reference JSON written by `batnet.reference`); `--note` adds free text.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from pathlib import Path
+
+import onnx
+import torch
+
+from .labels import CAMVID_NAMES
+from .model import BatNet, count_parameters
+from .reference import TESTS_DATA
+from .train import config_from_dict
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run-dir", type=Path, required=True)
+    ap.add_argument("--onnx", type=Path, required=True)
+    ap.add_argument("--status", required=True, help="where training stands, one sentence")
+    ap.add_argument("--fp32-onnx-miou", type=float, default=None,
+                    help="val mIoU of the same weights exported in fp32 (to report the fp16 effect)")
+    ap.add_argument("--note", action="append", default=[])
+    args = ap.parse_args(argv)
+
+    stem = args.onnx.name.removesuffix(".onnx")
+    ref = json.loads((TESTS_DATA / f"{stem}.reference.json").read_text())
+    best = torch.load(args.run_dir / "best.pt", map_location="cpu", weights_only=False)
+    run_args = json.loads((args.run_dir / "args.json").read_text())
+    history = [json.loads(l) for l in (args.run_dir / "history.jsonl").read_text().splitlines() if l.strip()]
+    last = history[-1]
+    cfg = config_from_dict(best["config"])
+    params = count_parameters(BatNet(cfg))
+    meta = {p.key: p.value for p in onnx.load(str(args.onnx)).metadata_props}
+    h, w = ref["input_hw"]
+    size_mb = args.onnx.stat().st_size / 2**20
+
+    per_class = "\n".join(
+        f"| {name} | {100 * ref['val_iou_onnx'][name]:.1f} |" for name in CAMVID_NAMES
+    )
+    fp = ""
+    if args.fp32_onnx_miou is not None:
+        fp = (f"\nThe same weights exported with fp32 weights score {100 * args.fp32_onnx_miou:.2f} % "
+              f"(fp16 minus fp32: {100 * (ref['val_miou_onnx'] - args.fp32_onnx_miou):+.2f} points).")
+    notes = "\n".join(f"- {n}" for n in args.note)
+    text = f"""# {stem}
+
+BatNet-tiny (paper "Perceiving like a Bat", section 4, Table 1) trained from scratch on
+CamVid. {args.status}
+
+| | |
+|---|---|
+| file | `{args.onnx.name}` ({size_mb:.1f} MiB, {meta.get('chiro.weights', '?')} weights, fp32 compute), label map `{stem}.labels.json`, PyTorch weights `{stem}.pt` |
+| architecture | `{run_args.get('model')}`, ablation `{run_args.get('ablation')}`, {params / 1e6:.2f} M parameters (paper: 4.9 M) |
+| input | `image` float32 [batch, 3, {h}, {w}], RGB in [0, 1] (normalization inside); output `probs` [batch, 11, {h}, {w}] softmax |
+| data | `../shared/data/camvid` train (367 images, 480×360 as shipped there) for training, val (101) for the figures below; the paper's test split is not available here |
+| recipe | AdamW lr {run_args.get('lr')} weight decay {run_args.get('weight_decay')}, poly power {run_args.get('poly_power')}, batch {run_args.get('batch')}, random scale {{0.5, 0.75, 1, 1.25, 1.5}} of 360×480, crop {run_args.get('crop')}, color jitter 0.4, horizontal flip; cross-entropy ignoring void (11) + 0.4 × auxiliary head |
+| weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule (the best val mIoU so far) |
+| training so far | {last['epoch']} epochs, {last['train_seconds'] / 60:.0f} min of training wall time |
+| hardware | CPU only: {cpu_name()}, {os.cpu_count()} cores shared with other jobs, 2 torch threads at nice 19 |
+| val mIoU (PyTorch, fp32, at the best epoch) | {100 * best['val_miou']:.2f} % |
+| val mIoU (ONNX Runtime, this file) | {100 * ref['val_miou_onnx']:.2f} % |
+{fp}
+
+Per-class IoU on CamVid val (ONNX Runtime, this file):
+
+| class | IoU % |
+|---|---|
+{per_class}
+
+Checks (`python/tests/test_shipped_models.py`, `crates/segnet/tests/segnet.rs`): ONNX Runtime
+and chiro-segnet match PyTorch (the file's weights) to 1e-4 in probability on a synthetic
+image and on val image `{next(k for k in ref['inputs'] if k != 'synthetic')}`; val mIoU holds.
+
+Goal (issue 6): at least 60 % val mIoU from scratch. The paper reports 77.9 % on CamVid test
+with its own training at 960×720 (train+val, GPU); DDRNet-23-slim 74.4 % with ImageNet
+pretraining.
+{notes}
+"""
+    out = args.onnx.with_suffix(".md")
+    out.write_text(text)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
