@@ -20,6 +20,13 @@
 //!   vertices ([`SceneGraph::room_path`]), "what is on" a vertex, vertices in a radius, and
 //!   discarding time-varying vertices with the mesh blocks they own
 //!   ([`SceneGraph::discard_time_varying`], paper Figs. 14–15).
+//! - The builder ([`Builder`]): stories from floor heights, rooms from ESDF free space per
+//!   story (doors separate them), constructions keyed by the rooms they bound (slabs joining the
+//!   rooms of two stories, walls the rooms they separate), entities as tracked clusters of
+//!   object voxels, persons/animals/agents with tracks from the time-varying layer; ids stable
+//!   across updates, only real changes in the change set. It reads the small
+//!   [`volume::SemanticVolume`] trait, implemented here by [`volume::DenseVolume`] (synthetic
+//!   worlds: [`synthetic`]); chiro-tsdf's map does not implement it yet.
 //!
 //! ```
 //! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};
@@ -39,11 +46,15 @@
 
 pub mod arena;
 mod attributes;
+pub mod builder;
 mod graph;
 pub mod io;
 mod query;
+pub mod synthetic;
+pub mod volume;
 
 pub use attributes::{Aabb, Attributes, Common, Edge, EdgeKind, RoomKind, Track, TrackSample};
+pub use builder::{Builder, BuilderConfig, UpdateStats};
 pub use graph::{ChangeSet, EdgeHandle, EdgeKey, LayerInfo, LayerKind, SceneGraph, Vertex, VertexHandle};
 pub use query::Discarded;
 

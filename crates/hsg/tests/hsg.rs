@@ -329,3 +329,215 @@ fn write_oracle_files() {
     let (apt, _) = io::read_file(&dir.join("apartment_dsg.json"), None).unwrap();
     io::write_file(&apt, &out.join("apartment_roundtrip_dsg.json"), Format::SparkDsg).unwrap();
 }
+
+// ---- the builder on the synthetic two-story building ----
+
+mod builder {
+    use super::*;
+    use chiro_hsg::synthetic::{self, Truth};
+    use chiro_hsg::{Builder, BuilderConfig};
+    use chiro_types::Role;
+
+    fn s(k: i64) -> Stamp {
+        Stamp::from_nanos(k * 1_000_000_000)
+    }
+
+    /// Which built room is truth room `name`: the one whose box overlaps its footprint most.
+    fn room_named(g: &SceneGraph, truth: &Truth, name: &str) -> NodeId {
+        let t = truth.rooms.iter().find(|r| r.name == name).unwrap();
+        let z = truth.story_floors_m[t.story] + 1.0;
+        let c = nalgebra::Point3::new((t.min_xy[0] + t.max_xy[0]) / 2.0, (t.min_xy[1] + t.max_xy[1]) / 2.0, z);
+        g.room_of_point(&c).unwrap_or_else(|| panic!("no room at the centre of {name}"))
+    }
+
+    fn built() -> (SceneGraph, Builder, chiro_hsg::volume::DenseVolume) {
+        let vol = synthetic::two_story_building();
+        let mut g = SceneGraph::new();
+        let mut b = Builder::new(BuilderConfig::default()).unwrap();
+        b.update(&mut g, &vol, s(0)).unwrap();
+        (g, b, vol)
+    }
+
+    #[test]
+    fn stories_rooms_and_doors_match_the_truth() {
+        let (g, _, _) = built();
+        let truth = synthetic::truth();
+        g.check_invariants().unwrap();
+        let stories: Vec<f64> = g
+            .layer_vertices(LayerId::STORIES)
+            .map(|v| match &v.attributes {
+                Attributes::Story { floor_z_m, .. } => *floor_z_m,
+                _ => f64::NAN,
+            })
+            .collect();
+        assert_eq!(stories.len(), truth.story_floors_m.len());
+        for (a, b) in stories.iter().zip(&truth.story_floors_m) {
+            assert!((a - b).abs() < 1e-9, "story floor {a} vs {b}");
+        }
+        assert_eq!(g.layer_vertices(LayerId::ROOMS).count(), 4);
+        for t in &truth.rooms {
+            let r = room_named(&g, &truth, t.name);
+            let bb = g.attributes(r).unwrap().common().bbox.unwrap();
+            // Footprint within one voxel of the truth.
+            for (got, want) in
+                [(bb.min.x, t.min_xy[0]), (bb.min.y, t.min_xy[1]), (bb.max.x, t.max_xy[0]), (bb.max.y, t.max_xy[1])]
+            {
+                assert!((got - want).abs() <= synthetic::VOXEL_M + 1e-9, "room {}: {got} vs {want}", t.name);
+            }
+            let story = g.parent(r).unwrap();
+            let floor = match g.attributes(story).unwrap() {
+                Attributes::Story { floor_z_m, .. } => *floor_z_m,
+                _ => f64::NAN,
+            };
+            assert!((floor - truth.story_floors_m[t.story]).abs() < 1e-9, "room {} on the wrong story", t.name);
+        }
+        for (a, b) in &truth.doors {
+            let (ra, rb) = (room_named(&g, &truth, a), room_named(&g, &truth, b));
+            assert_eq!(g.edge(ra, rb).map(|e| e.kind), Some(EdgeKind::Connected), "door {a}-{b}");
+        }
+        let (ra, rc) = (room_named(&g, &truth, "A"), room_named(&g, &truth, "C"));
+        assert!(g.edge(ra, rc).is_none(), "no stairs: stories not connected");
+        assert_eq!(g.layer_vertices(LayerId::BUILDING).count(), 1);
+    }
+
+    #[test]
+    fn slabs_and_walls_connect_the_rooms_they_separate() {
+        let (g, _, _) = built();
+        let truth = synthetic::truth();
+        let r = |n| room_named(&g, &truth, n);
+        let parents = |id: NodeId| g.vertex(id).unwrap().parents().iter().copied().collect::<BTreeSet<_>>();
+        let constructions: Vec<NodeId> = g.layer_vertices(LayerId::CONSTRUCTIONS).map(|v| v.id()).collect();
+        let with = |role: Role, rooms: &[NodeId]| {
+            let want: BTreeSet<NodeId> = rooms.iter().copied().collect();
+            constructions
+                .iter()
+                .copied()
+                .filter(|&c| g.attributes(c).unwrap().common().role == Some(role) && parents(c) == want)
+                .count()
+        };
+        // The interior wall of story 0 separates A and B; that of story 1, C and D.
+        assert_eq!(with(Role::Wall, &[r("A"), r("B")]), 1);
+        assert_eq!(with(Role::Wall, &[r("C"), r("D")]), 1);
+        // The slab is the ceiling of A/B and the floor of C/D: its pieces connect rooms of both stories.
+        assert_eq!(with(Role::Ceiling, &[r("A"), r("C")]), 1);
+        assert_eq!(with(Role::Ceiling, &[r("A"), r("D")]), 1);
+        assert_eq!(with(Role::Ceiling, &[r("B"), r("D")]), 1);
+        assert_eq!(with(Role::Ceiling, &[r("B"), r("C")]), 0, "B is not under C");
+        // Ground floor under A and B, the roof over C and D.
+        assert_eq!(with(Role::Floor, &[r("A")]), 1);
+        assert_eq!(with(Role::Ceiling, &[r("D")]), 1);
+        // Every construction owns mesh blocks; the A–B wall's are at x ≈ 5 m (block 6 at 0.8 m).
+        assert!(constructions.iter().all(|&c| !g.attributes(c).unwrap().common().mesh_blocks.is_empty()));
+        g.check_invariants().unwrap();
+    }
+
+    #[test]
+    fn objects_are_assigned_to_their_rooms() {
+        let (g, _, _) = built();
+        let truth = synthetic::truth();
+        let entities: Vec<NodeId> = g.layer_vertices(LayerId::ENTITIES).map(|v| v.id()).collect();
+        assert_eq!(entities.len(), truth.objects.len());
+        let mut correct = 0;
+        let mut ids = BTreeMap::new();
+        for o in &truth.objects {
+            let e = entities
+                .iter()
+                .copied()
+                .find(|&e| g.attributes(e).unwrap().common().class == o.label.to_string())
+                .unwrap_or_else(|| panic!("{} not found", o.name));
+            let bb = g.attributes(e).unwrap().common().bbox.unwrap();
+            for i in 0..3 {
+                assert!((bb.min[i] - o.min[i]).abs() < 1e-9 && (bb.max[i] - o.max[i]).abs() < 1e-9, "{} box", o.name);
+            }
+            if g.parent(e) == Some(room_named(&g, &truth, o.room)) {
+                correct += 1;
+            }
+            ids.insert(o.name, e);
+        }
+        assert_eq!(correct, truth.objects.len(), "object-to-room assignment accuracy");
+        assert_eq!(g.on(ids["table"]), vec![ids["laptop"]], "the laptop is on the table");
+        assert_eq!(g.room_path(ids["laptop"], ids["chair"]).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn updates_keep_ids_and_report_only_changes() {
+        let (mut g, mut b, mut vol) = built();
+        let first: Vec<NodeId> = g.vertices().map(|v| v.id()).collect();
+        let first_json = io::chiro::to_string(&g);
+        g.drain_changes();
+        // Same volume again: nothing changes.
+        let st = b.update(&mut g, &vol, s(1)).unwrap();
+        assert_eq!(st.vertices_changed, 0);
+        assert!(g.drain_changes().is_empty());
+        // A new object in D: one vertex and one parent edge added, nothing else touched.
+        vol.fill(nalgebra::Point3::new(4.0, 1.0, 3.2), nalgebra::Point3::new(4.6, 1.6, 3.7), Role::Furniture, 7);
+        vol.update_esdf(2.0);
+        b.update(&mut g, &vol, s(2)).unwrap();
+        let c = g.drain_changes();
+        assert_eq!(c.vertices_added.len(), 1, "{c:?}");
+        assert!(c.vertices_removed.is_empty());
+        let new = *c.vertices_added.iter().next().unwrap();
+        assert_eq!(g.parent(new), g.room_of_point(&nalgebra::Point3::new(4.3, 1.3, 4.0)));
+        for id in &first {
+            assert!(g.vertex(*id).is_some(), "{id} kept its id");
+        }
+        // Split the table in two: the larger part keeps the id, the smaller gets a new one.
+        let table = g.layer_vertices(LayerId::ENTITIES).find(|v| v.attributes.common().class == "1").unwrap().id();
+        vol.clear(nalgebra::Point3::new(1.8, 1.0, 0.6), nalgebra::Point3::new(2.0, 2.0, 0.8));
+        vol.update_esdf(2.0);
+        b.update(&mut g, &vol, s(3)).unwrap();
+        let c = g.drain_changes();
+        assert!(g.vertex(table).is_some() && c.vertices_updated.contains(&table));
+        assert_eq!(c.vertices_added.len(), 1);
+        let part = *c.vertices_added.iter().next().unwrap();
+        assert!(g.attributes(part).unwrap().common().bbox.unwrap().min.x >= 2.0 - 1e-9);
+        // Determinism: an identical history gives identical bytes.
+        let (g2, _, _) = built();
+        assert_eq!(io::chiro::to_string(&g2), first_json);
+    }
+
+    #[test]
+    fn persons_are_tracked_and_discarded_with_their_meshes() {
+        let (mut g, mut b, mut vol) = built();
+        let static_blocks: BTreeSet<chiro_tsdf::BlockIndex> =
+            g.vertices().flat_map(|v| v.attributes.common().mesh_blocks.iter().copied()).collect();
+        let mut truth_track = Vec::new();
+        for k in 0..6 {
+            truth_track.push(synthetic::person_at_step(&mut vol, k));
+            b.update(&mut g, &vol, s(i64::from(k))).unwrap();
+        }
+        let persons: Vec<NodeId> = g
+            .layer_vertices(LayerId::ENTITIES)
+            .filter(|v| v.attributes.common().role == Some(Role::Person))
+            .map(|v| v.id())
+            .collect();
+        assert_eq!(persons.len(), 1, "one person, tracked across six updates");
+        let track = g.attributes(persons[0]).unwrap().track().unwrap().samples().to_vec();
+        assert_eq!(track.len(), 6);
+        for (got, want) in track.iter().zip(&truth_track) {
+            assert!((got.position - want).norm() < 1e-9, "{:?} vs {want:?}", got.position);
+        }
+        let room_b = room_named(&g, &synthetic::truth(), "B");
+        assert_eq!(g.parent(persons[0]), Some(room_b));
+        assert_eq!(g.entities_in_room_at(room_b, s(2)).iter().filter(|&&e| e == persons[0]).count(), 1);
+        let before = g.num_vertices();
+        let d = g.discard_time_varying().unwrap();
+        assert_eq!(d.vertices, persons);
+        assert!(!d.mesh_blocks.is_empty());
+        assert_eq!(g.num_vertices(), before - 1);
+        assert!(g.vertices().all(|v| v.attributes.common().role != Some(Role::Person)));
+        // The static vertices still own all their blocks.
+        let after: BTreeSet<chiro_tsdf::BlockIndex> =
+            g.vertices().flat_map(|v| v.attributes.common().mesh_blocks.iter().copied()).collect();
+        assert_eq!(after, static_blocks);
+        g.check_invariants().unwrap();
+    }
+
+    #[test]
+    fn bad_config_is_refused() {
+        let c = BuilderConfig { room_clearance_m: f64::NAN, ..BuilderConfig::default() };
+        assert!(Builder::new(c).is_err());
+        let c = BuilderConfig { band_low_m: 3.0, ..BuilderConfig::default() };
+        assert!(Builder::new(c).is_err());
+    }
+}

@@ -1,0 +1,1005 @@
+//! The scene-graph builder: from a semantic volume (occupied voxels with roles, a time-varying
+//! layer, an ESDF) to building → stories → rooms → constructions → entities, with stable ids
+//! across updates.
+//!
+//! One [`Builder::update`] re-derives the layers from the volume and reconciles them with what
+//! it built before, so ids persist and the graph's change set holds only what really changed:
+//!
+//! 1. **Stories** from the heights of floor surfaces: a histogram of floor-voxel heights, peaks
+//!    of at least `min_floor_area_m2`, neighbouring peaks merged; a story spans from its floor
+//!    to the next story's floor. Matched to earlier stories by floor height.
+//! 2. **Rooms** per story from free space (as Hydra does from its places): over the height band
+//!    `band_*_m` above the floor each (x, y) cell takes the largest ESDF value of its column;
+//!    cells of at least `room_clearance_m` are seeds, and 4-connected seed components (a door
+//!    narrower than twice the clearance separates them) are grown over the remaining free cells
+//!    breadth-first. Rooms whose grown cells touch are `connected`. Elongated rooms are
+//!    corridors. Matched to earlier rooms by cell overlap.
+//! 3. **Constructions**: each wall / door / window voxel takes the rooms found within
+//!    `wall_reach_m` along ±x and ±y in its story; voxels with the same role and room set form
+//!    one construction, whose parents are those rooms (a wall connects to the rooms it
+//!    separates). Each floor / ceiling voxel takes the room below it (story below for a ceiling)
+//!    and above it (story above for the slab's floor side), so a slab that is the ceiling of one
+//!    room and the floor of the room above is one construction with both rooms as parents (the
+//!    paper's C3/C4/C6/C7 rule). Ids are keyed by role and room set.
+//! 4. **Entities**: object voxels clustered by 26-connectivity and class label, matched to the
+//!    earlier entities by voxel overlap (the largest overlap keeps the id: a split gives the
+//!    smaller part a new id, a merge keeps one id and removes the other), else by centroid
+//!    distance; parent = the room under the centroid. "on" edges where one rests on another.
+//! 5. **Persons, animals, agents** from the time-varying layer: clusters tracked by nearest
+//!    centroid; each match appends a track sample; parent = the room they are in now.
+//!
+//! Every vertex owns the mesh blocks of its voxels, so that discarding the persons discards
+//! their meshes. The building vertex `B0` is the root.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+
+use chiro_tsdf::BlockIndex;
+use chiro_types::{Role, Stamp};
+use nalgebra::Point3;
+
+use crate::volume::{SemanticVolume, Voxel, block_of, voxel_center};
+use crate::{Aabb, Attributes, Common, EdgeKind, HsgError, LayerId, NodeId, RoomKind, SceneGraph};
+
+/// Builder parameters.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BuilderConfig {
+    /// A floor surface needs at least this area of floor voxels, m² (2).
+    pub min_floor_area_m2: f64,
+    /// Floor peaks closer than this merge into one surface, m (0.35).
+    pub floor_merge_m: f64,
+    /// Stories are at least this tall; a floor peak closer to the one below is ignored, m (1.8).
+    pub min_story_height_m: f64,
+    /// Bottom of the free-space band above a story's floor, m (0.3).
+    pub band_low_m: f64,
+    /// Top of the free-space band above a story's floor, m (1.8).
+    pub band_high_m: f64,
+    /// ESDF value a cell needs to seed a room, m (0.6: doors up to 1.2 m wide separate rooms).
+    pub room_clearance_m: f64,
+    /// Rooms smaller than this are dropped, m² (1).
+    pub min_room_area_m2: f64,
+    /// A room longer than this times its width is a corridor (3).
+    pub corridor_aspect: f64,
+    /// How far a wall voxel looks for the rooms it bounds, m (0.45).
+    pub wall_reach_m: f64,
+    /// Constructions with fewer voxels are dropped (10).
+    pub min_construction_voxels: usize,
+    /// Entities with fewer voxels are dropped (8).
+    pub min_entity_voxels: usize,
+    /// An entity with no voxel overlap keeps its id if its centroid moved less than this, m (0.5).
+    pub entity_match_m: f64,
+    /// Time-varying clusters with fewer voxels are ignored (5).
+    pub min_dynamic_voxels: usize,
+    /// A time-varying cluster continues a track whose last position is this close, m (1.5).
+    pub track_match_m: f64,
+}
+
+impl Default for BuilderConfig {
+    fn default() -> Self {
+        BuilderConfig {
+            min_floor_area_m2: 2.0,
+            floor_merge_m: 0.35,
+            min_story_height_m: 1.8,
+            band_low_m: 0.3,
+            band_high_m: 1.8,
+            room_clearance_m: 0.6,
+            min_room_area_m2: 1.0,
+            corridor_aspect: 3.0,
+            wall_reach_m: 0.45,
+            min_construction_voxels: 10,
+            min_entity_voxels: 8,
+            entity_match_m: 0.5,
+            min_dynamic_voxels: 5,
+            track_match_m: 1.5,
+        }
+    }
+}
+
+impl BuilderConfig {
+    /// Positive range checks (NaN fails).
+    pub fn validate(&self) -> Result<(), HsgError> {
+        let pos = [
+            ("min_floor_area_m2", self.min_floor_area_m2),
+            ("floor_merge_m", self.floor_merge_m),
+            ("min_story_height_m", self.min_story_height_m),
+            ("band_high_m", self.band_high_m),
+            ("room_clearance_m", self.room_clearance_m),
+            ("min_room_area_m2", self.min_room_area_m2),
+            ("corridor_aspect", self.corridor_aspect),
+            ("wall_reach_m", self.wall_reach_m),
+            ("entity_match_m", self.entity_match_m),
+            ("track_match_m", self.track_match_m),
+        ];
+        for (field, v) in pos {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(HsgError::Parse {
+                    file: "builder config".into(),
+                    line: 0,
+                    field: field.into(),
+                    why: format!("{v} must be positive and finite"),
+                });
+            }
+        }
+        if !(self.band_low_m >= 0.0 && self.band_low_m < self.band_high_m) {
+            return Err(HsgError::Parse {
+                file: "builder config".into(),
+                line: 0,
+                field: "band_low_m".into(),
+                why: format!("{} must be in [0, band_high_m)", self.band_low_m),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What one update found and changed.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct UpdateStats {
+    /// Stories in the graph after the update.
+    pub stories: usize,
+    /// Rooms.
+    pub rooms: usize,
+    /// Constructions.
+    pub constructions: usize,
+    /// Static entities.
+    pub entities: usize,
+    /// Time-varying entities (persons, animals, agents) tracked so far.
+    pub tracked: usize,
+    /// Vertices added, updated and removed by this update.
+    pub vertices_changed: usize,
+}
+
+#[derive(Debug, Clone)]
+struct StoryState {
+    id: NodeId,
+    floor_z_m: f64,
+}
+
+/// One story's room labelling of the (x, y) cells.
+#[derive(Debug, Clone, Default)]
+struct StoryRooms {
+    cells: HashMap<[i32; 2], NodeId>,
+}
+
+/// The incremental builder. Holds what it needs to keep ids stable between updates.
+#[derive(Debug, Clone)]
+pub struct Builder {
+    cfg: BuilderConfig,
+    building: Option<NodeId>,
+    stories: Vec<StoryState>,
+    room_cells: BTreeMap<NodeId, (NodeId, Vec<[i32; 2]>)>,
+    constructions: BTreeMap<(Role, Vec<NodeId>), NodeId>,
+    entity_voxels: HashMap<Voxel, NodeId>,
+    entity_meta: BTreeMap<NodeId, (Role, u16, Point3<f64>)>,
+    tracked: BTreeMap<NodeId, Role>,
+}
+
+/// A story as found in one update.
+#[derive(Debug, Clone, Copy)]
+struct FoundStory {
+    floor_z_m: f64,
+    ceiling_z_m: f64,
+    /// Floor voxels of the surface have z in `floor_vz.0..=floor_vz.1`.
+    floor_vz: (i32, i32),
+}
+
+impl Builder {
+    /// A builder (the config is validated).
+    pub fn new(cfg: BuilderConfig) -> Result<Self, HsgError> {
+        cfg.validate()?;
+        Ok(Builder {
+            cfg,
+            building: None,
+            stories: Vec::new(),
+            room_cells: BTreeMap::new(),
+            constructions: BTreeMap::new(),
+            entity_voxels: HashMap::new(),
+            entity_meta: BTreeMap::new(),
+            tracked: BTreeMap::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &BuilderConfig {
+        &self.cfg
+    }
+
+    /// Brings the graph up to date with the volume, as seen at `now`.
+    pub fn update(
+        &mut self,
+        graph: &mut SceneGraph,
+        volume: &dyn SemanticVolume,
+        now: Stamp,
+    ) -> Result<UpdateStats, HsgError> {
+        let before = graph.pending_changes().clone();
+        let s = volume.voxel_size_m();
+        if !(s > 0.0 && s.is_finite()) {
+            return Err(HsgError::NonFinite { what: "voxel size" });
+        }
+        let mut occupied = Vec::new();
+        volume.occupied(&mut |o| occupied.push(o));
+        occupied.sort_by_key(|o| o.voxel);
+
+        // ---- building ----
+        let building = match self.building.filter(|&b| graph.vertex(b).is_some()) {
+            Some(b) => b,
+            None => {
+                let b =
+                    graph.add_vertex(LayerId::BUILDING, Attributes::building(Common::default().named("building")))?;
+                self.building = Some(b);
+                b
+            }
+        };
+        if let Some(first) = occupied.first() {
+            let mut bb = Aabb { min: voxel_center(first.voxel, s), max: voxel_center(first.voxel, s) };
+            for o in &occupied {
+                let c = voxel_center(o.voxel, s);
+                bb.min = bb.min.inf(&c);
+                bb.max = bb.max.sup(&c);
+            }
+            let half = nalgebra::Vector3::repeat(s / 2.0);
+            let bb = Aabb { min: bb.min - half, max: bb.max + half };
+            // Static vertices are stamped when their geometry changes, so that an unchanged
+            // map leaves the change set empty.
+            graph.update_vertex(building, |a| {
+                let c = a.common_mut();
+                if c.bbox != Some(bb) {
+                    c.bbox = Some(bb);
+                    c.position = bb.center();
+                    c.last_seen = c.last_seen.max(now);
+                }
+            })?;
+        }
+
+        // ---- stories ----
+        let found = self.find_stories(&occupied, s, volume);
+        let story_ids = self.reconcile_stories(graph, building, &found, now)?;
+
+        // ---- rooms ----
+        let mut story_rooms: Vec<StoryRooms> = Vec::with_capacity(found.len());
+        let mut all_rooms = BTreeSet::new();
+        for (k, st) in found.iter().enumerate() {
+            let rooms = self.find_rooms(volume, st, s);
+            let labelled = self.reconcile_rooms(graph, story_ids[k], st, rooms, s, now)?;
+            all_rooms.extend(labelled.cells.values().copied());
+            story_rooms.push(labelled);
+        }
+        let stale: Vec<NodeId> = self.room_cells.keys().filter(|r| !all_rooms.contains(r)).copied().collect();
+        for r in stale {
+            self.room_cells.remove(&r);
+            if graph.vertex(r).is_some() {
+                graph.remove_vertex(r)?;
+            }
+        }
+
+        // ---- constructions ----
+        self.build_constructions(graph, &occupied, &found, &story_rooms, s, now)?;
+
+        // ---- entities ----
+        self.build_entities(graph, &occupied, &found, &story_rooms, s, now)?;
+
+        // ---- persons, animals, agents ----
+        self.track_dynamic(graph, volume, &found, &story_rooms, s)?;
+
+        let after = graph.pending_changes();
+        let changed = |a: &BTreeSet<NodeId>, b: &BTreeSet<NodeId>| a.difference(b).count();
+        Ok(UpdateStats {
+            stories: story_ids.len(),
+            rooms: all_rooms.len(),
+            constructions: self.constructions.len(),
+            entities: self.entity_meta.len(),
+            tracked: self.tracked.len(),
+            vertices_changed: changed(&after.vertices_added, &before.vertices_added)
+                + changed(&after.vertices_updated, &before.vertices_updated)
+                + changed(&after.vertices_removed, &before.vertices_removed),
+        })
+    }
+
+    fn find_stories(
+        &self,
+        occupied: &[crate::volume::OccupiedVoxel],
+        s: f64,
+        volume: &dyn SemanticVolume,
+    ) -> Vec<FoundStory> {
+        let mut hist: BTreeMap<i32, usize> = BTreeMap::new();
+        for o in occupied.iter().filter(|o| o.role == Role::Floor) {
+            *hist.entry(o.voxel[2]).or_default() += 1;
+        }
+        let min_count = (self.cfg.min_floor_area_m2 / (s * s)).ceil() as usize;
+        let merge = (self.cfg.floor_merge_m / s).round().max(1.0) as i32;
+        let mut groups: Vec<(i32, i32)> = Vec::new();
+        for (&z, &n) in &hist {
+            if n < min_count {
+                continue;
+            }
+            match groups.last_mut() {
+                Some(g) if z - g.1 <= merge => g.1 = z,
+                _ => groups.push((z, z)),
+            }
+        }
+        let mut floors: Vec<(i32, i32)> = Vec::new();
+        for g in groups {
+            let top = f64::from(g.1 + 1) * s;
+            if floors.last().is_none_or(|f| top - f64::from(f.1 + 1) * s >= self.cfg.min_story_height_m) {
+                floors.push(g);
+            }
+        }
+        let top_z = volume.bounds().map(|(_, max)| f64::from(max[2] + 1) * s).unwrap_or(0.0);
+        let mut out = Vec::with_capacity(floors.len());
+        for (k, f) in floors.iter().enumerate() {
+            let floor_z_m = f64::from(f.1 + 1) * s;
+            let next_floor_bottom = floors.get(k + 1).map(|n| f64::from(n.0) * s).unwrap_or(top_z);
+            // The ceiling: the lowest ceiling voxel above the floor (below the next floor).
+            let ceiling_z_m = occupied
+                .iter()
+                .filter(|o| o.role == Role::Ceiling)
+                .map(|o| f64::from(o.voxel[2]) * s)
+                .filter(|&z| z > floor_z_m && z <= next_floor_bottom + 1e-9)
+                .fold(None, |m: Option<f64>, z| Some(m.map_or(z, |m| m.min(z))))
+                .unwrap_or(next_floor_bottom)
+                .max(floor_z_m);
+            out.push(FoundStory { floor_z_m, ceiling_z_m, floor_vz: *f });
+        }
+        out
+    }
+
+    fn reconcile_stories(
+        &mut self,
+        graph: &mut SceneGraph,
+        building: NodeId,
+        found: &[FoundStory],
+        now: Stamp,
+    ) -> Result<Vec<NodeId>, HsgError> {
+        let mut ids = Vec::with_capacity(found.len());
+        let mut used = BTreeSet::new();
+        for (k, st) in found.iter().enumerate() {
+            let existing = self
+                .stories
+                .iter()
+                .filter(|o| !used.contains(&o.id) && graph.vertex(o.id).is_some())
+                .filter(|o| (o.floor_z_m - st.floor_z_m).abs() < self.cfg.min_story_height_m / 2.0)
+                .min_by(|a, b| (a.floor_z_m - st.floor_z_m).abs().total_cmp(&(b.floor_z_m - st.floor_z_m).abs()))
+                .map(|o| o.id);
+            let name = format!("story {k}");
+            let (f, c) = (st.floor_z_m, st.ceiling_z_m);
+            let id = match existing {
+                Some(id) => {
+                    graph.update_vertex(id, |a| {
+                        if let Attributes::Story { common, floor_z_m, ceiling_z_m } = a {
+                            *floor_z_m = f;
+                            *ceiling_z_m = c;
+                            common.name = name.clone();
+                            common.position.z = f;
+                        }
+                    })?;
+                    id
+                }
+                None => {
+                    let common = Common::at(Point3::new(0.0, 0.0, f)).named(name).seen(now, now).with_role(Role::Floor);
+                    let id = graph.add_vertex(LayerId::STORIES, Attributes::story(common, f, c))?;
+                    graph.add_parent(building, id, now)?;
+                    id
+                }
+            };
+            used.insert(id);
+            ids.push(id);
+        }
+        for old in std::mem::take(&mut self.stories) {
+            if !used.contains(&old.id) && graph.vertex(old.id).is_some() {
+                graph.remove_vertex(old.id)?;
+            }
+        }
+        self.stories = ids.iter().zip(found).map(|(&id, f)| StoryState { id, floor_z_m: f.floor_z_m }).collect();
+        Ok(ids)
+    }
+
+    /// Rooms of a story as lists of (x, y) cells, sorted by their first cell.
+    fn find_rooms(&self, volume: &dyn SemanticVolume, st: &FoundStory, s: f64) -> Vec<Vec<[i32; 2]>> {
+        let Some((min, max)) = volume.bounds() else { return Vec::new() };
+        let z_lo = ((st.floor_z_m + self.cfg.band_low_m) / s).floor() as i32;
+        let z_hi = (((st.floor_z_m + self.cfg.band_high_m).min(st.ceiling_z_m)) / s).ceil() as i32 - 1;
+        let (nx, ny) = ((max[0] - min[0] + 1) as usize, (max[1] - min[1] + 1) as usize);
+        let idx = |x: i32, y: i32| (y - min[1]) as usize * nx + (x - min[0]) as usize;
+        // Largest free distance of each column within the band (NaN: no free voxel).
+        let mut clear = vec![f32::NAN; nx * ny];
+        for y in min[1]..=max[1] {
+            for x in min[0]..=max[0] {
+                let mut best = f32::NAN;
+                for z in z_lo.max(min[2])..=z_hi.min(max[2]) {
+                    if let Some(d) = volume.free_distance_m([x, y, z])
+                        && (best.is_nan() || d > best)
+                    {
+                        best = d;
+                    }
+                }
+                if let Some(c) = clear.get_mut(idx(x, y)) {
+                    *c = best;
+                }
+            }
+        }
+        let seed_d = self.cfg.room_clearance_m as f32;
+        let mut label = vec![u32::MAX; nx * ny];
+        let mut n_labels = 0u32;
+        let n4 = [[1, 0], [-1, 0], [0, 1], [0, -1]];
+        let inside = |x: i32, y: i32| x >= min[0] && x <= max[0] && y >= min[1] && y <= max[1];
+        let mut comp_sizes = Vec::new();
+        for y in min[1]..=max[1] {
+            for x in min[0]..=max[0] {
+                let i = idx(x, y);
+                if label.get(i) != Some(&u32::MAX) || clear.get(i).is_none_or(|&d| d.is_nan() || d < seed_d) {
+                    continue;
+                }
+                let mut q = VecDeque::from([[x, y]]);
+                label[i] = n_labels;
+                let mut size = 0usize;
+                while let Some([cx, cy]) = q.pop_front() {
+                    size += 1;
+                    for [dx, dy] in n4 {
+                        let (ax, ay) = (cx + dx, cy + dy);
+                        if !inside(ax, ay) {
+                            continue;
+                        }
+                        let j = idx(ax, ay);
+                        if label.get(j) == Some(&u32::MAX) && clear.get(j).is_some_and(|&d| d >= seed_d) {
+                            label[j] = n_labels;
+                            q.push_back([ax, ay]);
+                        }
+                    }
+                }
+                comp_sizes.push(size);
+                n_labels += 1;
+            }
+        }
+        // Grow every seed component over the free cells, breadth-first from all at once.
+        let mut q: VecDeque<[i32; 2]> = VecDeque::new();
+        for y in min[1]..=max[1] {
+            for x in min[0]..=max[0] {
+                if label.get(idx(x, y)).is_some_and(|&l| l != u32::MAX) {
+                    q.push_back([x, y]);
+                }
+            }
+        }
+        while let Some([cx, cy]) = q.pop_front() {
+            let l = label[idx(cx, cy)];
+            for [dx, dy] in n4 {
+                let (ax, ay) = (cx + dx, cy + dy);
+                if !inside(ax, ay) {
+                    continue;
+                }
+                let j = idx(ax, ay);
+                if label.get(j) == Some(&u32::MAX) && clear.get(j).is_some_and(|&d| d > 0.0) {
+                    label[j] = l;
+                    q.push_back([ax, ay]);
+                }
+            }
+        }
+        let min_cells = (self.cfg.min_room_area_m2 / (s * s)).ceil() as usize;
+        let mut rooms: Vec<Vec<[i32; 2]>> = vec![Vec::new(); n_labels as usize];
+        for y in min[1]..=max[1] {
+            for x in min[0]..=max[0] {
+                if let Some(r) = label.get(idx(x, y)).and_then(|&l| rooms.get_mut(l as usize)) {
+                    r.push([x, y]);
+                }
+            }
+        }
+        rooms.retain(|r| r.len() >= min_cells);
+        rooms.sort_by_key(|r| r.iter().min().copied());
+        rooms
+    }
+
+    fn reconcile_rooms(
+        &mut self,
+        graph: &mut SceneGraph,
+        story: NodeId,
+        st: &FoundStory,
+        rooms: Vec<Vec<[i32; 2]>>,
+        s: f64,
+        now: Stamp,
+    ) -> Result<StoryRooms, HsgError> {
+        // Overlap of each new room with the earlier rooms of this story.
+        let mut prev_cell: HashMap<[i32; 2], NodeId> = HashMap::new();
+        for (&id, (st_id, cells)) in &self.room_cells {
+            if *st_id == story {
+                for &c in cells {
+                    prev_cell.insert(c, id);
+                }
+            }
+        }
+        let mut pairs: Vec<(usize, usize, NodeId)> = Vec::new();
+        for (k, cells) in rooms.iter().enumerate() {
+            let mut count: BTreeMap<NodeId, usize> = BTreeMap::new();
+            for c in cells {
+                if let Some(&id) = prev_cell.get(c) {
+                    *count.entry(id).or_default() += 1;
+                }
+            }
+            pairs.extend(count.into_iter().map(|(id, n)| (n, k, id)));
+        }
+        pairs.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut assigned: BTreeMap<usize, NodeId> = BTreeMap::new();
+        let mut taken = BTreeSet::new();
+        for (_, k, id) in pairs {
+            if !assigned.contains_key(&k) && !taken.contains(&id) && graph.vertex(id).is_some() {
+                assigned.insert(k, id);
+                taken.insert(id);
+            }
+        }
+        let mut out = StoryRooms::default();
+        let mut ids = Vec::with_capacity(rooms.len());
+        for (k, cells) in rooms.into_iter().enumerate() {
+            let (mut lo, mut hi) = ([i32::MAX; 2], [i32::MIN; 2]);
+            for c in &cells {
+                for i in 0..2 {
+                    lo[i] = lo[i].min(c[i]);
+                    hi[i] = hi[i].max(c[i]);
+                }
+            }
+            let bbox = Aabb {
+                min: Point3::new(f64::from(lo[0]) * s, f64::from(lo[1]) * s, st.floor_z_m),
+                max: Point3::new(f64::from(hi[0] + 1) * s, f64::from(hi[1] + 1) * s, st.ceiling_z_m),
+            };
+            let d = bbox.max - bbox.min;
+            let kind = if d.x.max(d.y) >= self.cfg.corridor_aspect * d.x.min(d.y) {
+                RoomKind::Corridor
+            } else {
+                RoomKind::Room
+            };
+            let id = match assigned.get(&k) {
+                Some(&id) => {
+                    graph.update_vertex(id, |a| {
+                        if let Attributes::Room { common, room_kind } = a {
+                            common.bbox = Some(bbox);
+                            common.position = bbox.center();
+                            *room_kind = kind;
+                        }
+                    })?;
+                    if graph.parent(id) != Some(story) {
+                        if let Some(p) = graph.parent(id) {
+                            graph.remove_edge(p, id)?;
+                        }
+                        graph.add_parent(story, id, now)?;
+                    }
+                    id
+                }
+                None => {
+                    let c = Common::at(bbox.center()).with_bbox(bbox).seen(now, now);
+                    let id = graph.add_vertex(LayerId::ROOMS, Attributes::room(c, kind))?;
+                    graph.add_parent(story, id, now)?;
+                    id
+                }
+            };
+            for &c in &cells {
+                out.cells.insert(c, id);
+            }
+            self.room_cells.insert(id, (story, cells));
+            ids.push(id);
+        }
+        // Rooms whose cells touch are connected (through a door); refresh the relation set.
+        let mut touching: BTreeSet<(NodeId, NodeId)> = BTreeSet::new();
+        for (c, &a) in &out.cells {
+            for d in [[1, 0], [0, 1]] {
+                if let Some(&b) = out.cells.get(&[c[0] + d[0], c[1] + d[1]])
+                    && a != b
+                {
+                    touching.insert((a.min(b), a.max(b)));
+                }
+            }
+        }
+        for &id in &ids {
+            let siblings: Vec<NodeId> =
+                graph.vertex(id).map(|v| v.siblings().iter().copied().collect()).unwrap_or_default();
+            for o in siblings {
+                if !touching.contains(&(id.min(o), id.max(o))) {
+                    graph.remove_edge(id, o)?;
+                }
+            }
+        }
+        for (a, b) in touching {
+            if graph.edge(a, b).is_none() {
+                graph.add_relation(a, b, EdgeKind::Connected, None, now)?;
+            }
+        }
+        Ok(out)
+    }
+
+    /// The story index a voxel height belongs to (floor voxels to the story they carry).
+    fn story_index(found: &[FoundStory], vz: i32) -> Option<usize> {
+        found.iter().rposition(|st| vz >= st.floor_vz.0)
+    }
+
+    fn build_constructions(
+        &mut self,
+        graph: &mut SceneGraph,
+        occupied: &[crate::volume::OccupiedVoxel],
+        found: &[FoundStory],
+        story_rooms: &[StoryRooms],
+        s: f64,
+        now: Stamp,
+    ) -> Result<(), HsgError> {
+        let reach = (self.cfg.wall_reach_m / s).ceil().max(1.0) as i32;
+        let room_near = |k: usize, x: i32, y: i32, out: &mut BTreeSet<NodeId>, all_dirs: bool| {
+            let Some(sr) = story_rooms.get(k) else { return };
+            if let Some(&r) = sr.cells.get(&[x, y]) {
+                out.insert(r);
+                if !all_dirs {
+                    return;
+                }
+            }
+            for [dx, dy] in [[1, 0], [-1, 0], [0, 1], [0, -1]] {
+                for step in 1..=reach {
+                    if let Some(&r) = sr.cells.get(&[x + dx * step, y + dy * step]) {
+                        out.insert(r);
+                        break;
+                    }
+                }
+                if !all_dirs && !out.is_empty() {
+                    return;
+                }
+            }
+        };
+        let mut groups: BTreeMap<(Role, Vec<NodeId>), Vec<Voxel>> = BTreeMap::new();
+        for o in occupied {
+            let [x, y, z] = o.voxel;
+            let mut rooms = BTreeSet::new();
+            match o.role {
+                Role::Wall | Role::Door | Role::Window | Role::Stairs => {
+                    if let Some(k) = Self::story_index(found, z) {
+                        room_near(k, x, y, &mut rooms, true);
+                    }
+                }
+                Role::Floor | Role::Ceiling => {
+                    // The room above (the story whose floor this is, or the next one for a
+                    // ceiling) and the room below (the story under a floor surface, or this
+                    // ceiling's own story): a slab joins the two.
+                    let k = Self::story_index(found, z);
+                    let (below, above) = match (o.role, k) {
+                        (Role::Floor, Some(k)) if z <= found.get(k).map_or(i32::MIN, |f| f.floor_vz.1) => {
+                            (k.checked_sub(1), Some(k))
+                        }
+                        (_, Some(k)) => (Some(k), (k + 1 < found.len()).then_some(k + 1)),
+                        (_, None) => (None, (!found.is_empty()).then_some(0)),
+                    };
+                    for k in [below, above].into_iter().flatten() {
+                        room_near(k, x, y, &mut rooms, false);
+                    }
+                }
+                _ => continue,
+            }
+            let role = if o.role == Role::Floor && rooms.len() > 1 { Role::Ceiling } else { o.role };
+            groups.entry((role, rooms.into_iter().collect())).or_default().push(o.voxel);
+        }
+        groups.retain(|_, v| v.len() >= self.cfg.min_construction_voxels);
+        let keep: BTreeSet<&(Role, Vec<NodeId>)> = groups.keys().collect();
+        let stale: Vec<((Role, Vec<NodeId>), NodeId)> =
+            self.constructions.iter().filter(|(k, _)| !keep.contains(k)).map(|(k, v)| (k.clone(), *v)).collect();
+        for (k, id) in stale {
+            self.constructions.remove(&k);
+            if graph.vertex(id).is_some() {
+                graph.remove_vertex(id)?;
+            }
+        }
+        for ((role, rooms), voxels) in groups {
+            let (bbox, blocks) = bbox_and_blocks(&voxels, s);
+            let key = (role, rooms.clone());
+            let id = match self.constructions.get(&key).copied().filter(|&id| graph.vertex(id).is_some()) {
+                Some(id) => {
+                    graph.update_vertex(id, |a| {
+                        let c = a.common_mut();
+                        c.bbox = Some(bbox);
+                        c.position = bbox.center();
+                        c.mesh_blocks = blocks.clone();
+                    })?;
+                    id
+                }
+                None => {
+                    let mut c = Common::at(bbox.center()).with_bbox(bbox).with_role(role).seen(now, now);
+                    c.name = role.as_str().to_owned();
+                    c.mesh_blocks = blocks;
+                    let id = graph.add_vertex(LayerId::CONSTRUCTIONS, Attributes::construction(c))?;
+                    self.constructions.insert(key, id);
+                    id
+                }
+            };
+            let want: BTreeSet<NodeId> = rooms.iter().copied().collect();
+            let have: BTreeSet<NodeId> = graph.vertex(id).map(|v| v.parents().clone()).unwrap_or_default();
+            for p in have.difference(&want) {
+                graph.remove_edge(*p, id)?;
+            }
+            for p in want.difference(&have) {
+                graph.add_parent(*p, id, now)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn room_at(found: &[FoundStory], story_rooms: &[StoryRooms], p: &Point3<f64>, s: f64) -> Option<NodeId> {
+        let v = crate::volume::voxel_containing(p, s)?;
+        let k = Self::story_index(found, v[2])?;
+        story_rooms.get(k)?.cells.get(&[v[0], v[1]]).copied()
+    }
+
+    fn build_entities(
+        &mut self,
+        graph: &mut SceneGraph,
+        occupied: &[crate::volume::OccupiedVoxel],
+        found: &[FoundStory],
+        story_rooms: &[StoryRooms],
+        s: f64,
+        now: Stamp,
+    ) -> Result<(), HsgError> {
+        let objects: HashMap<Voxel, (Role, u16, f32)> = occupied
+            .iter()
+            .filter(|o| o.role.is_object())
+            .map(|o| (o.voxel, (o.role, o.label, o.confidence)))
+            .collect();
+        let mut sorted: Vec<Voxel> = objects.keys().copied().collect();
+        sorted.sort_unstable();
+        let clusters =
+            cluster_26(&sorted, |a, b| objects.get(&a).map(|x| (x.0, x.1)) == objects.get(&b).map(|x| (x.0, x.1)));
+        let clusters: Vec<Vec<Voxel>> =
+            clusters.into_iter().filter(|c| c.len() >= self.cfg.min_entity_voxels).collect();
+
+        // Match by voxel overlap, largest first; then by centroid among the unmatched.
+        let mut pairs: Vec<(usize, usize, NodeId)> = Vec::new();
+        for (k, c) in clusters.iter().enumerate() {
+            let mut count: BTreeMap<NodeId, usize> = BTreeMap::new();
+            for v in c {
+                if let Some(&id) = self.entity_voxels.get(v) {
+                    *count.entry(id).or_default() += 1;
+                }
+            }
+            pairs.extend(count.into_iter().map(|(id, n)| (n, k, id)));
+        }
+        pairs.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut assigned: BTreeMap<usize, NodeId> = BTreeMap::new();
+        let mut taken = BTreeSet::new();
+        for (_, k, id) in pairs {
+            if !assigned.contains_key(&k) && !taken.contains(&id) && graph.vertex(id).is_some() {
+                assigned.insert(k, id);
+                taken.insert(id);
+            }
+        }
+        let meta: Vec<(Role, u16, f32, Point3<f64>)> = clusters
+            .iter()
+            .map(|c| {
+                let (role, label, _) = c.first().and_then(|v| objects.get(v)).copied().unwrap_or((Role::Other, 0, 0.0));
+                let conf = c.iter().filter_map(|v| objects.get(v)).map(|x| x.2).sum::<f32>() / c.len().max(1) as f32;
+                let centroid =
+                    c.iter().fold(Point3::origin(), |acc, &v| acc + voxel_center(v, s).coords) / c.len().max(1) as f64;
+                (role, label, conf, centroid)
+            })
+            .collect();
+        for (k, m) in meta.iter().enumerate() {
+            if assigned.contains_key(&k) {
+                continue;
+            }
+            let best = self
+                .entity_meta
+                .iter()
+                .filter(|(id, (r, l, _))| {
+                    !taken.contains(*id) && *r == m.0 && *l == m.1 && graph.vertex(**id).is_some()
+                })
+                .map(|(id, (_, _, c))| (*id, (c - m.3).norm()))
+                .filter(|(_, d)| *d < self.cfg.entity_match_m)
+                .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            if let Some((id, _)) = best {
+                assigned.insert(k, id);
+                taken.insert(id);
+            }
+        }
+        let stale: Vec<NodeId> = self.entity_meta.keys().filter(|id| !taken.contains(id)).copied().collect();
+        for id in stale {
+            self.entity_meta.remove(&id);
+            if graph.vertex(id).is_some() {
+                graph.remove_vertex(id)?;
+            }
+        }
+        self.entity_voxels.clear();
+        let mut boxes: Vec<(NodeId, Aabb)> = Vec::with_capacity(clusters.len());
+        for (k, c) in clusters.iter().enumerate() {
+            let (role, label, conf, centroid) = meta[k];
+            let (bbox, blocks) = bbox_and_blocks(c, s);
+            let room = Self::room_at(found, story_rooms, &centroid, s).or_else(|| {
+                // A centroid over no room cell (inside a wall niche, say): the room below its lowest voxel.
+                let low = Point3::new(centroid.x, centroid.y, bbox.min.z + s / 2.0);
+                Self::room_at(found, story_rooms, &low, s)
+            });
+            let id = match assigned.get(&k) {
+                Some(&id) => {
+                    graph.update_vertex(id, |a| {
+                        let cm = a.common_mut();
+                        cm.bbox = Some(bbox);
+                        cm.position = centroid;
+                        cm.mesh_blocks = blocks.clone();
+                        cm.confidence = conf.clamp(0.0, 1.0);
+                    })?;
+                    id
+                }
+                None => {
+                    let mut cm = Common::at(centroid).with_bbox(bbox).with_role(role).seen(now, now);
+                    cm.class = label.to_string();
+                    cm.confidence = conf.clamp(0.0, 1.0);
+                    cm.mesh_blocks = blocks;
+                    graph.add_vertex(LayerId::ENTITIES, Attributes::Entity { common: cm, track: None })?
+                }
+            };
+            let parent = graph.parent(id);
+            if parent != room {
+                if let Some(p) = parent {
+                    graph.remove_edge(p, id)?;
+                }
+                if let Some(r) = room {
+                    graph.add_parent(r, id, now)?;
+                }
+            }
+            for &v in c {
+                self.entity_voxels.insert(v, id);
+            }
+            self.entity_meta.insert(id, (role, label, centroid));
+            boxes.push((id, bbox));
+        }
+        // "on": a resting entity's bottom is within two voxels of the other's top, boxes overlap in x, y.
+        let mut on: BTreeSet<(NodeId, NodeId)> = BTreeSet::new();
+        for (a, ba) in &boxes {
+            for (b, bb) in &boxes {
+                let overlap = ba.min.x < bb.max.x && bb.min.x < ba.max.x && ba.min.y < bb.max.y && bb.min.y < ba.max.y;
+                if a != b && overlap && (ba.min.z - bb.max.z).abs() <= 2.0 * s + 1e-9 && ba.max.z > bb.max.z {
+                    on.insert((*a, *b));
+                }
+            }
+        }
+        for (a, _) in &boxes {
+            let siblings: Vec<NodeId> =
+                graph.vertex(*a).map(|v| v.siblings().iter().copied().collect()).unwrap_or_default();
+            for o in siblings {
+                let keep = on.contains(&(*a, o)) || on.contains(&(o, *a));
+                if !keep && graph.edge(*a, o).is_some_and(|e| e.kind == EdgeKind::On) {
+                    graph.remove_edge(*a, o)?;
+                }
+            }
+        }
+        for (a, b) in on {
+            if graph.edge(a, b).is_none_or(|e| e.kind != EdgeKind::On || e.source != a) {
+                graph.add_relation(a, b, EdgeKind::On, None, now)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn track_dynamic(
+        &mut self,
+        graph: &mut SceneGraph,
+        volume: &dyn SemanticVolume,
+        found: &[FoundStory],
+        story_rooms: &[StoryRooms],
+        s: f64,
+    ) -> Result<(), HsgError> {
+        let mut dynamic: HashMap<Voxel, (Role, Stamp)> = HashMap::new();
+        volume.dynamic(&mut |d| {
+            if d.role.is_time_varying() {
+                dynamic.insert(d.voxel, (d.role, d.stamp));
+            }
+        });
+        let mut sorted: Vec<Voxel> = dynamic.keys().copied().collect();
+        sorted.sort_unstable();
+        let clusters = cluster_26(&sorted, |a, b| dynamic.get(&a).map(|x| x.0) == dynamic.get(&b).map(|x| x.0));
+        self.tracked.retain(|id, _| graph.vertex(*id).is_some());
+        let mut taken = BTreeSet::new();
+        for c in clusters.into_iter().filter(|c| c.len() >= self.cfg.min_dynamic_voxels) {
+            let Some(&(role, _)) = c.first().and_then(|v| dynamic.get(v)) else { continue };
+            let stamp = c.iter().filter_map(|v| dynamic.get(v)).map(|x| x.1).max().unwrap_or(Stamp::ZERO);
+            let centroid = c.iter().fold(Point3::origin(), |acc, &v| acc + voxel_center(v, s).coords) / c.len() as f64;
+            let (bbox, blocks) = bbox_and_blocks(&c, s);
+            let best = self
+                .tracked
+                .iter()
+                .filter(|(id, r)| **r == role && !taken.contains(*id))
+                .filter_map(|(id, _)| {
+                    let a = graph.attributes(*id)?;
+                    let last =
+                        a.track().and_then(|t| t.samples().last()).map(|x| x.position).unwrap_or(a.common().position);
+                    Some((*id, (last - centroid).norm()))
+                })
+                .filter(|(_, d)| *d < self.cfg.track_match_m)
+                .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            let id = match best {
+                Some((id, _)) => {
+                    let mut pushed = Ok(());
+                    graph.update_vertex(id, |a| {
+                        if let Attributes::Entity { common, track } = a {
+                            let t = track.get_or_insert_with(crate::Track::new);
+                            if t.samples().last().is_none_or(|l| stamp > l.stamp) {
+                                pushed = t.push(stamp, centroid);
+                                common.position = centroid;
+                                common.bbox = Some(bbox);
+                                common.last_seen = common.last_seen.max(stamp);
+                            }
+                            common.mesh_blocks.extend(blocks.iter().copied());
+                        }
+                    })?;
+                    pushed?;
+                    id
+                }
+                None => {
+                    let mut cm = Common::at(centroid).with_bbox(bbox).with_role(role).seen(stamp, stamp);
+                    cm.name = role.as_str().to_owned();
+                    cm.mesh_blocks = blocks;
+                    let mut a = Attributes::entity(cm);
+                    if let Attributes::Entity { track: Some(t), .. } = &mut a {
+                        t.push(stamp, centroid)?;
+                    }
+                    let id = graph.add_vertex(LayerId::ENTITIES, a)?;
+                    self.tracked.insert(id, role);
+                    id
+                }
+            };
+            taken.insert(id);
+            let room = Self::room_at(found, story_rooms, &centroid, s);
+            let parent = graph.parent(id);
+            if parent != room {
+                if let Some(p) = parent {
+                    graph.remove_edge(p, id)?;
+                }
+                if let Some(r) = room {
+                    graph.add_parent(r, id, stamp)?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The voxels' bounding box (voxel faces) and the blocks that hold them.
+fn bbox_and_blocks(voxels: &[Voxel], s: f64) -> (Aabb, BTreeSet<BlockIndex>) {
+    let mut lo = [i32::MAX; 3];
+    let mut hi = [i32::MIN; 3];
+    let mut blocks = BTreeSet::new();
+    for v in voxels {
+        for i in 0..3 {
+            lo[i] = lo[i].min(v[i]);
+            hi[i] = hi[i].max(v[i]);
+        }
+        blocks.insert(block_of(*v));
+    }
+    if voxels.is_empty() {
+        return (Aabb { min: Point3::origin(), max: Point3::origin() }, blocks);
+    }
+    let p = |v: [i32; 3]| Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])) * s;
+    (Aabb { min: p(lo), max: p(hi.map(|x| x + 1)) }, blocks)
+}
+
+/// 26-connected components of sorted voxels where `same` holds between neighbours; each
+/// component sorted, components ordered by their smallest voxel.
+fn cluster_26(sorted: &[Voxel], same: impl Fn(Voxel, Voxel) -> bool) -> Vec<Vec<Voxel>> {
+    let index: HashMap<Voxel, usize> = sorted.iter().enumerate().map(|(i, v)| (*v, i)).collect();
+    let mut seen = vec![false; sorted.len()];
+    let mut out = Vec::new();
+    for (i, &start) in sorted.iter().enumerate() {
+        if seen[i] {
+            continue;
+        }
+        seen[i] = true;
+        let mut comp = vec![start];
+        let mut stack = vec![start];
+        while let Some(v) = stack.pop() {
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let w = [v[0] + dx, v[1] + dy, v[2] + dz];
+                        if let Some(&j) = index.get(&w)
+                            && !seen[j]
+                            && same(v, w)
+                        {
+                            seen[j] = true;
+                            comp.push(w);
+                            stack.push(w);
+                        }
+                    }
+                }
+            }
+        }
+        comp.sort_unstable();
+        out.push(comp);
+    }
+    out
+}
