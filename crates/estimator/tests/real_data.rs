@@ -71,3 +71,125 @@ fn spp_on_geonet_0759_against_surveyed_position() {
     assert_eq!(n, 120);
     assert!(rms < 2.5, "3-D RMS {rms} m");
 }
+
+mod ublox_walk {
+    use super::*;
+    use chiro_estimator::gnss::ubx;
+    use chiro_types::geo::Geodetic;
+
+    #[test]
+    fn ubx_log_decodes_completely() {
+        let Some(dir) = data_dir("gnss-imu-ublox-walk") else { return };
+        let log = ubx::read_file(&dir.join("gnss_1730.ubx")).unwrap();
+        let count = |c, i| log.frame_counts.iter().find(|(k, _)| *k == (c, i)).map_or(0, |(_, n)| *n);
+        assert_eq!(count(0x02, 0x15), 536);
+        assert_eq!(count(0x02, 0x13), 2328);
+        assert_eq!(count(0x01, 0x07), 536);
+        assert_eq!(log.epochs.len(), 536);
+        assert_eq!(log.pvt.len(), 536);
+        assert!(log.issues.is_empty(), "{:?}", &log.issues[..log.issues.len().min(5)]);
+        let gps = log.ephemerides.iter().filter(|e| e.sat.system == chiro_types::gnss::System::Gps).count();
+        let gal = log.ephemerides.iter().filter(|e| e.sat.system == chiro_types::gnss::System::Galileo).count();
+        eprintln!("decoded {gps} GPS LNAV and {gal} Galileo I/NAV ephemerides; klobuchar {:?}", log.klobuchar);
+        assert!(gps >= 3 && gal >= 3);
+        // Every decoded ephemeris puts its satellite where the pseudorange says it is, seen
+        // from the receiver's own fix, to within the receiver clock (common to all) plus metres.
+        let pvt = log.pvt[log.pvt.len() / 2];
+        let rx = Geodetic::from_deg(pvt.lat_deg, pvt.lon_deg, pvt.height_m).to_ecef();
+        let epoch = log
+            .epochs
+            .iter()
+            .find(|e| e.time.is_some_and(|t| (t.tow_s * 1e3 - f64::from(pvt.itow_ms)).abs() < 60.0))
+            .unwrap();
+        let mut store = EphemerisStore::new();
+        for e in &log.ephemerides {
+            store.insert(*e);
+        }
+        let t = epoch.time.unwrap();
+        let mut offsets = Vec::new();
+        for o in epoch.observations.iter().filter(|o| o.signal.band == 1) {
+            let Some(pr) = o.pseudorange_m else { continue };
+            let Some(sv) = store.satellite_for_pseudorange(o.sat, &t, pr) else { continue };
+            let range = (sv.position - rx).norm();
+            offsets
+                .push((o.sat, pr - range + (sv.clock_bias_s - sv.group_delay_s) * chiro_types::gnss::SPEED_OF_LIGHT));
+        }
+        assert!(offsets.len() >= 6, "{offsets:?}");
+        let median = {
+            let mut v: Vec<f64> = offsets.iter().map(|(_, o)| *o).collect();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        for (sat, o) in &offsets {
+            // Per-system clock offsets (GPS vs Galileo) are a few ns; atmosphere a few m.
+            assert!((o - median).abs() < 60.0, "{sat}: {o} vs median {median}");
+        }
+    }
+
+    /// The RTK reference track: (GPS time, ECEF).
+    /// The `.pos` heights are above the geoid: the receiver's NAV-PVT gives the undulation
+    /// (ellipsoidal − MSL height, 21.4 m here), applied to every fix.
+    fn rtk_track(dir: &std::path::Path, undulation_m: f64) -> Vec<(f64, Vector3<f64>)> {
+        let text = std::fs::read_to_string(dir.join("gnss_1730_sf.pos")).unwrap();
+        let mut out = Vec::new();
+        for line in text.lines().filter(|l| !l.starts_with('%')) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let d: Vec<u32> = f[0].split('/').map(|x| x.parse().unwrap()).collect();
+            let hms: Vec<f64> = f[1].split(':').map(|x| x.parse().unwrap()).collect();
+            let t = rinex::gps_time_from_civil(d[0] as i32, d[1], d[2], hms[0] as u32, hms[1] as u32, hms[2]).unwrap();
+            let h: f64 = f[4].parse().unwrap();
+            let g = Geodetic::from_deg(f[2].parse().unwrap(), f[3].parse().unwrap(), h - undulation_m);
+            out.push((t.secs_since_epoch(), g.to_ecef()));
+        }
+        out
+    }
+
+    #[test]
+    fn spp_on_the_walk_against_rtk() {
+        let Some(dir) = data_dir("gnss-imu-ublox-walk") else { return };
+        let log = ubx::read_file(&dir.join("gnss_1730.ubx")).unwrap();
+        let mut store = EphemerisStore::new();
+        for e in &log.ephemerides {
+            store.insert(*e);
+        }
+        store.klobuchar = log.klobuchar.or(Some(chiro_estimator::gnss::models::FALLBACK_KLOBUCHAR));
+        let undulation_m = log.pvt[0].height_msl_m - log.pvt[0].height_m;
+        let rtk = rtk_track(&dir, undulation_m);
+        // (ionosphere-free, bound on horizontal RMS, on 3-D RMS, on horizontal RMS about the mean)
+        for (iono_free, h_bound, d_bound, demeaned_bound) in [(false, 10.0, 15.0, 2.5), (true, 12.0, 18.0, 5.0)] {
+            let config = SppConfig { cn0_mask_dbhz: 25.0, ionosphere_free: iono_free, ..SppConfig::default() };
+            let sols = chiro_estimator::gnss::solve_all(&log.epochs, &store, &config);
+            let (mut h2, mut d2, mut n, mut failed) = (0.0, 0.0, 0usize, 0usize);
+            let mut mean = Vector3::zeros();
+            let mut errors = Vec::new();
+            for s in &sols {
+                let Ok(s) = s else {
+                    failed += 1;
+                    continue;
+                };
+                let t = s.time.secs_since_epoch();
+                let Some((_, truth)) = rtk.iter().find(|(tr, _)| (tr - t).abs() < 0.02) else { continue };
+                let frame = chiro_types::geo::EnuFrame::new(Geodetic::from_ecef(truth).unwrap());
+                let e = frame.to_enu(&s.position_ecef);
+                mean += e;
+                errors.push(e);
+                h2 += e.x * e.x + e.y * e.y;
+                d2 += e.norm_squared();
+                n += 1;
+            }
+            let (h, d) = ((h2 / n as f64).sqrt(), (d2 / n as f64).sqrt());
+            mean /= n as f64;
+            // The error about its mean: what remains once the reference's constant offset (its
+            // base position, see the report) is removed.
+            let h_demeaned = (errors.iter().map(|e| (e - mean).xy().norm_squared()).sum::<f64>() / n as f64).sqrt();
+            eprintln!(
+                "walk SPP (iono-free {iono_free}) vs RTK: {n} epochs matched, {failed} failed, horizontal RMS {h:.2} m, \
+             3-D RMS {d:.2} m, mean ENU {:.2?}, horizontal RMS about the mean {h_demeaned:.2} m",
+                mean.as_slice()
+            );
+            assert!(h_demeaned < demeaned_bound, "{h_demeaned}");
+            assert!(n > 500, "{n}");
+            assert!(h < h_bound && d < d_bound, "{h} {d}");
+        }
+    }
+}

@@ -33,9 +33,12 @@ pub struct SatelliteAtTransmission {
     pub position: Vector3<f64>,
     /// ECEF velocity, m/s.
     pub velocity: Vector3<f64>,
-    /// Satellite clock offset for the single-frequency signal (polynomial + relativistic −
-    /// group delay), s.
+    /// Satellite clock offset (polynomial + relativistic), referred to the broadcast's
+    /// dual-frequency combination (GPS L1/L2, Galileo E1/E5b), s.
     pub clock_bias_s: f64,
+    /// Group delay of the first frequency (GPS TGD, Galileo BGD E1/E5b, BeiDou TGD1), s:
+    /// single-frequency users subtract it from `clock_bias_s`.
+    pub group_delay_s: f64,
     /// Satellite clock drift, s/s.
     pub clock_drift: f64,
     /// The ephemeris' user range accuracy, m.
@@ -108,7 +111,8 @@ impl EphemerisStore {
             transmit_time: t_tx,
             position: state.position,
             velocity: state.velocity,
-            clock_bias_s: state.clock_bias_s - eph.tgd,
+            clock_bias_s: state.clock_bias_s,
+            group_delay_s: eph.tgd,
             clock_drift: state.clock_drift,
             ura_m: eph.ura_m,
         })

@@ -5,6 +5,7 @@ pub mod ephemeris;
 pub mod models;
 pub mod rinex;
 pub mod spp;
+pub mod ubx;
 
 pub use ephemeris::EphemerisStore;
-pub use spp::{SppConfig, SppError, SppSolution, solve_epoch};
+pub use spp::{SppConfig, SppError, SppSolution, solve_all, solve_epoch};

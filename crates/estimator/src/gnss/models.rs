@@ -14,6 +14,13 @@ pub const STANDARD_TEMPERATURE_C: f64 = 15.0;
 /// Sea-level pressure of the standard atmosphere, hPa.
 pub const STANDARD_PRESSURE_HPA: f64 = 1013.25;
 
+/// Klobuchar coefficients to fall back on when a log carries none (RTKLIB's `ion_default`, a
+/// GPS broadcast of 2004-01-01): a rough climatology that removes about half the delay.
+pub const FALLBACK_KLOBUCHAR: KlobucharParams = KlobucharParams {
+    alpha: [0.1118e-07, -0.7451e-08, -0.5961e-07, 0.1192e-06],
+    beta: [0.1167e+06, -0.2294e+06, -0.1311e+06, 0.1049e+07],
+};
+
 /// Klobuchar's minimum (night-time) vertical delay, s.
 const KLOBUCHAR_NIGHT_DELAY_S: f64 = 5e-9;
 

@@ -25,8 +25,11 @@ pub struct SppConfig {
     /// A measurement whose post-fit residual exceeds this many sigmas is dropped and the
     /// epoch solved again, while more than the minimum number remain (5).
     pub outlier_sigma: f64,
-    /// Apply the broadcast Klobuchar ionosphere (true).
+    /// Apply the broadcast Klobuchar ionosphere (true) to single-frequency measurements.
     pub ionosphere: bool,
+    /// Where a satellite also has a pseudorange on its second band (GPS L5/L2, Galileo
+    /// E5a/E5b), use the ionosphere-free combination instead of a model (false).
+    pub ionosphere_free: bool,
     /// Apply the Saastamoinen troposphere (true).
     pub troposphere: bool,
     /// Constellations to use (GPS, Galileo, BeiDou, QZSS).
@@ -42,6 +45,7 @@ impl Default for SppConfig {
             convergence_m: 1e-4,
             outlier_sigma: 5.0,
             ionosphere: true,
+            ionosphere_free: false,
             troposphere: true,
             systems: vec![System::Gps, System::Galileo, System::BeiDou, System::Qzss],
         }
@@ -134,11 +138,50 @@ fn primary_band(system: System) -> u8 {
     }
 }
 
+/// Second bands for the ionosphere-free combination, in order of preference.
+fn second_bands(system: System) -> &'static [u8] {
+    match system {
+        System::Gps | System::Qzss => &[5, 2],
+        System::Galileo => &[5, 7],
+        _ => &[],
+    }
+}
+
 struct Candidate<'a> {
     obs: &'a SatObservation,
     sv: SatelliteAtTransmission,
     freq_hz: f64,
     system_index: usize,
+    /// The pseudorange used: the first band's, or the ionosphere-free combination.
+    pseudorange_m: f64,
+    iono_free: bool,
+}
+
+/// The ionosphere-free pseudorange of `sat` from its first-band value and the epoch's
+/// measurements on a second band.
+fn iono_free_pseudorange(
+    epoch: &ObservationEpoch,
+    first: &SatObservation,
+    f1_hz: f64,
+    p1_m: f64,
+    config: &SppConfig,
+) -> Option<f64> {
+    let sys = first.sat.system;
+    for band in second_bands(sys) {
+        let second = epoch.observations.iter().find(|o| {
+            o.sat == first.sat
+                && o.signal.band == *band
+                && o.pseudorange_m.is_some()
+                && !o.cn0_dbhz.is_some_and(|c| c < config.cn0_mask_dbhz)
+        });
+        if let Some(o) = second
+            && let (Some(p2), Some(f2)) = (o.pseudorange_m, o.signal.frequency_hz(sys))
+        {
+            let (g1, g2) = (f1_hz * f1_hz, f2 * f2);
+            return Some((g1 * p1_m - g2 * p2) / (g1 - g2));
+        }
+    }
+    None
 }
 
 /// Geometric range with the Sagnac (earth rotation during flight) term, and the unit vector.
@@ -190,6 +233,8 @@ pub fn solve_epoch(
         }
         let (Some(pr), Some(freq_hz)) = (obs.pseudorange_m, obs.signal.frequency_hz(sys)) else { continue };
         let Some(sv) = store.satellite_for_pseudorange(obs.sat, &t_rx, pr) else { continue };
+        let iono_free =
+            if config.ionosphere_free { iono_free_pseudorange(epoch, obs, freq_hz, pr, config) } else { None };
         let system_index = match systems.iter().position(|s| *s == sys) {
             Some(i) => i,
             None => {
@@ -197,7 +242,14 @@ pub fn solve_epoch(
                 systems.len() - 1
             }
         };
-        candidates.push(Candidate { obs, sv, freq_hz, system_index });
+        candidates.push(Candidate {
+            obs,
+            sv,
+            freq_hz,
+            system_index,
+            pseudorange_m: iono_free.unwrap_or(pr),
+            iono_free: iono_free.is_some(),
+        });
     }
     // GPS first so that `clock_bias_m` is the GPS clock where GPS is present.
     if let Some(g) = systems.iter().position(|s| *s == System::Gps)
@@ -274,6 +326,7 @@ fn iterate(
                 }
                 let az = d.x.atan2(d.y);
                 if config.ionosphere
+                    && !c.iono_free
                     && let Some(k) = &store.klobuchar
                 {
                     iono = scale_ionosphere_to(klobuchar_delay_m(k, t_rx, geo, az, el), c.freq_hz);
@@ -282,11 +335,15 @@ fn iterate(
                     trop = saastamoinen_delay_m(geo, el);
                 }
             }
-            let pr = c.obs.pseudorange_m.unwrap_or(0.0);
-            let model = range + clocks[c.system_index] - SPEED_OF_LIGHT * c.sv.clock_bias_s + iono + trop;
-            let var = pseudorange_variance(el, iono, c.sv.sat.system);
+            // The broadcast clock refers to the dual-frequency combination; one frequency alone
+            // carries the group delay.
+            let sat_clock_s = if c.iono_free { c.sv.clock_bias_s } else { c.sv.clock_bias_s - c.sv.group_delay_s };
+            let model = range + clocks[c.system_index] - SPEED_OF_LIGHT * sat_clock_s + iono + trop;
+            // The combination amplifies code noise about threefold.
+            let noise_factor = if c.iono_free { 9.0 } else { 1.0 };
+            let var = noise_factor * pseudorange_variance(el, iono, c.sv.sat.system);
             present[c.system_index] = true;
-            rows.push((i, -los, c.system_index, pr - model, var));
+            rows.push((i, -los, c.system_index, c.pseudorange_m - model, var));
         }
         // Only the clocks of constellations with measurements are unknowns.
         let clock_col: Vec<Option<usize>> = {
@@ -409,4 +466,24 @@ fn doppler_velocity(candidates: &[Candidate<'_>], used: &[bool], sol: &mut SppSo
     }
     sol.velocity_ecef = Some(vel);
     sol.clock_drift_mps = Some(drift);
+}
+
+/// Solves every epoch in order, each seeded with the last good position. Failures are kept
+/// per epoch so that the caller can count and report them.
+pub fn solve_all(
+    epochs: &[ObservationEpoch],
+    store: &EphemerisStore,
+    config: &SppConfig,
+) -> Vec<Result<SppSolution, SppError>> {
+    let mut seed = None;
+    epochs
+        .iter()
+        .map(|e| {
+            let r = solve_epoch(e, store, config, seed);
+            if let Ok(s) = &r {
+                seed = Some(s.position_ecef);
+            }
+            r
+        })
+        .collect()
 }
