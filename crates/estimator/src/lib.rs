@@ -9,9 +9,14 @@
 //! - [`gnss`]: RINEX 2.1x/3.0x observation and navigation readers ([`gnss::rinex`]),
 //!   broadcast-ephemeris satellite states with group delay ([`gnss::EphemerisStore`]), the
 //!   Klobuchar and Saastamoinen models ([`gnss::models`]), and single-point positioning with
-//!   Doppler velocity ([`gnss::solve_epoch`]).
+//!   Doppler velocity ([`gnss::solve_epoch`]); a u-blox UBX reader ([`gnss::ubx`]: RXM-RAWX,
+//!   RXM-SFRBX with GPS LNAV and Galileo I/NAV ephemeris decoding, NAV-PVT).
+//! - [`preintegration`]: on-manifold IMU preintegration (Forster et al.) with covariance,
+//!   bias Jacobians, first-order bias correction, re-integration, and the IMU factor's
+//!   residual with analytic Jacobians.
 //!
-//! Not built yet: the UBX reader, IMU preintegration, the sliding-window factor graph.
+//! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, the
+//! sliding-window factor graph (GNSS factors, marginalization), visual factors.
 //!
 //! ```
 //! use chiro_estimator::so3;
@@ -20,11 +25,22 @@
 //! let phi = Vector3::new(0.1, -0.2, 0.3);
 //! let r = so3::exp(&phi);
 //! assert!((so3::log(&r) - phi).norm() < 1e-12);
+//!
+//! // Preintegrate 1 s of a stationary, level IMU: the prediction stays put.
+//! use chiro_estimator::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+//! let mut pim = Preintegrated::new(ImuNoise::default(), ImuBias::default());
+//! for _ in 0..100 {
+//!     pim.integrate(&Vector3::new(0.0, 0.0, 9.81), &Vector3::zeros(), 0.01).unwrap();
+//! }
+//! let start = NavState { rotation: so3::exp(&Vector3::zeros()), velocity: Vector3::zeros(), position: Vector3::zeros() };
+//! let end = pim.predict(&start, &ImuBias::default(), &Vector3::new(0.0, 0.0, -9.81));
+//! assert!(end.position.norm() < 1e-12 && (pim.dt_s() - 1.0).abs() < 1e-12);
 //! ```
 #![warn(missing_docs)]
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod gnss;
+pub mod preintegration;
 pub mod so3;
 
 /// What can go wrong in estimation.
