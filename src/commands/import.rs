@@ -17,6 +17,15 @@ pub enum ImportSource {
         /// Output MCAP log.
         #[arg(short, long)]
         output: PathBuf,
+        /// Stamp of frame 0, seconds since the Unix epoch.
+        #[arg(long, default_value_t = 0.0)]
+        start_time: f64,
+        /// Frame rate: frame-N is stamped N / rate-hz seconds after the start.
+        #[arg(long, default_value_t = 30.0)]
+        rate_hz: f64,
+        /// Import only the first frames.
+        #[arg(long)]
+        max_frames: Option<usize>,
     },
     /// A u-blox UBX log with an IMU CSV (the u-blox walk's files).
     Ublox {
@@ -56,6 +65,20 @@ pub enum ImportSource {
     },
 }
 
-pub fn run(_args: ImportArgs) -> anyhow::Result<()> {
-    Err(super::not_built("import", "MCAP import, issue 8"))
+pub fn run(args: ImportArgs) -> anyhow::Result<()> {
+    use chiro_runtime::import;
+    let (report, output) = match args.source {
+        ImportSource::RgbdFolder { dir, output, start_time, rate_hz, max_frames } => {
+            let opts = import::RgbdOptions { start_time_s: start_time, rate_hz, max_frames };
+            (import::rgbd_folder(&dir, &output, opts)?, output)
+        }
+        ImportSource::Ublox { ubx, imu, output } => (import::ublox(&ubx, imu.as_deref(), &output)?, output),
+        ImportSource::KittiGtsam { imu, gps, output } => (import::kitti_gtsam(&imu, &gps, &output)?, output),
+        ImportSource::Rinex { obs, nav, output } => (import::rinex(&obs, &nav, &output)?, output),
+    };
+    println!("wrote {}", output.display());
+    for (topic, n) in &report.messages {
+        println!("  {topic}: {n} messages");
+    }
+    Ok(())
 }

@@ -8,6 +8,12 @@ pub struct InfoArgs {
     pub file: PathBuf,
 }
 
-pub fn run(_args: InfoArgs) -> anyhow::Result<()> {
-    Err(super::not_built("info", "MCAP support, issue 8"))
+/// Prints the summary; a damaged file prints what was read before the damage, then fails.
+pub fn run(args: InfoArgs) -> anyhow::Result<()> {
+    let mut summary = chiro_runtime::log::summarize(&args.file)?;
+    print!("{summary}");
+    match summary.damage.take() {
+        Some(d) => Err(d.into()),
+        None => Ok(()),
+    }
 }

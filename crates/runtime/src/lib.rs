@@ -1,15 +1,30 @@
 //! The chiro pipeline: stages over iceoryx2, MCAP record and replay, and the configuration.
 //! The only crate that knows transports and file formats.
 //!
-//! Built so far: the configuration file ([`config::Config`]): one TOML table per crate, typed,
-//! unknown fields rejected with their place named, validated once at start.
+//! Built so far:
+//! - [`config::Config`]: one TOML table per crate, typed, unknown fields rejected with their
+//!   place named, validated once at start.
+//! - [`wire`]: the one wire module (version [`wire::WIRE_VERSION`]): ROS 2 CDR codecs for
+//!   `sensor_msgs/Image`, `CameraInfo`, `Imu`, `NavSatFix`, `geometry_msgs/PoseStamped`,
+//!   `PointStamped`, `TransformStamped`, `tf2_msgs/TFMessage`, with their `ros2msg` schemas.
+//! - [`log`]: MCAP summaries that degrade gracefully on damaged files, and the chunked,
+//!   zstd-compressed, indexed log writer.
 //!
 //! ```
 //! use chiro_runtime::config::Config;
+//! use chiro_runtime::wire::{self, Header, PoseStampedMsg};
 //! let cfg = Config::from_toml_str("[tsdf]\nvoxel_size_m = 0.1\ntruncation_m = 0.3\n", "inline").unwrap();
 //! assert_eq!(cfg.tsdf.voxel_size_m, 0.1);
 //! assert!(Config::from_toml_str("[tsdf]\nvoxel_size = 0.1\n", "inline").is_err());
+//!
+//! let pose = PoseStampedMsg { header: Header { sec: 3, nanosec: 0, frame_id: "world".into() }, ..Default::default() };
+//! let bytes = wire::encode(&pose);
+//! assert_eq!(wire::decode::<PoseStampedMsg>(&bytes).unwrap(), pose);
+//! assert!(wire::decode::<PoseStampedMsg>(&bytes[..bytes.len() - 1]).is_err());
 //! ```
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod import;
+pub mod log;
+pub mod wire;
