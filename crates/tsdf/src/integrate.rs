@@ -16,7 +16,7 @@ use crate::layer::{Block, Layer, linear};
 use crate::map::VolumetricMap;
 use crate::semantic::{SemanticBlock, SemanticLayer, log_likelihood_units};
 use crate::voxel::{FusableVoxel, Measurement};
-use crate::{BlockIndex, GlobalVoxelIndex, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
+use crate::{BlockIndex, FreeSpace, GlobalVoxelIndex, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
 
 /// What one integration call did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -63,13 +63,13 @@ struct RayParams {
     truncation_m: f32,
     max_weight: f32,
     dropoff: bool,
-    carve: bool,
+    free_space: FreeSpace,
     semantic_band_m: f32,
     stamp_ns: i64,
 }
 
 impl RayParams {
-    fn new(cfg: &TsdfConfig, origin: [f32; 3], stamp_ns: i64, carve: bool) -> Self {
+    fn new(cfg: &TsdfConfig, origin: [f32; 3], stamp_ns: i64, free_space: FreeSpace) -> Self {
         RayParams {
             origin,
             voxel_size_m: cfg.voxel_size_m as f32,
@@ -77,7 +77,7 @@ impl RayParams {
             truncation_m: cfg.truncation_m as f32,
             max_weight: cfg.max_weight as f32,
             dropoff: cfg.weight_mode == WeightMode::InverseSquareDepth,
-            carve,
+            free_space,
             semantic_band_m: (cfg.semantic_band_voxels * cfg.voxel_size_m) as f32,
             stamp_ns,
         }
@@ -92,10 +92,21 @@ impl RayParams {
             return None;
         }
         let dir = scale(d, 1.0 / len);
-        let back = if self.carve { len } else { self.truncation_m.min(len) };
+        let back = if self.free_space == FreeSpace::Band { self.truncation_m.min(len) } else { len };
         let a = scale(sub(p, scale(dir, back)), self.inv_voxel_size);
         let b = scale(add(p, scale(dir, self.truncation_m)), self.inv_voxel_size);
         Some((a, b, dir))
+    }
+
+    /// `true` when voxel `v` lies in the ray's truncation band (its distance is below τ).
+    #[inline]
+    fn in_band(&self, v: [i32; 3], p: [f32; 3], dir: [f32; 3]) -> bool {
+        let x = [
+            (v[0] as f32 + 0.5) * self.voxel_size_m,
+            (v[1] as f32 + 0.5) * self.voxel_size_m,
+            (v[2] as f32 + 0.5) * self.voxel_size_m,
+        ];
+        dot(sub(p, x), dir) < self.truncation_m
     }
 
     /// The measurement a ray makes at a voxel; `None` more than τ behind the surface.
@@ -384,9 +395,15 @@ impl ReferenceIntegrator {
         let origin = pixel_points(&self.cfg, frame, &self.rays, sem.as_ref(), &mut self.points);
         let mut stats = IntegrationStats::default();
         count_kinds(&self.points, &mut stats);
-        let stat_params = RayParams::new(&self.cfg, origin, frame.stamp.as_nanos(), self.cfg.carve_free_space);
-        let dyn_params = RayParams { carve: false, ..stat_params };
+        let stat_params = RayParams::new(&self.cfg, origin, frame.stamp.as_nanos(), self.cfg.free_space);
+        let dyn_params = RayParams { free_space: FreeSpace::Band, ..stat_params };
         let (tsdf, mut semantic, dynamic) = map.layers_mut();
+        // Blocks that existed before this frame (where `AllocatedBlocks` marks free space).
+        let existing: BlockMap<BlockIndex, ()> = if stat_params.free_space == FreeSpace::AllocatedBlocks {
+            tsdf.sorted_indices().into_iter().map(|k| (k, ())).collect()
+        } else {
+            BlockMap::default()
+        };
         tsdf.next_generation();
         dynamic.next_generation();
         let mut touched = BlockMap::<BlockIndex, ()>::default();
@@ -413,6 +430,12 @@ impl ReferenceIntegrator {
             traverse(a, b, |v| {
                 let Some(m) = params.measure(v, pp.p, dir, pp.w, pp.color, pp.label) else { return };
                 let gv = GlobalVoxelIndex::new(v[0], v[1], v[2]);
+                if params.free_space == FreeSpace::AllocatedBlocks
+                    && !params.in_band(v, pp.p, dir)
+                    && !existing.contains_key(&gv.block())
+                {
+                    return;
+                }
                 if is_static {
                     tsdf.voxel_mut(gv).fuse(&m, params.max_weight);
                     touched.insert(gv.block(), ());
@@ -529,8 +552,8 @@ impl MergedIntegrator {
         self.bundle(frame, sem.as_ref());
         stats.rays = self.bundles.len();
 
-        let stat_params = RayParams::new(&self.cfg, origin, frame.stamp.as_nanos(), self.cfg.carve_free_space);
-        let dyn_params = RayParams { carve: false, ..stat_params };
+        let stat_params = RayParams::new(&self.cfg, origin, frame.stamp.as_nanos(), self.cfg.free_space);
+        let dyn_params = RayParams { free_space: FreeSpace::Band, ..stat_params };
         let classes = sem.as_ref().map_or(0, |s| s.probs.classes());
         let (tsdf, semantic, dynamic) = map.layers_mut();
         let semantic = if sem.is_some() { semantic } else { None };
@@ -632,7 +655,10 @@ fn fuse_bundles<V: FusableVoxel>(
     pairs: &mut Vec<(u64, u32)>,
 ) -> usize {
     let generation = layer.next_generation();
-    // 1. Which blocks each ray crosses (chunks of fixed size, concatenated in order).
+    let allocated_only = params.free_space == FreeSpace::AllocatedBlocks;
+    let existing: &Layer<V> = layer;
+    // 1. Which blocks each ray crosses (chunks of fixed size, concatenated in order); with
+    // `AllocatedBlocks`, free space only in blocks that existed before this frame.
     let chunks: Vec<Vec<(u64, u32)>> = bundles
         .par_chunks(BUNDLES_PER_TASK)
         .enumerate()
@@ -643,11 +669,14 @@ fn fuse_bundles<V: FusableVoxel>(
                     continue;
                 }
                 let id = (ci * BUNDLES_PER_TASK + j) as u32;
-                let Some((a, e, _)) = params.segment(b.p) else { continue };
+                let Some((a, e, dir)) = params.segment(b.p) else { continue };
                 let mut last = None;
                 traverse(a, e, |v| {
                     let bi = GlobalVoxelIndex::new(v[0], v[1], v[2]).block();
                     if last != Some(bi) {
+                        if allocated_only && !params.in_band(v, b.p, dir) && existing.block(bi).is_none() {
+                            return;
+                        }
                         last = Some(bi);
                         out.push((block_key(bi), id));
                     }
@@ -685,6 +714,7 @@ fn fuse_bundles<V: FusableVoxel>(
     let pairs_ref: &[(u64, u32)] = pairs;
     let with_semantics = semantic.is_some() && classes > 0;
     tasks.par_iter_mut().for_each(|task| {
+        let free_here = !allocated_only || task.block.generation() < generation;
         let voxels = task.block.voxels_mut();
         let base = [task.index.x * 8, task.index.y * 8, task.index.z * 8];
         for &(_, id) in pairs_ref.get(task.pairs.clone()).unwrap_or(&[]) {
@@ -696,6 +726,9 @@ fn fuse_bundles<V: FusableVoxel>(
             traverse(ca, ce, |v| {
                 let local = [v[0] - base[0], v[1] - base[1], v[2] - base[2]];
                 if local.iter().any(|&c| !(0..8).contains(&c)) {
+                    return;
+                }
+                if !free_here && !params.in_band(v, b.p, dir) {
                     return;
                 }
                 let Some(m) = params.measure(v, b.p, dir, b.w, b.color, b.label) else { return };

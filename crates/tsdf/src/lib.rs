@@ -261,6 +261,22 @@ pub enum WeightMode {
     InverseSquareDepth,
 }
 
+/// Which voxels in front of the surface a ray updates (with distance +truncation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FreeSpace {
+    /// Only the truncation band around the surface point: fastest; spurious surfaces are never
+    /// erased by later views.
+    Band,
+    /// The band, plus the free space the ray crosses inside blocks that already exist (what
+    /// Open3D's VoxelBlockGrid does): erases spurious surfaces without allocating free space.
+    AllocatedBlocks,
+    /// The whole ray from the camera, allocating blocks along it: the ESDF needs this to know
+    /// free space away from surfaces.
+    #[default]
+    Carve,
+}
+
 /// TSDF parameters (paper section 6.2 settings are given in each field's doc).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -278,9 +294,8 @@ pub struct TsdfConfig {
     pub max_weight: f64,
     /// How the per-measurement weight is chosen. Default: Eq. 11's constant.
     pub weight_mode: WeightMode,
-    /// Cast rays from the camera (marking the free space they cross, which the ESDF needs) rather
-    /// than only through the truncation band around the surface. Default true.
-    pub carve_free_space: bool,
+    /// Which free space the rays mark. Default [`FreeSpace::Carve`] (the ESDF needs it).
+    pub free_space: FreeSpace,
     /// Class probabilities are fused into voxels within this many voxels of the surface (the
     /// semantic layer exists only there). Default 2.
     pub semantic_band_voxels: f64,
@@ -298,7 +313,7 @@ impl Default for TsdfConfig {
             min_ray_length_m: 0.1,
             max_weight: 10_000.0,
             weight_mode: WeightMode::Constant,
-            carve_free_space: true,
+            free_space: FreeSpace::Carve,
             semantic_band_voxels: 2.0,
             dynamic_lifetime_s: 5.0,
         }

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use chiro_tsdf::{
-    BlockIndex, Depth, DepthFrame, Esdf, EsdfConfig, GlobalVoxelIndex, MergedIntegrator, Mesher, PlyFormat,
+    BlockIndex, Depth, DepthFrame, Esdf, EsdfConfig, FreeSpace, GlobalVoxelIndex, MergedIntegrator, Mesher, PlyFormat,
     ReferenceIntegrator, SemanticLayer, TsdfConfig, TsdfError, TsdfVoxel, VolumetricMap, write_ply,
 };
 use chiro_types::{
@@ -101,7 +101,7 @@ fn cfg(voxel: f64, trunc: f64, carve: bool) -> TsdfConfig {
         voxel_size_m: voxel,
         truncation_m: trunc,
         max_ray_length_m: 6.0,
-        carve_free_space: carve,
+        free_space: if carve { FreeSpace::Carve } else { FreeSpace::Band },
         ..TsdfConfig::default()
     }
 }
@@ -170,8 +170,8 @@ fn plane_sdf_is_within_half_a_voxel_of_truth() {
         look_at(Point3::new(0.1, -0.05, 1.2), Point3::new(0.0, 0.0, 0.0)),
         look_at(Point3::new(-0.1, 0.1, 1.8), Point3::new(0.05, 0.0, 0.0)),
     ];
-    for carve in [false, true] {
-        let c = cfg(0.04, 0.16, carve);
+    for free_space in [FreeSpace::Band, FreeSpace::AllocatedBlocks, FreeSpace::Carve] {
+        let c = TsdfConfig { free_space, ..cfg(0.04, 0.16, false) };
         let mut map = VolumetricMap::new(c.clone()).unwrap();
         let mut integ = MergedIntegrator::new(c.clone());
         for (i, p) in poses.iter().enumerate() {
@@ -180,7 +180,7 @@ fn plane_sdf_is_within_half_a_voxel_of_truth() {
         }
         let (max, mean, n) = sdf_error(&map, &plane, c.truncation_m - c.voxel_size_m);
         assert!(n > 1000, "{n}");
-        assert!(max < c.voxel_size_m && mean < 0.25 * c.voxel_size_m, "carve {carve}: max {max} mean {mean} over {n}");
+        assert!(max < c.voxel_size_m && mean < 0.25 * c.voxel_size_m, "{free_space:?}: max {max} mean {mean} over {n}");
     }
 }
 
@@ -677,4 +677,40 @@ fn sphere_voxels_facing_the_camera_are_within_a_voxel_of_truth() {
         assert!(n > 500, "{n}");
         assert!(worst < 0.75, "merged {merged}: worst {worst} voxel over {n}");
     }
+}
+
+#[test]
+fn allocated_blocks_free_space_agrees_between_integrators() {
+    let s = sphere();
+    let c = TsdfConfig { free_space: FreeSpace::AllocatedBlocks, ..cfg(0.03, 0.12, false) };
+    let mut merged = VolumetricMap::new(c.clone()).unwrap();
+    let mut reference = VolumetricMap::new(c.clone()).unwrap();
+    let (mut mi, mut ri) = (MergedIntegrator::new(c.clone()), ReferenceIntegrator::new(c.clone()));
+    for (i, p) in sphere_poses().iter().enumerate().take(4) {
+        let d = render(&s, p);
+        mi.integrate(&mut merged, &frame(&d, *p, i as f64), None).unwrap();
+        ri.integrate(&mut reference, &frame(&d, *p, i as f64), None).unwrap();
+    }
+    // Same blocks (only band voxels allocate), same free-space marking inside them.
+    assert_eq!(merged.tsdf().sorted_indices(), reference.tsdf().sorted_indices());
+    let free = |m: &VolumetricMap| {
+        m.tsdf()
+            .sorted_blocks()
+            .iter()
+            .flat_map(|(_, b)| b.voxels().iter())
+            .filter(|v| v.weight > 0.0 && v.sdf_m >= 0.1199)
+            .count()
+    };
+    let (fm, fr) = (free(&merged), free(&reference));
+    assert!(fm > 1000 && (fm as f64 - fr as f64).abs() < 0.05 * fr as f64, "{fm} vs {fr}");
+    let band = TsdfConfig { free_space: FreeSpace::Band, ..c.clone() };
+    band.validate().unwrap();
+    let mut banded = VolumetricMap::new(band.clone()).unwrap();
+    let mut bi = MergedIntegrator::new(band);
+    for (i, p) in sphere_poses().iter().enumerate().take(4) {
+        let d = render(&s, p);
+        bi.integrate(&mut banded, &frame(&d, *p, i as f64), None).unwrap();
+    }
+    assert_eq!(banded.tsdf().sorted_indices(), merged.tsdf().sorted_indices());
+    assert!(free(&banded) < fm, "allocated-blocks mode marks more free space than band mode");
 }
