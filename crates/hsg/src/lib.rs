@@ -26,7 +26,9 @@
 //!   object voxels, persons/animals/agents with tracks from the time-varying layer; ids stable
 //!   across updates, only real changes in the change set. It reads the small
 //!   [`volume::SemanticVolume`] trait, implemented here by [`volume::DenseVolume`] (synthetic
-//!   worlds: [`synthetic`]); chiro-tsdf's map does not implement it yet.
+//!   worlds: [`synthetic`]) and by [`volume::TsdfVolume`] over chiro-tsdf's `VolumetricMap`
+//!   and `Esdf` (tested on an integrated frame; the full builder is tested on the synthetic
+//!   two-story world, not yet on a fused simulator flight).
 //!
 //! ```
 //! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};

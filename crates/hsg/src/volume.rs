@@ -260,6 +260,93 @@ impl SemanticVolume for DenseVolume {
     }
 }
 
+/// chiro-tsdf's volumetric map and ESDF seen as a [`SemanticVolume`]: surface voxels (observed,
+/// |sdf| within half a voxel) with the role of their most probable label, the time-varying
+/// layer's surface voxels with their time, the ESDF's positive distances.
+#[derive(Debug, Clone, Copy)]
+pub struct TsdfVolume<'a> {
+    /// The map (its label map gives the roles; without semantics every surface is `Other`).
+    pub map: &'a chiro_tsdf::VolumetricMap,
+    /// Its ESDF, updated over the region of interest.
+    pub esdf: &'a chiro_tsdf::Esdf,
+    /// Voxels with less weight count as unobserved.
+    pub min_weight: f32,
+}
+
+impl<'a> TsdfVolume<'a> {
+    /// The view, with the ESDF's default observation weight.
+    pub fn new(map: &'a chiro_tsdf::VolumetricMap, esdf: &'a chiro_tsdf::Esdf) -> Self {
+        TsdfVolume { map, esdf, min_weight: 1e-4 }
+    }
+
+    fn role_of(&self, label: chiro_types::Label) -> Role {
+        self.map.label_map().and_then(|m| m.role(label)).unwrap_or(Role::Other)
+    }
+}
+
+fn global(v: chiro_tsdf::GlobalVoxelIndex) -> Voxel {
+    [v.x, v.y, v.z]
+}
+
+fn surface_voxels<V: chiro_tsdf::SdfVoxel>(
+    layer: &chiro_tsdf::Layer<V>,
+    min_weight: f32,
+    mut visit: impl FnMut(chiro_tsdf::GlobalVoxelIndex, &V),
+) {
+    let half = (layer.voxel_size_m() / 2.0) as f32;
+    for (bi, block) in layer.sorted_blocks() {
+        for z in 0..VOXELS_PER_SIDE {
+            for y in 0..VOXELS_PER_SIDE {
+                for x in 0..VOXELS_PER_SIDE {
+                    if let Some(v) = block.voxel([x, y, z])
+                        && v.weight() >= min_weight
+                        && v.sdf_m().abs() <= half
+                    {
+                        visit(bi.voxel([x, y, z]), v);
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl SemanticVolume for TsdfVolume<'_> {
+    fn voxel_size_m(&self) -> f64 {
+        self.map.config().voxel_size_m
+    }
+    fn occupied(&self, visit: &mut dyn FnMut(OccupiedVoxel)) {
+        surface_voxels(self.map.tsdf(), self.min_weight, |g, _| {
+            let (label, confidence) = self.map.label(g).unwrap_or((chiro_types::Label(u8::MAX), 0.0));
+            let role = if confidence > 0.0 { self.role_of(label) } else { Role::Other };
+            visit(OccupiedVoxel { voxel: global(g), role, label: u16::from(label.0), confidence });
+        });
+    }
+    fn dynamic(&self, visit: &mut dyn FnMut(DynamicVoxel)) {
+        surface_voxels(self.map.dynamic(), self.min_weight, |g, v| {
+            let role = self.role_of(chiro_types::Label(v.label));
+            visit(DynamicVoxel { voxel: global(g), role, stamp: Stamp::from_nanos(v.last_seen_ns) });
+        });
+    }
+    fn free_distance_m(&self, v: Voxel) -> Option<f32> {
+        let d = self.esdf.distance(chiro_tsdf::GlobalVoxelIndex { x: v[0], y: v[1], z: v[2] })?;
+        (d > 0.0).then_some(d)
+    }
+    fn bounds(&self) -> Option<(Voxel, Voxel)> {
+        let blocks = self.map.tsdf().sorted_indices();
+        let n = VOXELS_PER_SIDE as i32;
+        let mut it = blocks.iter();
+        let first = it.next()?;
+        let (mut lo, mut hi) = ([first.x, first.y, first.z], [first.x, first.y, first.z]);
+        for b in it {
+            for (i, c) in [b.x, b.y, b.z].into_iter().enumerate() {
+                lo[i] = lo[i].min(c);
+                hi[i] = hi[i].max(c);
+            }
+        }
+        Some((lo.map(|c| c * n), hi.map(|c| c * n + n - 1)))
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -280,5 +367,43 @@ mod tests {
         assert_eq!(block_of([-1, 8, 15]), BlockIndex::new(-1, 1, 1));
         assert_eq!(voxel_containing(&Point3::new(-0.01, 0.25, f64::NAN), 0.1), None);
         assert_eq!(voxel_containing(&Point3::new(-0.01, 0.25, 0.0), 0.1), Some([-1, 2, 0]));
+    }
+
+    #[test]
+    fn tsdf_map_as_a_semantic_volume() {
+        use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, TsdfConfig, VolumetricMap};
+        use chiro_types::{DepthMm, ImageView, PinholeCamera, Transform};
+        // A camera at the origin looking along +z at a wall 1 m ahead (chiro-tsdf's doc example).
+        let cfg = TsdfConfig { voxel_size_m: 0.05, truncation_m: 0.15, ..TsdfConfig::default() };
+        let camera = PinholeCamera::new(64, 48, 60.0, 60.0, 32.0, 24.0).unwrap();
+        let depth: Vec<u8> = std::iter::repeat_n(1000u16.to_le_bytes(), 64 * 48).flatten().collect();
+        let frame = DepthFrame {
+            depth: Depth::Mm(ImageView::<DepthMm>::tight(64, 48, &depth).unwrap()),
+            color: None,
+            camera,
+            world_from_camera: Transform::identity(),
+            stamp: Stamp::ZERO,
+        };
+        let mut map = VolumetricMap::new(cfg.clone()).unwrap();
+        MergedIntegrator::new(cfg).integrate(&mut map, &frame, None).unwrap();
+        let mut esdf = Esdf::new(EsdfConfig::default(), 0.05);
+        esdf.update(map.tsdf(), &Point3::new(0.0, 0.0, 0.5), 3.0);
+        let vol = TsdfVolume::new(&map, &esdf);
+        let mut n = 0;
+        vol.occupied(&mut |o| {
+            let c = voxel_center(o.voxel, 0.05);
+            assert!((c.z - 1.0).abs() <= 0.05, "surface voxel at z = {}", c.z);
+            assert_eq!(o.role, Role::Other, "no semantics in this map");
+            n += 1;
+        });
+        assert!(n > 100, "{n} surface voxels");
+        let mut dynamic = 0;
+        vol.dynamic(&mut |_| dynamic += 1);
+        assert_eq!(dynamic, 0);
+        // In front of the wall the free distance is the distance to it.
+        let d = vol.free_distance_m([0, 0, 14]).unwrap();
+        assert!((d - 0.275).abs() < 0.06, "{d}");
+        let (lo, hi) = vol.bounds().unwrap();
+        assert!(lo[2] <= 14 && hi[2] >= 20);
     }
 }
