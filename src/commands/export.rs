@@ -56,6 +56,35 @@ pub enum ExportWhat {
     },
 }
 
-pub fn run(_args: ExportArgs) -> anyhow::Result<()> {
-    Err(super::not_built("export", "MCAP export, issue 8"))
+pub fn run(args: ExportArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+
+    use chiro_runtime::import::topics;
+    use chiro_runtime::wire::{self, PoseStampedMsg};
+    match args.what {
+        ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, output } => {
+            let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
+            let mut n = 0;
+            for m in chiro_runtime::log::read_messages(&log)?.iter().filter(|m| m.topic == topics::POSE) {
+                let p: PoseStampedMsg = wire::decode(&m.data)?;
+                let (t, q) = (p.header.stamp().as_secs_f64(), p.orientation);
+                writeln!(
+                    out,
+                    "{t:.9} {} {} {} {} {} {} {}",
+                    p.position.x, p.position.y, p.position.z, q.x, q.y, q.z, q.w
+                )?;
+                n += 1;
+            }
+            out.flush()?;
+            anyhow::ensure!(n > 0, "{}: no {} messages", log.display(), topics::POSE);
+            println!("wrote {n} poses to {}", output.display());
+            Ok(())
+        }
+        ExportWhat::Trajectory { format: TrajectoryFormat::Llh, .. } => {
+            Err(super::not_built("export trajectory --format llh", "GNSS-anchored poses, issue 8"))
+        }
+        ExportWhat::Mesh { .. } => Err(super::not_built("export mesh", "the TSDF stage in chiro run, issue 8")),
+        ExportWhat::Hsg { .. } => Err(super::not_built("export hsg", "the HSG stage in chiro run, issue 8")),
+        ExportWhat::Labels { .. } => Err(super::not_built("export labels", "the segnet stage in chiro run, issue 8")),
+    }
 }

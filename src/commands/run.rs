@@ -31,6 +31,30 @@ pub struct RunArgs {
     pub print_config: bool,
 }
 
-pub fn run(_args: RunArgs) -> anyhow::Result<()> {
-    Err(super::not_built("run", "the pipeline, issue 8"))
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use chiro_runtime::config::Config;
+    use chiro_runtime::pipeline::{self, PoseStage, Stage};
+    let cfg = match &args.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    if args.print_config {
+        print!("{}", cfg.to_toml_string());
+        return Ok(());
+    }
+    let log = args.log.context("an input log is required (chiro run LOG.mcap -o OUT.mcap)")?;
+    let output = args.output.context("an output log is required (-o OUT.mcap)")?;
+    let pace = match args.pace {
+        Pace::Realtime => pipeline::Pace::Realtime,
+        Pace::Fast => pipeline::Pace::Fast,
+        Pace::Lockstep => pipeline::Pace::Lockstep,
+    };
+    let stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source))];
+    let report = pipeline::run(&log, &output, stages, pace, &cfg.runtime)?;
+    println!("{} input messages -> {}", report.input_messages, output.display());
+    for s in &report.stages {
+        println!("  stage {}: {} processed, {} dropped, {} emitted", s.stage, s.processed, s.dropped, s.emitted);
+    }
+    Ok(())
 }

@@ -4,6 +4,8 @@ use std::path::Path;
 
 use chiro_tsdf::TsdfConfig;
 
+use crate::pipeline::RuntimeConfig;
+
 /// Why a configuration is unusable.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -37,6 +39,8 @@ pub enum ConfigError {
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// The pipeline (queues, pose source, output chunks).
+    pub runtime: RuntimeConfig,
     /// chiro-tsdf.
     pub tsdf: TsdfConfig,
 }
@@ -46,6 +50,7 @@ impl Config {
     pub fn from_toml_str(text: &str, source_name: &str) -> Result<Self, ConfigError> {
         let cfg: Config =
             toml::from_str(text).map_err(|error| ConfigError::Parse { source_name: source_name.to_owned(), error })?;
+        cfg.runtime.validate().map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
         cfg.tsdf
             .validate()
             .map_err(|e| ConfigError::Invalid { source_name: source_name.to_owned(), error: e.to_string() })?;
@@ -86,6 +91,8 @@ mod tests {
         assert!(e.contains("tsfd"), "{e}");
         let e = Config::from_toml_str("[tsdf]\nvoxel_size_m = -1.0\n", "my.toml").unwrap_err().to_string();
         assert!(e.contains("voxel_size_m"), "{e}");
+        let e = Config::from_toml_str("[runtime]\nqueue_capacity = 0\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("queue_capacity"), "{e}");
         assert!(matches!(Config::load(Path::new("/nonexistent.toml")), Err(ConfigError::Io { .. })));
     }
 }

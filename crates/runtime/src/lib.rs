@@ -9,6 +9,9 @@
 //!   `PointStamped`, `TransformStamped`, `tf2_msgs/TFMessage`, with their `ros2msg` schemas.
 //! - [`log`]: MCAP summaries that degrade gracefully on damaged files, and the chunked,
 //!   zstd-compressed, indexed log writer.
+//! - [`import`]: RGB-D folders, KITTI/GTSAM IMU+GPS, u-blox UBX+IMU and RINEX into logs.
+//! - [`pipeline`]: the stage lifecycle, drop-oldest bounded queues, `realtime`/`fast`/`lockstep`
+//!   pacing, and the pose stage (trajectory and `/tf` from a log's pose channel).
 //!
 //! ```
 //! use chiro_runtime::config::Config;
@@ -27,4 +30,5 @@
 pub mod config;
 pub mod import;
 pub mod log;
+pub mod pipeline;
 pub mod wire;

@@ -429,3 +429,33 @@ proptest::proptest! {
         proptest::prop_assert_eq!(n, cut / 12);
     }
 }
+
+/// Lock-step runs of the same input give byte-identical logs; the pose stage turns the
+/// ground-truth channel into `/chiro/pose` and `/tf`; inputs are passed through.
+#[test]
+fn lockstep_run_is_byte_identical_and_passes_inputs_through() {
+    use chiro_runtime::import::{self, RgbdOptions, topics};
+    use chiro_runtime::pipeline::{self, Pace, PoseStage, RuntimeConfig, Stage};
+    let Some(dir) = data_dir() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("in.mcap");
+    import::rgbd_folder(&dir.join("rgbd-7scenes"), &input, RgbdOptions { max_frames: Some(3), ..Default::default() })
+        .unwrap();
+    let cfg = RuntimeConfig::default();
+    let stages = || -> Vec<Box<dyn Stage>> { vec![Box::new(PoseStage::new(&cfg.pose_source))] };
+    let (a, b, c) = (tmp.path().join("a.mcap"), tmp.path().join("b.mcap"), tmp.path().join("c.mcap"));
+    let report = pipeline::run(&input, &a, stages(), Pace::Lockstep, &cfg).unwrap();
+    pipeline::run(&input, &b, stages(), Pace::Lockstep, &cfg).unwrap();
+    assert_eq!(report.input_messages, 12);
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "lockstep output differs between runs");
+    let counts = topic_counts(&a);
+    for t in [topics::COLOR, topics::DEPTH, topics::COLOR_INFO, topics::GROUND_TRUTH_POSE, topics::POSE, topics::TF] {
+        assert_eq!(counts.get(t), Some(&3), "{t}");
+    }
+    assert_eq!(counts.get(topics::DIAGNOSTICS), Some(&1));
+    // Threaded fast pacing: same messages (order and diagnostics may differ), none lost.
+    let r = pipeline::run(&input, &c, stages(), Pace::Fast, &cfg).unwrap();
+    let fast = topic_counts(&c);
+    assert_eq!(fast.get(topics::POSE).copied().unwrap_or(0) + r.stages[0].dropped, 3);
+    assert_eq!(fast.get(topics::COLOR), Some(&3));
+}

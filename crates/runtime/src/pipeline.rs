@@ -1,0 +1,512 @@
+//! Stages, bounded queues and the in-process pipeline behind `chiro run`.
+//!
+//! A [`Stage`] has a small lifecycle: [`Stage::start`], [`Stage::process`] per input message,
+//! [`Stage::stop`] (which may emit final outputs). In `fast` and `realtime` pacing each stage is
+//! a thread fed by a [`BoundedQueue`] that drops the oldest message when full and counts it;
+//! in `lockstep` pacing every message goes through every stage in a fixed order with nothing
+//! dropped, so the output log is byte-identical for the same input and configuration.
+
+use std::collections::VecDeque;
+use std::path::Path;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use crate::import::topics;
+use crate::log::{LogError, LogMessage, LogWriter};
+use crate::wire::{self, Header, PoseStampedMsg, RosMessage, TfMessage, TransformStampedMsg, WireError};
+
+/// How a log is paced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Pace {
+    /// At the log's own rate; a stage that falls behind drops the oldest input.
+    Realtime,
+    /// As fast as the source reads; drops allowed.
+    Fast,
+    /// Every message through every stage in order, nothing dropped; deterministic output.
+    Lockstep,
+}
+
+/// Why the pipeline stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// Reading or writing a log.
+    #[error(transparent)]
+    Log(#[from] LogError),
+    /// A stage failed on a message.
+    #[error("stage {stage}: message on {topic} at {log_time_ns} ns: {cause}")]
+    Stage {
+        /// The stage.
+        stage: String,
+        /// The input topic.
+        topic: String,
+        /// The input's log time.
+        log_time_ns: u64,
+        /// What went wrong.
+        cause: String,
+    },
+    /// A stage thread panicked (a bug, reported rather than hidden).
+    #[error("stage {0} thread panicked")]
+    Panicked(String),
+}
+
+/// One message between stages: a topic with its encoding and schema, a time and the bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Envelope {
+    /// The topic.
+    pub topic: Arc<str>,
+    /// The message encoding.
+    pub message_encoding: Arc<str>,
+    /// Schema name, encoding and text, if any.
+    pub schema: Option<Arc<(String, String, Vec<u8>)>>,
+    /// Log time, ns.
+    pub log_time_ns: u64,
+    /// The payload (shared, never copied between stages).
+    pub data: Arc<[u8]>,
+}
+
+impl Envelope {
+    /// A CDR message of a ROS 2 type.
+    pub fn ros<'a, M: RosMessage<'a>>(topic: &str, log_time_ns: u64, msg: &M) -> Self {
+        Envelope {
+            topic: topic.into(),
+            message_encoding: wire::CDR_ENCODING.into(),
+            schema: Some(Arc::new((
+                M::TYPE_NAME.to_owned(),
+                wire::ROS2MSG_SCHEMA_ENCODING.to_owned(),
+                M::SCHEMA.as_bytes().to_vec(),
+            ))),
+            log_time_ns,
+            data: wire::encode(msg).into(),
+        }
+    }
+
+    /// A JSON message (schema-less JSON channel).
+    pub fn json(topic: &str, log_time_ns: u64, value: &serde_json::Value) -> Self {
+        Envelope {
+            topic: topic.into(),
+            message_encoding: "json".into(),
+            schema: None,
+            log_time_ns,
+            data: value.to_string().into_bytes().into(),
+        }
+    }
+
+    fn from_log(m: LogMessage, schemas: &mut Vec<Arc<(String, String, Vec<u8>)>>) -> Self {
+        let schema = match (m.schema_name, m.schema_encoding, m.schema_data) {
+            (Some(n), Some(e), Some(d)) => {
+                let s = (n, e, d.to_vec());
+                Some(match schemas.iter().find(|x| ***x == s) {
+                    Some(x) => x.clone(),
+                    None => {
+                        let a = Arc::new(s);
+                        schemas.push(a.clone());
+                        a
+                    }
+                })
+            }
+            _ => None,
+        };
+        Envelope {
+            topic: m.topic.into(),
+            message_encoding: m.message_encoding.into(),
+            schema,
+            log_time_ns: m.log_time_ns,
+            data: m.data.into(),
+        }
+    }
+}
+
+/// A pipeline stage. Only [`Stage::process`] is required.
+pub trait Stage: Send {
+    /// The stage's name (in diagnostics and errors).
+    fn name(&self) -> &str;
+    /// Whether the stage wants messages of `topic`.
+    fn accepts(&self, topic: &str) -> bool;
+    /// Called once before the first message.
+    fn start(&mut self) -> Result<(), String> {
+        Ok(())
+    }
+    /// One input; outputs go to `out`.
+    fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String>;
+    /// Called once after the last message; may emit final outputs.
+    fn stop(&mut self, _out: &mut Vec<Envelope>) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// A bounded FIFO that drops its oldest entry when full (and counts the drops).
+#[derive(Debug)]
+pub struct BoundedQueue<T> {
+    inner: Mutex<QueueState<T>>,
+    ready: Condvar,
+    capacity: usize,
+}
+
+#[derive(Debug)]
+struct QueueState<T> {
+    items: VecDeque<T>,
+    dropped: u64,
+    closed: bool,
+}
+
+impl<T> BoundedQueue<T> {
+    /// A queue of at most `capacity` (≥ 1) items.
+    pub fn new(capacity: usize) -> Self {
+        BoundedQueue {
+            inner: Mutex::new(QueueState { items: VecDeque::new(), dropped: 0, closed: false }),
+            ready: Condvar::new(),
+            capacity: capacity.max(1),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, QueueState<T>> {
+        // A poisoned lock means a stage panicked; the state itself is still consistent.
+        self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Appends; when full the oldest item is dropped and counted.
+    pub fn push(&self, item: T) {
+        let mut s = self.lock();
+        if s.items.len() >= self.capacity {
+            s.items.pop_front();
+            s.dropped += 1;
+        }
+        s.items.push_back(item);
+        self.ready.notify_one();
+    }
+
+    /// The oldest item, waiting for one; `None` once closed and empty.
+    pub fn pop(&self) -> Option<T> {
+        let mut s = self.lock();
+        loop {
+            if let Some(x) = s.items.pop_front() {
+                return Some(x);
+            }
+            if s.closed {
+                return None;
+            }
+            s = self.ready.wait(s).unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
+    /// No more pushes; `pop` drains what is left then returns `None`.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.ready.notify_all();
+    }
+
+    /// Items dropped so far.
+    pub fn dropped(&self) -> u64 {
+        self.lock().dropped
+    }
+}
+
+/// Per-stage counters, published as diagnostics.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct StageStats {
+    /// The stage.
+    pub stage: String,
+    /// Inputs processed.
+    pub processed: u64,
+    /// Inputs dropped by its queue.
+    pub dropped: u64,
+    /// Outputs emitted.
+    pub emitted: u64,
+    /// Mean processing time, µs (omitted in lockstep output to keep it deterministic).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_latency_us: Option<f64>,
+    /// Worst processing time, µs (likewise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_latency_us: Option<f64>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RunReport {
+    /// Input messages read.
+    pub input_messages: u64,
+    /// Per stage.
+    pub stages: Vec<StageStats>,
+}
+
+/// The pose stage: turns a pose channel of the log (`pose_source`) into chiro's trajectory
+/// (`/chiro/pose`) and the `world → body` transform on `/tf`.
+#[derive(Debug)]
+pub struct PoseStage {
+    source_topic: String,
+}
+
+impl PoseStage {
+    /// Reads `geometry_msgs/PoseStamped` from `source_topic`.
+    pub fn new(source_topic: &str) -> Self {
+        PoseStage { source_topic: source_topic.to_owned() }
+    }
+}
+
+impl Stage for PoseStage {
+    fn name(&self) -> &str {
+        "pose"
+    }
+    fn accepts(&self, topic: &str) -> bool {
+        topic == self.source_topic
+    }
+    fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
+        let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e: WireError| e.to_string())?;
+        let q = &p.orientation;
+        let norm = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+        if !(norm.is_finite() && (norm - 1.0).abs() < 1e-3) {
+            return Err(format!("orientation is not a unit quaternion (norm {norm})"));
+        }
+        let world = Header { frame_id: "world".into(), ..p.header.clone() };
+        out.push(Envelope::ros(topics::POSE, input.log_time_ns, &PoseStampedMsg { header: world.clone(), ..p }));
+        let tf = TransformStampedMsg {
+            header: world,
+            child_frame_id: "body".into(),
+            translation: p.position,
+            rotation: p.orientation,
+        };
+        out.push(Envelope::ros(topics::TF, input.log_time_ns, &TfMessage { transforms: vec![tf] }));
+        Ok(())
+    }
+}
+
+/// Pipeline settings (the `[runtime]` table of the config).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Input queue length of each stage (oldest dropped beyond it, except in lockstep).
+    pub queue_capacity: usize,
+    /// The log channel the mapping stages take their poses from (`geometry_msgs/PoseStamped`).
+    pub pose_source: String,
+    /// Output chunk size, bytes (the most a crash loses).
+    pub chunk_bytes: u64,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            queue_capacity: 8,
+            pose_source: topics::GROUND_TRUTH_POSE.to_owned(),
+            chunk_bytes: crate::log::DEFAULT_CHUNK_BYTES,
+        }
+    }
+}
+
+impl RuntimeConfig {
+    /// Positive range checks.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=65_536).contains(&self.queue_capacity) {
+            return Err(format!("runtime.queue_capacity must be in 1..=65536, is {}", self.queue_capacity));
+        }
+        if !self.pose_source.starts_with('/') {
+            return Err(format!("runtime.pose_source must be a topic starting with '/', is {:?}", self.pose_source));
+        }
+        if !(4096..=1 << 30).contains(&self.chunk_bytes) {
+            return Err(format!("runtime.chunk_bytes must be in 4096..=2^30, is {}", self.chunk_bytes));
+        }
+        Ok(())
+    }
+}
+
+fn write_envelope(w: &mut LogWriter, e: &Envelope) -> Result<(), LogError> {
+    let schema = e.schema.as_ref().map(|s| (s.0.as_str(), s.1.as_str(), s.2.as_slice()));
+    let id = w.channel(&e.topic, &e.message_encoding, schema)?;
+    w.write(id, e.log_time_ns, &e.data)
+}
+
+/// Runs `stages` over the log at `input`, writing inputs and outputs to `output`.
+pub fn run(
+    input: &Path,
+    output: &Path,
+    stages: Vec<Box<dyn Stage>>,
+    pace: Pace,
+    cfg: &RuntimeConfig,
+) -> Result<RunReport, PipelineError> {
+    let mut schemas = Vec::new();
+    let mut messages = crate::log::read_messages(input)?;
+    // Log order (stable): the order stages see and the recorder writes.
+    messages.sort_by_key(|m| m.log_time_ns);
+    let inputs: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
+    let mut w = LogWriter::create_with(output, crate::log::Compression::Zstd, cfg.chunk_bytes)?;
+    let last_time = inputs.last().map_or(0, |m| m.log_time_ns);
+    let stats = match pace {
+        Pace::Lockstep => run_lockstep(&inputs, stages, &mut w)?,
+        Pace::Fast | Pace::Realtime => run_threaded(&inputs, stages, &mut w, pace, cfg)?,
+    };
+    let diag = serde_json::json!({ "pace": pace, "input_messages": inputs.len(), "stages": stats });
+    write_envelope(&mut w, &Envelope::json(topics::DIAGNOSTICS, last_time, &diag))?;
+    w.finish()?;
+    Ok(RunReport { input_messages: inputs.len() as u64, stages: stats })
+}
+
+fn stage_err(stage: &dyn Stage, e: Option<&Envelope>, cause: String) -> PipelineError {
+    PipelineError::Stage {
+        stage: stage.name().to_owned(),
+        topic: e.map_or_else(|| "(stop)".to_owned(), |e| e.topic.to_string()),
+        log_time_ns: e.map_or(0, |e| e.log_time_ns),
+        cause,
+    }
+}
+
+fn run_lockstep(
+    inputs: &[Envelope],
+    mut stages: Vec<Box<dyn Stage>>,
+    w: &mut LogWriter,
+) -> Result<Vec<StageStats>, PipelineError> {
+    let mut stats: Vec<StageStats> =
+        stages.iter().map(|s| StageStats { stage: s.name().to_owned(), ..Default::default() }).collect();
+    for s in stages.iter_mut() {
+        s.start().map_err(|c| stage_err(s.as_ref(), None, c))?;
+    }
+    let mut out = Vec::new();
+    for e in inputs {
+        write_envelope(w, e)?;
+        for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
+            if !s.accepts(&e.topic) {
+                continue;
+            }
+            out.clear();
+            s.process(e, &mut out).map_err(|c| stage_err(s.as_ref(), Some(e), c))?;
+            st.processed += 1;
+            st.emitted += out.len() as u64;
+            for o in &out {
+                write_envelope(w, o)?;
+            }
+        }
+    }
+    for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
+        out.clear();
+        s.stop(&mut out).map_err(|c| stage_err(s.as_ref(), None, c))?;
+        st.emitted += out.len() as u64;
+        for o in &out {
+            write_envelope(w, o)?;
+        }
+    }
+    Ok(stats)
+}
+
+fn run_threaded(
+    inputs: &[Envelope],
+    stages: Vec<Box<dyn Stage>>,
+    w: &mut LogWriter,
+    pace: Pace,
+    cfg: &RuntimeConfig,
+) -> Result<Vec<StageStats>, PipelineError> {
+    // The recorder's queue blocks instead of dropping: results are never lost, a slow disk
+    // slows the stages, whose own queues then drop.
+    let (to_recorder, recorder_rx) = std::sync::mpsc::sync_channel::<Envelope>(cfg.queue_capacity * 4);
+    let queues: Vec<Arc<BoundedQueue<Envelope>>> =
+        stages.iter().map(|_| Arc::new(BoundedQueue::new(cfg.queue_capacity))).collect();
+    let accepts: Vec<Vec<bool>> = {
+        let topics: Vec<&str> = inputs.iter().map(|e| &*e.topic).collect();
+        stages.iter().map(|s| topics.iter().map(|t| s.accepts(t)).collect()).collect()
+    };
+    std::thread::scope(|scope| -> Result<Vec<StageStats>, PipelineError> {
+        let mut handles = Vec::new();
+        for (mut stage, q) in stages.into_iter().zip(queues.iter().cloned()) {
+            let tx = to_recorder.clone();
+            handles.push(scope.spawn(move || -> Result<StageStats, PipelineError> {
+                let mut st = StageStats { stage: stage.name().to_owned(), ..Default::default() };
+                stage.start().map_err(|c| stage_err(stage.as_ref(), None, c))?;
+                let mut out = Vec::new();
+                let (mut total_us, mut max_us) = (0.0f64, 0.0f64);
+                while let Some(e) = q.pop() {
+                    out.clear();
+                    let t0 = Instant::now();
+                    stage.process(&e, &mut out).map_err(|c| stage_err(stage.as_ref(), Some(&e), c))?;
+                    let us = t0.elapsed().as_secs_f64() * 1e6;
+                    total_us += us;
+                    max_us = max_us.max(us);
+                    st.processed += 1;
+                    st.emitted += out.len() as u64;
+                    for o in out.drain(..) {
+                        // The recorder only goes away on error, which the caller reports.
+                        let _ = tx.send(o);
+                    }
+                }
+                out.clear();
+                stage.stop(&mut out).map_err(|c| stage_err(stage.as_ref(), None, c))?;
+                st.emitted += out.len() as u64;
+                for o in out.drain(..) {
+                    let _ = tx.send(o);
+                }
+                st.dropped = q.dropped();
+                if st.processed > 0 {
+                    st.mean_latency_us = Some(total_us / st.processed as f64);
+                    st.max_latency_us = Some(max_us);
+                }
+                Ok(st)
+            }));
+        }
+        // The source.
+        let source_tx = to_recorder.clone();
+        drop(to_recorder);
+        let queues_src = queues.clone();
+        let source = scope.spawn(move || {
+            let t0 = Instant::now();
+            let first = inputs.first().map_or(0, |e| e.log_time_ns);
+            for (i, e) in inputs.iter().enumerate() {
+                if pace == Pace::Realtime {
+                    let due = Duration::from_nanos(e.log_time_ns.saturating_sub(first));
+                    if let Some(wait) = due.checked_sub(t0.elapsed()) {
+                        std::thread::sleep(wait);
+                    }
+                }
+                let _ = source_tx.send(e.clone());
+                for (q, acc) in queues_src.iter().zip(&accepts) {
+                    if acc.get(i).copied().unwrap_or(false) {
+                        q.push(e.clone());
+                    }
+                }
+            }
+            for q in &queues_src {
+                q.close();
+            }
+        });
+        let mut write_result = Ok(());
+        for e in recorder_rx.iter() {
+            if let Err(err) = write_envelope(w, &e) {
+                write_result = Err(err);
+                for q in &queues {
+                    q.close();
+                }
+                break;
+            }
+        }
+        let _ = source.join();
+        let mut stats = Vec::new();
+        for h in handles {
+            let name = format!("#{}", stats.len());
+            stats.push(h.join().map_err(|_| PipelineError::Panicked(name))??);
+        }
+        write_result?;
+        Ok(stats)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn queue_drops_the_oldest_and_counts() {
+        let q = BoundedQueue::new(3);
+        for i in 0..10 {
+            q.push(i);
+        }
+        q.close();
+        let got: Vec<i32> = std::iter::from_fn(|| q.pop()).collect();
+        assert_eq!(got, vec![7, 8, 9]);
+        assert_eq!(q.dropped(), 7);
+    }
+
+    #[test]
+    fn config_validation_names_the_field() {
+        assert!(RuntimeConfig::default().validate().is_ok());
+        let e = RuntimeConfig { queue_capacity: 0, ..Default::default() }.validate().unwrap_err();
+        assert!(e.contains("queue_capacity"), "{e}");
+        let e = RuntimeConfig { pose_source: "pose".into(), ..Default::default() }.validate().unwrap_err();
+        assert!(e.contains("pose_source"), "{e}");
+    }
+}
