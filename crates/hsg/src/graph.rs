@@ -757,6 +757,13 @@ mod tests {
     }
 
     #[test]
+    fn vertex_footprint() {
+        let (v, a, e) = (size_of::<Vertex>(), size_of::<Attributes>(), size_of::<Edge>());
+        eprintln!("size_of: Vertex {v} B, Attributes {a} B, Edge {e} B, handle {} B", size_of::<VertexHandle>());
+        assert!(v < 512 && e <= 64, "a vertex or edge grew: {v} B / {e} B");
+    }
+
+    #[test]
     fn iteration_is_sorted_and_deterministic() {
         use rand::SeedableRng;
         use rand::seq::SliceRandom;

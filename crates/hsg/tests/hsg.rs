@@ -161,6 +161,10 @@ fn mp3d_house_imports_building_levels_rooms_objects() {
         g.attributes(NodeId::new(LayerId::ROOMS, 0)).unwrap(),
         Attributes::Room { room_kind: RoomKind::Room, .. }
     ));
+    // The building's box is the header's.
+    let bb = g.attributes(NodeId::new(LayerId::BUILDING, 0)).unwrap().common().bbox.unwrap();
+    assert_eq!((bb.min.x, bb.min.y, bb.min.z), (-11.5795, -2.92465, -0.113902));
+    assert_eq!((bb.max.x, bb.max.y, bb.max.z), (5.99388, 5.9349, 2.78846));
     // Object 0's box: centre ± radii along its axes (0,1,0), (1,0,0), (0,0,-1).
     let b = g.attributes(NodeId::new(LayerId::ENTITIES, 0)).unwrap().common().bbox.unwrap();
     assert!((b.max.x - b.min.x - 2.0 * 2.29455).abs() < 1e-9 && (b.max.y - b.min.y - 2.0 * 2.29591).abs() < 1e-9);
@@ -312,6 +316,27 @@ proptest! {
             let _ = io::spark::from_str(&s, "x");
             let _ = io::mp3d::from_str(&s, "x");
         }
+    }
+
+    #[test]
+    fn house_parser_never_panics_on_corrupted_input(cut in 0usize..700, flip in 0usize..700, byte in any::<u8>()) {
+        let house = "ASCII 1.1\n\
+            H  -  -  0 0 0 0 0 2 1 2 1  1  0 0 0 0 0 0 0 0  5 5 3  0 0 0 0 0\n\
+            L  0  2  -  2 2 1  0 0 0  5 5 3  0 0 0 0 0\n\
+            R  0 0  0 0  k  1 1 0  0 0 0  2 5 2.5  2.5  0 0 0 0\n\
+            R  1 0  0 0  h  3 1 0  2 0 0  5 5 2.5  2.5  0 0 0 0\n\
+            P  0 0 1 door  2 1 0  2.1 2 2  0 0 0 0\n\
+            C  0  1 chair  3 chair  0 0 0 0 0\n\
+            O  0 0 0  1 1 0.5  1 0 0  0 1 0  0.3 0.3 0.5  0 0 0 0 0 0 0 0\n\
+            O  1 1 -1  4 1 0.5  1 0 0  0 1 0  0.2 0.2 0.2  0 0 0 0 0 0 0 0\n";
+        let g = io::mp3d::from_str(house, "h").unwrap();
+        prop_assert_eq!(g.layer_vertices(LayerId::ROOMS).count(), 2);
+        prop_assert!(g.edge(NodeId::new(LayerId::ROOMS, 0), NodeId::new(LayerId::ROOMS, 1)).is_some(), "portal");
+        let mut bytes = house.as_bytes().to_vec();
+        let i = flip % bytes.len();
+        bytes[i] = byte;
+        bytes.truncate(cut.max(1).min(bytes.len()));
+        let _ = io::mp3d::from_str(&String::from_utf8_lossy(&bytes), "h");
     }
 }
 

@@ -155,7 +155,7 @@ pub fn from_str(text: &str, file: &str) -> Result<SceneGraph, HsgError> {
         let l = Line { file, line: i + 1, kind, tok };
         match kind {
             "H" => {
-                l.need(25, "H name label #images #panoramas #vertices #surfaces #segments #objects #categories #regions #portals #levels ... bbox")?;
+                l.need(24, "H name label #images #panoramas #vertices #surfaces #segments #objects #categories #regions #portals #levels ... bbox")?;
                 let counts =
                     [l.int(8, "#objects")?, l.int(9, "#categories")?, l.int(10, "#regions")?, l.int(12, "#levels")?];
                 header = Some((l, counts));
@@ -223,7 +223,7 @@ pub fn from_str(text: &str, file: &str) -> Result<SceneGraph, HsgError> {
         c.insert("mp3d".to_owned(), json!({"line": l.line, "record": m}));
         c
     };
-    let building_box = h.aabb(19, "bbox")?;
+    let building_box = h.aabb(18, "bbox")?;
     let mut b = Common::at(building_box.center()).with_bbox(building_box).named(h.str(1, "name")?.replace('-', ""));
     b.extra = extra(&h, json!({"label": h.str(2, "label")?}));
     let building = g.add_vertex(LayerId::BUILDING, Attributes::building(b))?;
