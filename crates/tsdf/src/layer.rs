@@ -103,7 +103,8 @@ impl<V: Copy + Default> Layer<V> {
         self.generation
     }
 
-    pub(crate) fn next_generation(&mut self) -> u64 {
+    /// Opens a new generation (what the integrators do once per frame) and returns it.
+    pub fn next_generation(&mut self) -> u64 {
         self.generation += 1;
         self.generation
     }
@@ -167,7 +168,9 @@ impl<V: Copy + Default> Layer<V> {
         self.blocks.entry(index).or_insert_with(|| Block::new(g))
     }
 
-    /// A mutable voxel by global index, allocating its block; marks the block changed.
+    /// A mutable voxel by global index, allocating its block; marks the block changed in the
+    /// current generation (the integrators open a new generation per frame; a writer outside them
+    /// that wants consumers to notice calls [`Layer::next_generation`] first).
     pub fn voxel_mut(&mut self, index: GlobalVoxelIndex) -> &mut V {
         let g = self.generation;
         let block = self.allocate(index.block());

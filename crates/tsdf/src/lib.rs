@@ -19,13 +19,28 @@
 //!   sequential: the simple reference the fast one is tested against).
 //!   Sign and truncation follow Eqs. 9–10 with the distance measured along the ray; weights are
 //!   Eq. 11's constant 1 (or voxblox's 1/z² with drop-off behind the surface, [`WeightMode`]),
-//!   summed and capped at W_max (Eq. 12) and fused by the running average of Eq. 13.
+//!   summed and capped at W_max (Eq. 12) and fused by the running average of Eq. 13. How much
+//!   free space a ray marks is [`FreeSpace`]: the band only, also inside existing blocks (as
+//!   Open3D does), or the whole ray (which the ESDF needs).
 //! - [`Mesher`]: incremental marching cubes over the blocks changed since its last call, one
 //!   [`BlockMesh`] per block with per-vertex color and label; [`write_ply`] (binary or ASCII).
 //! - [`Esdf`]: a Euclidean distance field computed from the TSDF around a point (site
 //!   propagation, see [`esdf`]); [`Esdf::distance_at`] answers queries.
 //! - A memory bound: [`VolumetricMap::prune`] drops blocks beyond a radius or over a budget and
 //!   counts them.
+//!
+//! # Reading the map (for the scene graph)
+//!
+//! - [`VolumetricMap::tsdf`] → [`Layer<TsdfVoxel>`]: [`Layer::voxel`] by [`GlobalVoxelIndex`],
+//!   [`Layer::voxel_at_point`], [`Layer::sorted_blocks`] / [`Layer::sorted_indices`] in
+//!   [`BlockIndex`] order, [`Layer::changed_since`] a generation.
+//! - Semantics: [`VolumetricMap::label`] (argmax class and its probability per voxel),
+//!   [`SemanticLayer::label_at_point`], [`SemanticBlock::probabilities`].
+//! - Time-varying things: [`VolumetricMap::dynamic`] ([`DynamicVoxel`] with `label` and
+//!   `last_seen_ns`), [`VolumetricMap::discard_dynamic`].
+//! - Meshes: [`Mesher::update`] returns the re-meshed blocks, [`Mesher::mesh`] per block,
+//!   [`Mesher::combined`] for export.
+//! - Distances: [`Esdf::update`] then [`Esdf::distance`] / [`Esdf::distance_at`] (see [`esdf`]).
 //!
 //! Deviations from the paper's text, on purpose: the stored distance is in metres
 //! (`truncation_m · tsdf_i` of Eq. 10, so the mesh and the ESDF need no rescale); Eq. 13 divides
