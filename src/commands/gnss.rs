@@ -1,5 +1,13 @@
+//! `chiro gnss`: raw-GNSS tools. `spp` runs single-point positioning on a RINEX observation +
+//! navigation pair or on a u-blox UBX log and writes one CSV row per solved epoch.
+
+use std::io::Write;
 use std::path::PathBuf;
 
+use anyhow::{Context, bail};
+use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, rinex, solve_all, ubx};
+use chiro_types::geo::Geodetic;
+use chiro_types::gnss::ObservationEpoch;
 use clap::{Args, Subcommand};
 
 #[derive(Debug, Args)]
@@ -25,12 +33,120 @@ pub enum GnssTool {
         /// Elevation mask in degrees.
         #[arg(long, default_value_t = 10.0)]
         elevation_mask_deg: f64,
+        /// C/N0 mask in dB-Hz (0: none; RINEX files often carry no C/N0).
+        #[arg(long, default_value_t = 0.0)]
+        cn0_mask_dbhz: f64,
+        /// Use the dual-frequency ionosphere-free combination where a second band is tracked.
+        #[arg(long)]
+        iono_free: bool,
         /// Output CSV.
         #[arg(short, long)]
         output: PathBuf,
     },
 }
 
-pub fn run(_args: GnssArgs) -> anyhow::Result<()> {
-    Err(super::not_built("gnss", "raw GNSS, issue 4"))
+pub fn run(args: GnssArgs) -> anyhow::Result<()> {
+    match args.tool {
+        GnssTool::Spp { obs, nav, ubx: ubx_path, elevation_mask_deg, cn0_mask_dbhz, iono_free, output } => {
+            let config =
+                SppConfig { elevation_mask_deg, cn0_mask_dbhz, ionosphere_free: iono_free, ..SppConfig::default() };
+            config.validate().map_err(|e| anyhow::anyhow!("invalid SPP settings: {e}"))?;
+            let (epochs, store) = match (obs, nav, ubx_path) {
+                (Some(obs), Some(nav), None) => load_rinex(&obs, &nav)?,
+                (None, None, Some(path)) => load_ubx(&path)?,
+                _ => bail!("give either --obs FILE --nav FILE or --ubx FILE"),
+            };
+            write_spp(&epochs, &store, &config, &output)
+        }
+    }
+}
+
+fn load_rinex(obs: &std::path::Path, nav: &std::path::Path) -> anyhow::Result<(Vec<ObservationEpoch>, EphemerisStore)> {
+    let o = rinex::read_observation_file(obs)?;
+    for issue in &o.issues {
+        tracing::warn!("{issue}");
+    }
+    let n = rinex::read_navigation_file(nav)?;
+    for issue in &n.issues {
+        tracing::warn!("{issue}");
+    }
+    let mut store = EphemerisStore::new();
+    for e in n.kepler {
+        store.insert(e);
+    }
+    store.klobuchar = n.klobuchar;
+    if store.klobuchar.is_none() {
+        tracing::warn!("{}: no ION ALPHA/BETA; using fallback Klobuchar coefficients", nav.display());
+        store.klobuchar = Some(models::FALLBACK_KLOBUCHAR);
+    }
+    tracing::info!("{} epochs, {} ephemerides", o.epochs.len(), store.len());
+    Ok((o.epochs, store))
+}
+
+fn load_ubx(path: &std::path::Path) -> anyhow::Result<(Vec<ObservationEpoch>, EphemerisStore)> {
+    let log = ubx::read_file(path)?;
+    for issue in &log.issues {
+        tracing::warn!("{issue}");
+    }
+    let mut store = EphemerisStore::new();
+    for e in &log.ephemerides {
+        store.insert(*e);
+    }
+    store.klobuchar = log.klobuchar;
+    if store.klobuchar.is_none() {
+        tracing::warn!("{}: no GPS ionosphere page in the log; using fallback Klobuchar coefficients", path.display());
+        store.klobuchar = Some(models::FALLBACK_KLOBUCHAR);
+    }
+    tracing::info!(
+        "{} RAWX epochs, {} ephemerides decoded, {} damaged frames or messages",
+        log.epochs.len(),
+        log.ephemerides.len(),
+        log.issues.len()
+    );
+    Ok((log.epochs, store))
+}
+
+fn write_spp(
+    epochs: &[ObservationEpoch],
+    store: &EphemerisStore,
+    config: &SppConfig,
+    output: &std::path::Path,
+) -> anyhow::Result<()> {
+    let file = std::fs::File::create(output).with_context(|| format!("creating {}", output.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    writeln!(out, "time,x_m,y_m,z_m,lat_deg,lon_deg,height_m,clock_bias_m,num_sats,pdop")?;
+    let mut written = 0usize;
+    for (epoch, result) in epochs.iter().zip(solve_all(epochs, store, config)) {
+        match result {
+            Ok(s) => {
+                let Some(g) = Geodetic::from_ecef(&s.position_ecef) else { continue };
+                let p = s.position_ecef;
+                writeln!(
+                    out,
+                    "{},{:.4},{:.4},{:.4},{:.9},{:.9},{:.4},{:.4},{},{:.3}",
+                    s.time.to_stamp().to_iso8601(),
+                    p.x,
+                    p.y,
+                    p.z,
+                    g.lat_deg(),
+                    g.lon_deg(),
+                    g.height_m,
+                    s.clock_bias_m,
+                    s.satellites.len(),
+                    s.pdop
+                )?;
+                written += 1;
+            }
+            Err(e) => {
+                let when = epoch.time.map_or_else(|| "epoch without time".to_owned(), |t| t.to_stamp().to_iso8601());
+                tracing::warn!("{when}: no solution: {e}");
+            }
+        }
+    }
+    out.flush()?;
+    eprintln!("{written} of {} epochs solved, written to {}", epochs.len(), output.display());
+    if written == 0 {
+        bail!("no epoch could be solved");
+    }
+    Ok(())
 }
