@@ -4,11 +4,17 @@ use clap::Args;
 
 #[derive(Debug, Args)]
 pub struct RecordArgs {
-    /// Output MCAP log.
+    /// Output MCAP log (finished and readable after Ctrl-C / SIGTERM).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Service name prefix.
+    #[arg(long, default_value = "chiro")]
+    pub prefix: String,
 }
 
-pub fn run(_args: RecordArgs) -> anyhow::Result<()> {
-    Err(super::not_built("record", "the iceoryx2 pipeline, issue 8"))
+pub fn run(args: RecordArgs) -> anyhow::Result<()> {
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let n = chiro_runtime::ipc::record(&args.output, &args.prefix, &stop).map_err(|e| anyhow::anyhow!(e))?;
+    println!("recorded {n} messages to {}", args.output.display());
+    Ok(())
 }

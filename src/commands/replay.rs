@@ -8,7 +8,7 @@ use super::run::Pace;
 pub struct ReplayArgs {
     /// MCAP log to publish into the iceoryx2 services.
     pub log: PathBuf,
-    /// Pacing of the log.
+    /// Pacing of the log (lockstep is `chiro run`'s; here it means fast).
     #[arg(long, value_enum, default_value_t = Pace::Realtime)]
     pub pace: Pace,
     /// Start this many seconds into the log.
@@ -17,8 +17,16 @@ pub struct ReplayArgs {
     /// Start again at the end.
     #[arg(long = "loop")]
     pub looping: bool,
+    /// Service name prefix.
+    #[arg(long, default_value = "chiro")]
+    pub prefix: String,
 }
 
-pub fn run(_args: ReplayArgs) -> anyhow::Result<()> {
-    Err(super::not_built("replay", "the iceoryx2 pipeline, issue 8"))
+pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let realtime = args.pace == Pace::Realtime;
+    let n = chiro_runtime::ipc::replay(&args.log, &args.prefix, realtime, args.seek_s, args.looping, &stop)
+        .map_err(|e| anyhow::anyhow!(e))?;
+    println!("published {n} messages");
+    Ok(())
 }

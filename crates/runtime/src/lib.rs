@@ -12,6 +12,14 @@
 //! - [`import`]: RGB-D folders, KITTI/GTSAM IMU+GPS, u-blox UBX+IMU and RINEX into logs.
 //! - [`pipeline`]: the stage lifecycle, drop-oldest bounded queues, `realtime`/`fast`/`lockstep`
 //!   pacing, and the pose stage (trajectory and `/tf` from a log's pose channel).
+//! - [`ipc`]: iceoryx2 services with `#[repr(C)]` [`ipc::FrameHeader`]s in front of `[u8]`
+//!   slices written in place, sized deliberately (the shared memory is logged); `replay`,
+//!   `record` and `run_node` for running stages as separate processes; dead nodes' resources
+//!   are cleaned at start and Ctrl-C / SIGTERM end them cleanly.
+//!
+//! Not built yet: the estimator, segnet, TSDF and HSG stages in the pipeline (and so the mesh,
+//! label and scene-graph outputs and their exports), seek/loop in `chiro run`, per-stage
+//! process supervision/restart.
 //!
 //! ```
 //! use chiro_runtime::config::Config;
@@ -29,6 +37,7 @@
 
 pub mod config;
 pub mod import;
+pub mod ipc;
 pub mod log;
 pub mod pipeline;
 pub mod wire;

@@ -1,0 +1,669 @@
+//! The iceoryx2 services between stage processes: frames as `[u8]` slices behind a
+//! `#[repr(C)]` [`FrameHeader`], written once by the producer into shared memory and read in
+//! place by every subscriber.
+//!
+//! Services are sized deliberately: a publisher's pool holds
+//! `subscribers × buffer + history + loans` samples of `max_frame_bytes` (the slice may grow by
+//! powers of two when a larger frame comes), and the estimate is logged when a service opens.
+//! A node created here first removes the resources of dead nodes (a killed run), so stale
+//! shared memory does not block the next one.
+
+use std::time::Duration;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use crate::wire::WIRE_VERSION;
+
+/// What a frame's bytes are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum FrameKind {
+    /// Packed RGB, 3 bytes per pixel.
+    Rgb8 = 1,
+    /// u16 millimetres, little endian.
+    DepthMm = 2,
+    /// Planar C×H×W f32 class probabilities.
+    Probabilities = 3,
+    /// A mesh block (vertices and triangles).
+    MeshBlock = 4,
+    /// A whole ROS 2 CDR message (an image's pixels inside it are read in place too).
+    Cdr = 5,
+}
+
+impl FrameKind {
+    /// From the header's `kind` field.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            1 => FrameKind::Rgb8,
+            2 => FrameKind::DepthMm,
+            3 => FrameKind::Probabilities,
+            4 => FrameKind::MeshBlock,
+            5 => FrameKind::Cdr,
+            _ => return None,
+        })
+    }
+}
+
+/// The header in front of every frame slice.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("chiro::FrameHeader")]
+pub struct FrameHeader {
+    /// [`WIRE_VERSION`] of the writer.
+    pub wire_version: u32,
+    /// [`FrameKind`] as `u32`.
+    pub kind: u32,
+    /// Columns.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// Bytes per row.
+    pub step: u32,
+    /// Channels (probabilities: classes).
+    pub channels: u32,
+    /// Stamp, ns since the Unix epoch.
+    pub stamp_ns: i64,
+    /// Producer's frame counter.
+    pub sequence: u64,
+}
+
+/// Why a service cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// A service, node or port could not be created (iceoryx2's message).
+    #[error("iceoryx2 {what} {name}: {cause}")]
+    Setup {
+        /// Node, service, publisher or subscriber.
+        what: &'static str,
+        /// The service name.
+        name: String,
+        /// iceoryx2's error.
+        cause: String,
+    },
+    /// Sending or receiving failed.
+    #[error("iceoryx2 service {name}: {cause}")]
+    Transfer {
+        /// The service name.
+        name: String,
+        /// iceoryx2's error.
+        cause: String,
+    },
+    /// A header of another wire version or kind.
+    #[error("service {name}: frame of wire version {found} (expected {WIRE_VERSION})")]
+    WireVersion {
+        /// The service name.
+        name: String,
+        /// The version found.
+        found: u32,
+    },
+}
+
+/// How a frame service is sized.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceSizing {
+    /// Initial slice length of each sample (grows by powers of two past it).
+    pub max_frame_bytes: usize,
+    /// Subscribers the service admits.
+    pub max_subscribers: usize,
+    /// Samples each subscriber may hold unread (the oldest is overwritten beyond it).
+    pub subscriber_buffer: usize,
+    /// Samples the publisher may hold loaned at once.
+    pub max_loans: usize,
+}
+
+impl ServiceSizing {
+    /// One 640×480 RGB frame per sample, 4 subscribers, 2 buffered each, 2 loans.
+    pub const VGA_RGB: ServiceSizing =
+        ServiceSizing { max_frame_bytes: 640 * 480 * 3, max_subscribers: 4, subscriber_buffer: 2, max_loans: 2 };
+
+    /// Samples in the publisher's pool.
+    pub fn samples(&self) -> usize {
+        self.max_subscribers * self.subscriber_buffer + self.max_loans
+    }
+
+    /// Shared memory the publisher's data segment takes, bytes (payload and header per sample).
+    pub fn shared_memory_bytes(&self) -> usize {
+        self.samples() * (self.max_frame_bytes + std::mem::size_of::<FrameHeader>())
+    }
+}
+
+/// A chiro iceoryx2 node: dead nodes' resources removed at creation; [`ChiroNode::wait`] ends
+/// on Ctrl-C / SIGTERM.
+#[derive(Debug)]
+pub struct ChiroNode {
+    node: Node<ipc::Service>,
+}
+
+/// A frame service's publisher.
+pub struct FramePublisher {
+    name: String,
+    publisher: Publisher<ipc::Service, [u8], FrameHeader>,
+    sequence: u64,
+}
+
+/// A frame service's subscriber.
+pub struct FrameSubscriber {
+    name: String,
+    subscriber: Subscriber<ipc::Service, [u8], FrameHeader>,
+}
+
+impl std::fmt::Debug for FramePublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FramePublisher").field("name", &self.name).field("sequence", &self.sequence).finish()
+    }
+}
+
+impl std::fmt::Debug for FrameSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameSubscriber").field("name", &self.name).finish()
+    }
+}
+
+fn setup(what: &'static str, name: &str, cause: impl std::fmt::Debug) -> IpcError {
+    IpcError::Setup { what, name: name.to_owned(), cause: format!("{cause:?}") }
+}
+
+impl ChiroNode {
+    /// Creates a node named `name` and removes what dead nodes left behind.
+    pub fn new(name: &str) -> Result<Self, IpcError> {
+        let node_name = NodeName::new(name).map_err(|e| setup("node name", name, e))?;
+        let node = NodeBuilder::new().name(&node_name).create::<ipc::Service>().map_err(|e| setup("node", name, e))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        tracing::info!("iceoryx2 node {name}: dead-node cleanup {cleaned:?}");
+        Ok(ChiroNode { node })
+    }
+
+    /// Sleeps `cycle`; `false` once Ctrl-C or SIGTERM arrived.
+    pub fn wait(&self, cycle: Duration) -> bool {
+        self.node.wait(cycle).is_ok()
+    }
+
+    fn service(
+        &self,
+        name: &str,
+        sizing: ServiceSizing,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], FrameHeader>,
+        IpcError,
+    > {
+        let service_name = ServiceName::new(name).map_err(|e| setup("service name", name, e))?;
+        self.node
+            .service_builder(&service_name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(1)
+            .max_subscribers(sizing.max_subscribers)
+            .subscriber_max_buffer_size(sizing.subscriber_buffer)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| setup("service", name, e))
+    }
+
+    /// The publisher of frame service `name`.
+    pub fn publisher(&self, name: &str, sizing: ServiceSizing) -> Result<FramePublisher, IpcError> {
+        let service = self.service(name, sizing)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(sizing.max_frame_bytes)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(sizing.max_loans)
+            .create()
+            .map_err(|e| setup("publisher", name, e))?;
+        tracing::info!(
+            "iceoryx2 service {name}: {} samples x {} B = {:.1} MiB shared memory",
+            sizing.samples(),
+            sizing.max_frame_bytes,
+            sizing.shared_memory_bytes() as f64 / (1024.0 * 1024.0)
+        );
+        Ok(FramePublisher { name: name.to_owned(), publisher, sequence: 0 })
+    }
+
+    /// A subscriber of frame service `name`.
+    pub fn subscriber(&self, name: &str, sizing: ServiceSizing) -> Result<FrameSubscriber, IpcError> {
+        let service = self.service(name, sizing)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(sizing.subscriber_buffer)
+            .create()
+            .map_err(|e| setup("subscriber", name, e))?;
+        Ok(FrameSubscriber { name: name.to_owned(), subscriber })
+    }
+}
+
+impl FramePublisher {
+    /// Loans `len` bytes of shared memory (zeroed) for a frame with `header`; the header's
+    /// `wire_version` and `sequence` are set here. Write the frame into
+    /// [`LoanedFrame::bytes_mut`] in place, then [`LoanedFrame::send`] it.
+    pub fn loan(&mut self, mut header: FrameHeader, len: usize) -> Result<LoanedFrame, IpcError> {
+        let mut sample = self
+            .publisher
+            .loan_slice(len)
+            .map_err(|e| IpcError::Transfer { name: self.name.clone(), cause: format!("{e:?}") })?;
+        header.wire_version = WIRE_VERSION;
+        header.sequence = self.sequence;
+        *sample.user_header_mut() = header;
+        self.sequence += 1;
+        Ok(LoanedFrame { name: self.name.clone(), sample })
+    }
+
+    /// Loans, lets `fill` write the frame in place, and sends it.
+    pub fn publish_with(
+        &mut self,
+        header: FrameHeader,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), IpcError> {
+        let mut frame = self.loan(header, len)?;
+        fill(frame.bytes_mut());
+        frame.send()
+    }
+
+    /// Publishes a copy of `bytes` (for sources that hold the frame elsewhere already).
+    pub fn publish(&mut self, header: FrameHeader, bytes: &[u8]) -> Result<(), IpcError> {
+        self.publish_with(header, bytes.len(), |dst| dst.copy_from_slice(bytes))
+    }
+}
+
+/// A frame being written in the publisher's shared memory.
+pub struct LoanedFrame {
+    name: String,
+    sample: iceoryx2::sample_mut::SampleMut<ipc::Service, [u8], FrameHeader>,
+}
+
+impl std::fmt::Debug for LoanedFrame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LoanedFrame").field("name", &self.name).field("header", self.sample.user_header()).finish()
+    }
+}
+
+impl LoanedFrame {
+    /// The frame's bytes, to write in place.
+    pub fn bytes_mut(&mut self) -> &mut [u8] {
+        self.sample.payload_mut()
+    }
+    /// Delivers the frame to every subscriber (no copy).
+    pub fn send(self) -> Result<(), IpcError> {
+        self.sample.send().map(|_| ()).map_err(|e| IpcError::Transfer { name: self.name, cause: format!("{e:?}") })
+    }
+}
+
+/// A received frame, read in place in shared memory.
+pub struct Frame {
+    sample: Sample<ipc::Service, [u8], FrameHeader>,
+}
+
+impl std::fmt::Debug for Frame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Frame").field("header", self.header()).field("len", &self.bytes().len()).finish()
+    }
+}
+
+impl Frame {
+    /// The header.
+    pub fn header(&self) -> &FrameHeader {
+        self.sample.user_header()
+    }
+    /// The frame's bytes, in the publisher's shared memory.
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload()
+    }
+}
+
+impl FrameSubscriber {
+    /// The next frame, if one is waiting.
+    pub fn receive(&self) -> Result<Option<Frame>, IpcError> {
+        let sample = self
+            .subscriber
+            .receive()
+            .map_err(|e| IpcError::Transfer { name: self.name.clone(), cause: format!("{e:?}") })?;
+        match sample {
+            Some(sample) if sample.user_header().wire_version != WIRE_VERSION => {
+                Err(IpcError::WireVersion { name: self.name.clone(), found: sample.user_header().wire_version })
+            }
+            Some(sample) => Ok(Some(Frame { sample })),
+            None => Ok(None),
+        }
+    }
+}
+
+/// The log topics that travel over iceoryx2, with their ROS 2 types and initial sample size.
+pub const SERVICE_TOPICS: &[(&str, &str, &str, usize)] = {
+    use crate::import::topics as t;
+    use crate::wire::{
+        CameraInfoMsg as C, ImageMsg as I, ImuMsg as U, NavSatFixMsg as N, PoseStampedMsg as P, RosMessage,
+        TfMessage as F,
+    };
+    const IMG: usize = 1 << 20;
+    const SMALL: usize = 4 << 10;
+    &[
+        (t::COLOR, <I<'static> as RosMessage<'static>>::TYPE_NAME, <I<'static> as RosMessage<'static>>::SCHEMA, IMG),
+        (t::DEPTH, <I<'static> as RosMessage<'static>>::TYPE_NAME, <I<'static> as RosMessage<'static>>::SCHEMA, IMG),
+        (t::COLOR_INFO, <C as RosMessage<'static>>::TYPE_NAME, <C as RosMessage<'static>>::SCHEMA, SMALL),
+        (t::IMU, <U as RosMessage<'static>>::TYPE_NAME, <U as RosMessage<'static>>::SCHEMA, SMALL),
+        ("/fix", <N as RosMessage<'static>>::TYPE_NAME, <N as RosMessage<'static>>::SCHEMA, SMALL),
+        (t::GROUND_TRUTH_POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
+        (t::POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
+        (t::TF, <F as RosMessage<'static>>::TYPE_NAME, <F as RosMessage<'static>>::SCHEMA, SMALL),
+    ]
+};
+
+/// How long `replay` keeps its publishers after the last message so subscribers drain them.
+pub const REPLAY_LINGER: Duration = Duration::from_millis(500);
+
+fn service_name(prefix: &str, topic: &str) -> String {
+    format!("{prefix}{topic}")
+}
+
+fn sizing_for(initial: usize) -> ServiceSizing {
+    ServiceSizing { max_frame_bytes: initial, max_subscribers: 8, subscriber_buffer: 4, max_loans: 2 }
+}
+
+/// Publishes the log's messages on the [`SERVICE_TOPICS`] services (the source alone,
+/// `chiro replay`): paced in real time or as fast as possible, from `seek_s` into the log,
+/// once or in a loop, until the end or `stop` (or Ctrl-C / SIGTERM). Returns messages sent.
+pub fn replay(
+    log: &std::path::Path,
+    prefix: &str,
+    realtime: bool,
+    seek_s: f64,
+    looping: bool,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
+    let mut msgs = crate::log::read_messages(log)?;
+    msgs.sort_by_key(|m| m.log_time_ns);
+    let first = msgs.first().map_or(0, |m| m.log_time_ns);
+    let seek_ns = if seek_s.is_finite() && seek_s > 0.0 { (seek_s * 1e9) as u64 } else { 0 };
+    msgs.retain(|m| m.log_time_ns >= first + seek_ns && SERVICE_TOPICS.iter().any(|t| t.0 == m.topic));
+    let node = ChiroNode::new("chiro-replay")?;
+    let mut pubs = std::collections::BTreeMap::new();
+    // Publishers only for the topics the log has: the others belong to the stages.
+    for (topic, _, _, initial) in SERVICE_TOPICS {
+        if msgs.iter().any(|m| m.topic == *topic) {
+            pubs.insert(*topic, node.publisher(&service_name(prefix, topic), sizing_for(*initial))?);
+        }
+    }
+    let mut sent = 0;
+    loop {
+        let t0 = std::time::Instant::now();
+        let start = msgs.first().map_or(0, |m| m.log_time_ns);
+        for m in &msgs {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(sent);
+            }
+            if realtime {
+                let due = Duration::from_nanos(m.log_time_ns - start);
+                while let Some(wait) = due.checked_sub(t0.elapsed()) {
+                    if !node.wait(wait.min(Duration::from_millis(50))) {
+                        return Ok(sent);
+                    }
+                }
+            }
+            if sent % 64 == 63 && !node.wait(Duration::ZERO) {
+                return Ok(sent);
+            }
+            let Some(p) = pubs.get_mut(m.topic.as_str()) else { continue };
+            let header = FrameHeader {
+                kind: FrameKind::Cdr as u32,
+                stamp_ns: i64::try_from(m.log_time_ns).unwrap_or(i64::MAX),
+                ..Default::default()
+            };
+            p.publish(header, &m.data)?;
+            sent += 1;
+        }
+        if !looping || msgs.is_empty() {
+            // Subscribers connect to a publisher's memory lazily, on their next receive; a
+            // publisher that goes away at once takes undelivered samples with it.
+            let until = std::time::Instant::now() + REPLAY_LINGER;
+            while std::time::Instant::now() < until && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if !node.wait(Duration::from_millis(10)) {
+                    break;
+                }
+            }
+            return Ok(sent);
+        }
+    }
+}
+
+/// Records the [`SERVICE_TOPICS`] services into an MCAP log (the recorder alone,
+/// `chiro record`) until `stop`, Ctrl-C or SIGTERM; the log is finished and readable then.
+/// Returns messages written.
+pub fn record(
+    output: &std::path::Path,
+    prefix: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
+    let node = ChiroNode::new("chiro-record")?;
+    let mut subs = Vec::new();
+    for (topic, type_name, schema, initial) in SERVICE_TOPICS {
+        subs.push((*topic, *type_name, *schema, node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?));
+    }
+    let mut w = crate::log::LogWriter::create(output)?;
+    let mut written = 0;
+    let mut run = true;
+    while run {
+        run = node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed);
+        // Drain once more after a stop so nothing already delivered is lost. Samples are
+        // copied out of shared memory first and compressed after, so a slow disk or
+        // compressor does not keep the publishers' samples (and their memory) waiting.
+        let mut batch = Vec::new();
+        for (i, (_, _, _, sub)) in subs.iter().enumerate() {
+            while let Some(f) = sub.receive()? {
+                batch.push((i, u64::try_from(f.header().stamp_ns).unwrap_or(0), f.bytes().to_vec()));
+            }
+        }
+        for (i, t, data) in batch {
+            let Some((topic, type_name, schema, _)) = subs.get(i) else { continue };
+            let id = w.channel(
+                topic,
+                crate::wire::CDR_ENCODING,
+                Some((type_name, crate::wire::ROS2MSG_SCHEMA_ENCODING, schema.as_bytes())),
+            )?;
+            w.write(id, t, &data)?;
+            written += 1;
+        }
+    }
+    w.finish()?;
+    Ok(written)
+}
+
+/// Runs one pipeline stage as its own process (`chiro node`): it subscribes to the
+/// [`SERVICE_TOPICS`] it accepts and publishes its outputs on theirs, until `stop`, Ctrl-C or
+/// SIGTERM. Returns the stage's counters.
+pub fn run_node(
+    mut stage: Box<dyn crate::pipeline::Stage>,
+    prefix: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<crate::pipeline::StageStats, Box<dyn std::error::Error + Send + Sync>> {
+    use crate::pipeline::Envelope;
+    let node = ChiroNode::new(&format!("chiro-node-{}", stage.name()))?;
+    let mut subs = Vec::new();
+    let mut pubs = std::collections::BTreeMap::new();
+    for (topic, type_name, schema, initial) in SERVICE_TOPICS {
+        if stage.accepts(topic) {
+            let sub = node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?;
+            subs.push((*topic, *type_name, *schema, sub));
+        }
+    }
+    let mut st = crate::pipeline::StageStats { stage: stage.name().to_owned(), ..Default::default() };
+    stage.start()?;
+    let mut out = Vec::new();
+    while node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        for (topic, type_name, schema, sub) in &subs {
+            while let Some(f) = sub.receive()? {
+                let input = Envelope {
+                    topic: (*topic).into(),
+                    message_encoding: crate::wire::CDR_ENCODING.into(),
+                    schema: Some(std::sync::Arc::new((
+                        (*type_name).to_owned(),
+                        crate::wire::ROS2MSG_SCHEMA_ENCODING.to_owned(),
+                        schema.as_bytes().to_vec(),
+                    ))),
+                    log_time_ns: u64::try_from(f.header().stamp_ns).unwrap_or(0),
+                    data: f.bytes().into(),
+                };
+                out.clear();
+                stage.process(&input, &mut out)?;
+                st.processed += 1;
+                for o in &out {
+                    let Some(&(_, _, _, initial)) = SERVICE_TOPICS.iter().find(|t| *t.0 == *o.topic) else {
+                        tracing::warn!("stage {}: output topic {} has no service; dropped", stage.name(), o.topic);
+                        continue;
+                    };
+                    if !pubs.contains_key(&*o.topic) {
+                        let p = node.publisher(&service_name(prefix, &o.topic), sizing_for(initial))?;
+                        pubs.insert(o.topic.to_string(), p);
+                    }
+                    if let Some(p) = pubs.get_mut(&*o.topic) {
+                        let header = FrameHeader {
+                            kind: FrameKind::Cdr as u32,
+                            stamp_ns: i64::try_from(o.log_time_ns).unwrap_or(i64::MAX),
+                            ..Default::default()
+                        };
+                        p.publish(header, &o.data)?;
+                        st.emitted += 1;
+                    }
+                }
+            }
+        }
+    }
+    out.clear();
+    stage.stop(&mut out)?;
+    Ok(st)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unique(name: &str) -> String {
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        format!("chiro-test/{}/{name}/{n}", std::process::id())
+    }
+
+    /// A 640×480 RGB frame from one thread to another: header and every byte arrive.
+    #[test]
+    fn vga_frame_between_threads() {
+        let name = unique("vga");
+        let node = ChiroNode::new("chiro-test-pub").unwrap();
+        let mut publisher = node.publisher(&name, ServiceSizing::VGA_RGB).unwrap();
+        let sub_name = name.clone();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let receiver = std::thread::spawn(move || {
+            let node = ChiroNode::new("chiro-test-sub").unwrap();
+            let sub = node.subscriber(&sub_name, ServiceSizing::VGA_RGB).unwrap();
+            ready_tx.send(()).unwrap();
+            let mut got = Vec::new();
+            for _ in 0..5000 {
+                while let Some(f) = sub.receive().unwrap() {
+                    let h = *f.header();
+                    let ok = f.bytes().iter().enumerate().all(|(i, b)| *b == (i as u64 + h.sequence) as u8);
+                    got.push((h, f.bytes().len(), ok));
+                }
+                if got.len() == 3 {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            got
+        });
+        ready_rx.recv().unwrap();
+        let header = FrameHeader {
+            kind: FrameKind::Rgb8 as u32,
+            width: 640,
+            height: 480,
+            step: 1920,
+            channels: 3,
+            stamp_ns: 42,
+            ..Default::default()
+        };
+        for seq in 0..3u64 {
+            publisher
+                .publish_with(header, 640 * 480 * 3, |dst| {
+                    for (i, b) in dst.iter_mut().enumerate() {
+                        *b = (i as u64 + seq) as u8;
+                    }
+                })
+                .unwrap();
+        }
+        let got = receiver.join().unwrap();
+        assert_eq!(got.len(), 3, "frames received");
+        for (seq, (h, len, ok)) in got.into_iter().enumerate() {
+            assert_eq!(
+                (h.sequence, h.width, h.height, h.wire_version, len),
+                (seq as u64, 640, 480, WIRE_VERSION, 921_600)
+            );
+            assert_eq!(FrameKind::from_u32(h.kind), Some(FrameKind::Rgb8));
+            assert!(ok, "frame {seq} content");
+        }
+    }
+
+    /// `record` and `replay` in two threads over iceoryx2: every service message of the log
+    /// arrives in the recording with its bytes intact.
+    #[test]
+    fn replay_into_record_over_iceoryx2() {
+        use crate::wire::{Header, ImageMsg, PoseStampedMsg};
+        let tmp = tempfile::tempdir().unwrap();
+        let input = tmp.path().join("in.mcap");
+        let mut w = crate::log::LogWriter::create(&input).unwrap();
+        let pixels: Vec<u8> = (0..640 * 480 * 3).map(|i| (i % 251) as u8).collect();
+        for i in 0..4u32 {
+            let h = Header { sec: i as i32, nanosec: 0, frame_id: "camera".into() };
+            let img = ImageMsg {
+                header: h.clone(),
+                height: 480,
+                width: 640,
+                encoding: "rgb8".into(),
+                is_bigendian: 0,
+                step: 1920,
+                data: &pixels,
+            };
+            w.write_ros(crate::import::topics::COLOR, u64::from(i) * 1_000_000_000, &img).unwrap();
+            w.write_ros(
+                crate::import::topics::GROUND_TRUTH_POSE,
+                u64::from(i) * 1_000_000_000,
+                &PoseStampedMsg { header: h, ..Default::default() },
+            )
+            .unwrap();
+        }
+        w.write_ros("/not/a/service", 5, &PoseStampedMsg::default()).unwrap();
+        w.finish().unwrap();
+        let prefix = unique("rr");
+        let out = tmp.path().join("out.mcap");
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let (sent, written) = std::thread::scope(|s| {
+            let rec = s.spawn(|| record(&out, &prefix, &stop).unwrap());
+            // Let the recorder's subscribers connect before the source publishes.
+            std::thread::sleep(Duration::from_millis(300));
+            let sent = replay(&input, &prefix, false, 0.0, false, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+            std::thread::sleep(Duration::from_millis(300));
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            (sent, rec.join().unwrap())
+        });
+        let topics: Vec<String> = crate::log::read_messages(&out).unwrap().into_iter().map(|m| m.topic).collect();
+        assert_eq!((sent, written), (8, 8), "{topics:?}");
+        let back = crate::log::read_messages(&out).unwrap();
+        let imgs: Vec<_> = back.iter().filter(|m| m.topic == crate::import::topics::COLOR).collect();
+        assert_eq!(imgs.len(), 4);
+        let img: ImageMsg = crate::wire::decode(&imgs[3].data).unwrap();
+        assert_eq!((img.header.sec, img.data), (3, &pixels[..]));
+    }
+
+    #[test]
+    fn larger_frames_grow_the_slice() {
+        let name = unique("grow");
+        let node = ChiroNode::new("chiro-test-grow").unwrap();
+        let sizing = ServiceSizing { max_frame_bytes: 1024, max_subscribers: 1, subscriber_buffer: 2, max_loans: 1 };
+        let mut publisher = node.publisher(&name, sizing).unwrap();
+        let sub = node.subscriber(&name, sizing).unwrap();
+        publisher.publish(FrameHeader::default(), &vec![7u8; 5000]).unwrap();
+        let f = sub.receive().unwrap().unwrap();
+        assert_eq!(f.bytes().len(), 5000);
+        assert!(f.bytes().iter().all(|b| *b == 7));
+        assert_eq!(sizing.shared_memory_bytes(), 3 * (1024 + std::mem::size_of::<FrameHeader>()));
+    }
+}
