@@ -10,7 +10,9 @@ const SEED: u64 = 0x51_7c_c1_b7_27_22_0a_95;
 
 impl Hasher for BlockHasher {
     fn finish(&self) -> u64 {
-        self.0
+        // The product's low bits depend only on the input's low bits, and the table indexes by
+        // the low bits: bring the well-mixed high bits down (as rustc-hash 2 does).
+        self.0.rotate_left(26)
     }
     fn write(&mut self, bytes: &[u8]) {
         for &b in bytes {
