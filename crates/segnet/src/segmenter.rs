@@ -327,6 +327,7 @@ fn tensor_info(dtype: &ValueType) -> Option<(TensorElementType, Vec<i64>)> {
 }
 
 enum ProviderError {
+    #[cfg_attr(all(feature = "cuda", feature = "tensorrt"), allow(dead_code))]
     NotBuilt(&'static str, &'static str),
     #[cfg_attr(not(any(feature = "cuda", feature = "tensorrt")), allow(dead_code))]
     Ort(ort::Error),
