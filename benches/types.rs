@@ -1,10 +1,8 @@
-//! chiro-types hot paths: depth conversion over a view (row iteration vs per-pixel `get`,
-//! the simple reference) and geodetic conversion.
+//! chiro-types hot path: depth conversion over a strided view, row iteration against
+//! per-pixel `get` (the simple reference).
 
-use chiro_types::geo::Geodetic;
 use chiro_types::{DepthMm, ImageView};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use nalgebra::Vector3;
 use std::hint::black_box;
 
 fn depth_to_metres(c: &mut Criterion) {
@@ -35,10 +33,5 @@ fn depth_to_metres(c: &mut Criterion) {
     group.finish();
 }
 
-fn ecef_to_geodetic(c: &mut Criterion) {
-    let station = Vector3::new(-3_976_219.5082, 3_382_372.5671, 3_652_512.9849);
-    c.bench_function("ecef_to_geodetic", |b| b.iter(|| Geodetic::from_ecef(black_box(&station))));
-}
-
-criterion_group!(benches, depth_to_metres, ecef_to_geodetic);
+criterion_group!(benches, depth_to_metres);
 criterion_main!(benches);
