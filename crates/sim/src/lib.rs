@@ -264,6 +264,66 @@ pub struct TruthState {
     pub imu_biases: ImuBiases,
 }
 
+impl TruthState {
+    /// The header of [`TruthState::csv_row`]: time (ns, UTC), position (m), `world_from_body`
+    /// quaternion, velocity (m/s), acceleration (m/s²), body rate (rad/s), gyro bias (rad/s),
+    /// accelerometer bias (m/s²).
+    pub const CSV_HEADER: &'static str =
+        "stamp_ns,px,py,pz,qx,qy,qz,qw,vx,vy,vz,ax,ay,az,wx,wy,wz,bgx,bgy,bgz,bax,bay,baz";
+
+    /// One CSV row (shortest round-trip decimal for every number).
+    pub fn csv_row(&self) -> String {
+        let b = &self.body;
+        let q = b.world_from_body.quaternion();
+        let values = [
+            b.position.x,
+            b.position.y,
+            b.position.z,
+            q.i,
+            q.j,
+            q.k,
+            q.w,
+            b.velocity.x,
+            b.velocity.y,
+            b.velocity.z,
+            b.acceleration.x,
+            b.acceleration.y,
+            b.acceleration.z,
+            b.angular_velocity_body.x,
+            b.angular_velocity_body.y,
+            b.angular_velocity_body.z,
+            self.imu_biases.gyro.x,
+            self.imu_biases.gyro.y,
+            self.imu_biases.gyro.z,
+            self.imu_biases.accel.x,
+            self.imu_biases.accel.y,
+            self.imu_biases.accel.z,
+        ];
+        let mut row = self.stamp.as_nanos().to_string();
+        for v in values {
+            row.push(',');
+            row.push_str(&v.to_string());
+        }
+        row
+    }
+}
+
+/// The header of [`imu_csv_row`]: time (ns, UTC), gyro (rad/s), specific force (m/s²).
+pub const IMU_CSV_HEADER: &str = "stamp_ns,gx,gy,gz,ax,ay,az";
+
+/// One IMU sample as a CSV row.
+pub fn imu_csv_row(s: &ImuSample) -> String {
+    let (g, a) = (s.gyro.0, s.accel.0);
+    format!("{},{},{},{},{},{},{}", s.stamp.as_nanos(), g.x, g.y, g.z, a.x, a.y, a.z)
+}
+
+impl GnssEpoch {
+    /// The epoch (observations and truth) as one line of JSON.
+    pub fn to_json_line(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
 /// One item of the simulated log, in time order.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SimSample {

@@ -88,7 +88,7 @@ pub fn albedo(class: Class, instance: u32, u: f32, v: f32, height_m: f32) -> [f3
             let h = hash3(cell, salt, 7);
             let (fu, fv) = ((u / 1.7).rem_euclid(1.0), (v / 1.3).rem_euclid(1.0));
             if unit(h) < 0.18 && (0.25..0.7).contains(&fu) && (0.3..0.75).contains(&fv) {
-                let poster = [unit(h ^ 1), unit(h ^ 2), unit(h ^ 3)];
+                let poster = [unit(mix64(h ^ 1)), unit(mix64(h ^ 2)), unit(mix64(h ^ 3))];
                 lerp(poster, scale(poster, 0.5), value_noise(u * 12.0, v * 12.0, h))
             } else {
                 c
