@@ -116,9 +116,13 @@ fn write_spp(
     let mut out = std::io::BufWriter::new(file);
     writeln!(out, "time,x_m,y_m,z_m,lat_deg,lon_deg,height_m,clock_bias_m,num_sats,pdop")?;
     let mut written = 0usize;
+    let mut missing: std::collections::BTreeMap<chiro_types::gnss::SatId, usize> = Default::default();
     for (epoch, result) in epochs.iter().zip(solve_all(epochs, store, config)) {
         match result {
             Ok(s) => {
+                for sat in &s.missing_ephemeris {
+                    *missing.entry(*sat).or_default() += 1;
+                }
                 let Some(g) = Geodetic::from_ecef(&s.position_ecef) else { continue };
                 let p = s.position_ecef;
                 writeln!(
@@ -144,6 +148,10 @@ fn write_spp(
         }
     }
     out.flush()?;
+    if !missing.is_empty() {
+        let list: Vec<String> = missing.iter().map(|(s, n)| format!("{s} ({n} epochs)")).collect();
+        tracing::warn!("skipped for want of a valid ephemeris: {}", list.join(", "));
+    }
     eprintln!("{written} of {} epochs solved, written to {}", epochs.len(), output.display());
     if written == 0 {
         bail!("no epoch could be solved");

@@ -63,6 +63,7 @@ fn spp_on_geonet_0759_against_surveyed_position() {
         assert!(sol.pdop > 1.0 && sol.pdop < 10.0);
         // The file carries no Doppler: no velocity is invented.
         assert!(sol.velocity_ecef.is_none());
+        assert!(sol.missing_ephemeris.is_empty(), "{:?}", sol.missing_ephemeris);
         sum_sq += err * err;
         n += 1;
     }
@@ -129,7 +130,7 @@ mod ublox_walk {
     /// The RTK reference track: (GPS time, ECEF).
     /// The `.pos` heights are above the geoid: the receiver's NAV-PVT gives the undulation
     /// (ellipsoidal − MSL height, 21.4 m here), applied to every fix.
-    fn rtk_track(dir: &std::path::Path, undulation_m: f64) -> Vec<(f64, Vector3<f64>)> {
+    fn rtk_track(dir: &std::path::Path, undulation_m: f64) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
         let text = std::fs::read_to_string(dir.join("gnss_1730_sf.pos")).unwrap();
         let mut out = Vec::new();
         for line in text.lines().filter(|l| !l.starts_with('%')) {
@@ -139,7 +140,9 @@ mod ublox_walk {
             let t = rinex::gps_time_from_civil(d[0] as i32, d[1], d[2], hms[0] as u32, hms[1] as u32, hms[2]).unwrap();
             let h: f64 = f[4].parse().unwrap();
             let g = Geodetic::from_deg(f[2].parse().unwrap(), f[3].parse().unwrap(), h - undulation_m);
-            out.push((t.secs_since_epoch(), g.to_ecef()));
+            // Velocity columns are north, east, up.
+            let v: Vec<f64> = f[15..18].iter().map(|x| x.parse().unwrap()).collect();
+            out.push((t.secs_since_epoch(), g.to_ecef(), Vector3::new(v[1], v[0], v[2])));
         }
         out
     }
@@ -162,15 +165,23 @@ mod ublox_walk {
             let (mut h2, mut d2, mut n, mut failed) = (0.0, 0.0, 0usize, 0usize);
             let mut mean = Vector3::zeros();
             let mut errors = Vec::new();
+            let (mut vel2, mut nv) = (0.0, 0usize);
+            let mut vel_sq_axes = Vector3::zeros();
             for s in &sols {
                 let Ok(s) = s else {
                     failed += 1;
                     continue;
                 };
                 let t = s.time.secs_since_epoch();
-                let Some((_, truth)) = rtk.iter().find(|(tr, _)| (tr - t).abs() < 0.02) else { continue };
+                let Some((_, truth, truth_vel)) = rtk.iter().find(|(tr, ..)| (tr - t).abs() < 0.02) else { continue };
                 let frame = chiro_types::geo::EnuFrame::new(Geodetic::from_ecef(truth).unwrap());
                 let e = frame.to_enu(&s.position_ecef);
+                if let Some(v) = s.velocity_ecef {
+                    let dv = frame.enu_from_ecef() * v - truth_vel;
+                    vel2 += dv.norm_squared();
+                    vel_sq_axes += dv.component_mul(&dv);
+                    nv += 1;
+                }
                 mean += e;
                 errors.push(e);
                 h2 += e.x * e.x + e.y * e.y;
@@ -188,6 +199,14 @@ mod ublox_walk {
                 mean.as_slice()
             );
             assert!(h_demeaned < demeaned_bound, "{h_demeaned}");
+            let vel_rms = (vel2 / nv as f64).sqrt();
+            let axes = (vel_sq_axes / nv as f64).map(f64::sqrt);
+            eprintln!(
+                "  Doppler velocity vs RTK velocity: 3-D RMS {vel_rms:.3} m/s over {nv} epochs (E, N, U RMS {:.3?})",
+                axes.as_slice()
+            );
+            // Unweighted, no outlier rejection yet: 0.6 m/s, mostly vertical (see the crate report).
+            assert!(nv > 500 && vel_rms < 1.0, "{vel_rms}");
             assert!(n > 500, "{n}");
             assert!(h < h_bound && d < d_bound, "{h} {d}");
         }

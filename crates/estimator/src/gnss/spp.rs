@@ -127,6 +127,8 @@ pub struct SppSolution {
     pub clock_drift_mps: Option<f64>,
     /// Measurements dropped as outliers.
     pub rejected: Vec<SatId>,
+    /// Satellites with a usable pseudorange but no valid healthy ephemeris (skipped).
+    pub missing_ephemeris: Vec<SatId>,
 }
 
 /// The band used for single-frequency positioning on each constellation.
@@ -220,6 +222,7 @@ pub fn solve_epoch(
     // One pseudorange per satellite on its primary band, first signal listed wins.
     let mut candidates: Vec<Candidate<'_>> = Vec::new();
     let mut systems: Vec<System> = Vec::new();
+    let mut missing_ephemeris = Vec::new();
     for obs in &epoch.observations {
         let sys = obs.sat.system;
         if !config.systems.contains(&sys) || obs.signal.band != primary_band(sys) {
@@ -232,7 +235,12 @@ pub fn solve_epoch(
             continue;
         }
         let (Some(pr), Some(freq_hz)) = (obs.pseudorange_m, obs.signal.frequency_hz(sys)) else { continue };
-        let Some(sv) = store.satellite_for_pseudorange(obs.sat, &t_rx, pr) else { continue };
+        let Some(sv) = store.satellite_for_pseudorange(obs.sat, &t_rx, pr) else {
+            if !missing_ephemeris.contains(&obs.sat) {
+                missing_ephemeris.push(obs.sat);
+            }
+            continue;
+        };
         let iono_free =
             if config.ionosphere_free { iono_free_pseudorange(epoch, obs, freq_hz, pr, config) } else { None };
         let system_index = match systems.iter().position(|s| *s == sys) {
@@ -280,6 +288,7 @@ pub fn solve_epoch(
             _ => {
                 let mut sol = sol;
                 sol.rejected = rejected;
+                sol.missing_ephemeris = missing_ephemeris;
                 let used: Vec<bool> = excluded.iter().map(|e| !e).collect();
                 doppler_velocity(&candidates, &used, &mut sol, config);
                 return Ok(sol);
@@ -413,6 +422,7 @@ fn iterate(
                 velocity_ecef: None,
                 clock_drift_mps: None,
                 rejected: Vec::new(),
+                missing_ephemeris: Vec::new(),
             };
             let _ = iteration;
             return Ok((sol, worst));
