@@ -83,7 +83,26 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         ExportWhat::Trajectory { format: TrajectoryFormat::Llh, .. } => {
             Err(super::not_built("export trajectory --format llh", "GNSS-anchored poses, issue 8"))
         }
-        ExportWhat::Mesh { .. } => Err(super::not_built("export mesh", "the TSDF stage in chiro run, issue 8")),
+        ExportWhat::Mesh { log, output } => {
+            let mesh = chiro_runtime::tsdf_stage::mesh_from_log(&log)?;
+            anyhow::ensure!(
+                mesh.blocks > 0,
+                "{}: no mesh blocks on {}",
+                log.display(),
+                chiro_runtime::tsdf_stage::MESH_TOPIC
+            );
+            let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
+            mesh.write_ply(&mut out)?;
+            out.flush()?;
+            println!(
+                "wrote {} ({} blocks, {} vertices, {} triangles)",
+                output.display(),
+                mesh.blocks,
+                mesh.positions.len(),
+                mesh.triangles.len()
+            );
+            Ok(())
+        }
         ExportWhat::Hsg { .. } => Err(super::not_built("export hsg", "the HSG stage in chiro run, issue 8")),
         ExportWhat::Labels { .. } => Err(super::not_built("export labels", "the segnet stage in chiro run, issue 8")),
     }

@@ -50,7 +50,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         Pace::Fast => pipeline::Pace::Fast,
         Pace::Lockstep => pipeline::Pace::Lockstep,
     };
-    let stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source))];
+    let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(cfg.tsdf.clone(), &cfg.runtime.pose_source)
+        .map_err(|e| anyhow::anyhow!("tsdf stage: {e}"))?;
+    let stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source)), Box::new(tsdf)];
     let report = pipeline::run(&log, &output, stages, pace, &cfg.runtime)?;
     println!("{} input messages -> {}", report.input_messages, output.display());
     for s in &report.stages {

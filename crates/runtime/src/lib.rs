@@ -16,10 +16,12 @@
 //!   slices written in place, sized deliberately (the shared memory is logged); `replay`,
 //!   `record` and `run_node` for running stages as separate processes; dead nodes' resources
 //!   are cleaned at start and Ctrl-C / SIGTERM end them cleanly.
+//! - [`tsdf_stage`]: depth + color + poses into chiro-tsdf, each changed mesh block out as a
+//!   Foxglove `SceneUpdate` entity; [`tsdf_stage::mesh_from_log`] rebuilds the mesh for PLY.
 //!
-//! Not built yet: the estimator, segnet, TSDF and HSG stages in the pipeline (and so the mesh,
-//! label and scene-graph outputs and their exports), seek/loop in `chiro run`, per-stage
-//! process supervision/restart.
+//! Not built yet: the estimator, segnet and HSG stages in the pipeline (and so label and
+//! scene-graph outputs and their exports), seek/loop in `chiro run`, per-stage process
+//! supervision/restart.
 //!
 //! ```
 //! use chiro_runtime::config::Config;
@@ -40,4 +42,5 @@ pub mod import;
 pub mod ipc;
 pub mod log;
 pub mod pipeline;
+pub mod tsdf_stage;
 pub mod wire;

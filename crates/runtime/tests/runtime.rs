@@ -439,23 +439,80 @@ fn lockstep_run_is_byte_identical_and_passes_inputs_through() {
     let Some(dir) = data_dir() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let input = tmp.path().join("in.mcap");
-    import::rgbd_folder(&dir.join("rgbd-7scenes"), &input, RgbdOptions { max_frames: Some(3), ..Default::default() })
+    import::rgbd_folder(&dir.join("rgbd-7scenes"), &input, RgbdOptions { max_frames: Some(2), ..Default::default() })
         .unwrap();
     let cfg = RuntimeConfig::default();
-    let stages = || -> Vec<Box<dyn Stage>> { vec![Box::new(PoseStage::new(&cfg.pose_source))] };
+    let stages = || -> Vec<Box<dyn Stage>> {
+        let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(Default::default(), &cfg.pose_source).unwrap();
+        vec![Box::new(PoseStage::new(&cfg.pose_source)), Box::new(tsdf)]
+    };
     let (a, b, c) = (tmp.path().join("a.mcap"), tmp.path().join("b.mcap"), tmp.path().join("c.mcap"));
     let report = pipeline::run(&input, &a, stages(), Pace::Lockstep, &cfg).unwrap();
     pipeline::run(&input, &b, stages(), Pace::Lockstep, &cfg).unwrap();
-    assert_eq!(report.input_messages, 12);
+    assert_eq!(report.input_messages, 8);
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "lockstep output differs between runs");
     let counts = topic_counts(&a);
     for t in [topics::COLOR, topics::DEPTH, topics::COLOR_INFO, topics::GROUND_TRUTH_POSE, topics::POSE, topics::TF] {
-        assert_eq!(counts.get(t), Some(&3), "{t}");
+        assert_eq!(counts.get(t), Some(&2), "{t}");
     }
     assert_eq!(counts.get(topics::DIAGNOSTICS), Some(&1));
+    assert_eq!(report.stages[1].processed, 8);
+    let mesh = chiro_runtime::tsdf_stage::mesh_from_log(&a).unwrap();
+    assert!(
+        mesh.blocks > 10 && mesh.triangles.len() > 1000,
+        "{} blocks {} triangles",
+        mesh.blocks,
+        mesh.triangles.len()
+    );
+    // The scene is about 4 m x 3 m x 3 m: every vertex lies within it.
+    assert!(mesh.positions.iter().all(|p| p.iter().all(|x| x.abs() < 6.0)));
     // Threaded fast pacing: same messages (order and diagnostics may differ), none lost.
     let r = pipeline::run(&input, &c, stages(), Pace::Fast, &cfg).unwrap();
     let fast = topic_counts(&c);
-    assert_eq!(fast.get(topics::POSE).copied().unwrap_or(0) + r.stages[0].dropped, 3);
-    assert_eq!(fast.get(topics::COLOR), Some(&3));
+    assert_eq!(fast.get(topics::POSE).copied().unwrap_or(0) + r.stages[0].dropped, 2);
+    assert_eq!(fast.get(topics::COLOR), Some(&2));
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+    /// MCAP summaries of random bytes, with and without a valid magic in front, and of a real
+    /// log with random bytes overwritten: never a panic; damage reported unless the file is whole.
+    #[test]
+    fn mcap_summary_of_random_or_corrupted_bytes(
+        bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..600),
+        at in 0usize..4000,
+        junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 1..16),
+    ) {
+        let p = Path::new("fuzz.mcap");
+        let s = log::summarize_bytes(&bytes, p);
+        proptest::prop_assert!(s.damage.is_some());
+        let with_magic = [mcap::MAGIC, &bytes[..]].concat();
+        let _ = log::summarize_bytes(&with_magic, p);
+        let mut good = fuzz_log().clone();
+        let at = at % good.len();
+        for (i, b) in junk.iter().enumerate() {
+            if let Some(x) = good.get_mut(at + i) { *x ^= b | 1; }
+        }
+        let _ = log::summarize_bytes(&good, p);
+        good.truncate(at);
+        let s = log::summarize_bytes(&good, p);
+        proptest::prop_assert!(s.damage.is_some());
+    }
+}
+
+fn fuzz_log() -> &'static Vec<u8> {
+    static LOG: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    LOG.get_or_init(|| {
+        use chiro_runtime::wire::{Header, PoseStampedMsg};
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("f.mcap");
+        let mut w = LogWriter::create_with(&path, log::Compression::Zstd, 4096).unwrap();
+        for i in 0..100 {
+            let msg =
+                PoseStampedMsg { header: Header { sec: i, nanosec: 0, frame_id: "w".into() }, ..Default::default() };
+            w.write_ros("/p", i as u64, &msg).unwrap();
+        }
+        w.finish().unwrap();
+        std::fs::read(&path).unwrap()
+    })
 }
