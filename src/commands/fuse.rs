@@ -1,5 +1,13 @@
-use std::path::PathBuf;
+//! `chiro fuse`: a folder of RGB-D frames (the 7-Scenes layout) into a TSDF and a PLY mesh.
 
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use chiro_tsdf::{
+    Depth, DepthFrame, FreeSpace, MergedIntegrator, Mesher, PlyFormat, TsdfConfig, VolumetricMap, write_ply,
+};
+use chiro_types::{Camera, DepthMm, ImageView, PinholeCamera, Rgb8, Stamp, Transform, World};
 use clap::Args;
 
 #[derive(Debug, Args)]
@@ -19,8 +27,174 @@ pub struct FuseArgs {
     /// Output mesh (PLY).
     #[arg(short, long, default_value = "mesh.ply")]
     pub output: PathBuf,
+    /// Write ASCII PLY instead of binary.
+    #[arg(long)]
+    pub ascii: bool,
+    /// Free space the rays mark: `band` (truncation band only, fastest), `allocated` (also free
+    /// space inside existing blocks, as Open3D does) or `carve` (the whole ray, for an ESDF).
+    #[arg(long = "free-space", default_value = "allocated", value_parser = ["band", "allocated", "carve"])]
+    pub free_space: String,
+    /// Fuse at most this many frames (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub max_frames: usize,
 }
 
-pub fn run(_args: FuseArgs) -> anyhow::Result<()> {
-    Err(super::not_built("fuse", "the TSDF, issue 3"))
+/// Frame ids found in the folder (from `frame-N.depth.png`), sorted.
+fn frame_ids(dir: &Path) -> anyhow::Result<Vec<(u64, String)>> {
+    let mut ids = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading frame folder {}", dir.display()))? {
+        let name = entry.with_context(|| format!("listing {}", dir.display()))?.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if let Some(stem) = name.strip_prefix("frame-").and_then(|s| s.strip_suffix(".depth.png")) {
+            if let Ok(n) = stem.parse::<u64>() {
+                ids.push((n, stem.to_owned()));
+            }
+        }
+    }
+    ids.sort();
+    Ok(ids)
+}
+
+/// Whitespace-separated numbers of a text file.
+fn read_numbers(path: &Path) -> anyhow::Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.split_whitespace()
+        .enumerate()
+        .map(|(i, t)| {
+            t.parse::<f64>().with_context(|| format!("{}: value {} `{t}` is not a number", path.display(), i + 1))
+        })
+        .collect()
+}
+
+/// `camera-intrinsics.txt`: a row-major 3×3 K.
+fn read_intrinsics(path: &Path, width: u32, height: u32) -> anyhow::Result<PinholeCamera> {
+    let k = read_numbers(path)?;
+    if k.len() != 9 {
+        bail!("{}: {} values, expected the 9 of a 3x3 camera matrix", path.display(), k.len());
+    }
+    PinholeCamera::from_ros(width, height, &k, "", &[]).with_context(|| format!("{}", path.display()))
+}
+
+/// `frame-N.pose.txt`: a row-major 4×4 world_from_camera.
+fn read_pose(path: &Path) -> anyhow::Result<Transform<World, Camera>> {
+    let v = read_numbers(path)?;
+    let m: [f64; 16] = v
+        .as_slice()
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("{}: {} values, expected 16 (a 4x4 matrix)", path.display(), v.len()))?;
+    Transform::from_row_major_4x4(&m)
+        .ok_or_else(|| anyhow::anyhow!("{}: not a rigid transform (or last row not 0 0 0 1)", path.display()))
+}
+
+/// A 16-bit depth PNG as little-endian millimetre bytes.
+fn read_depth(path: &Path) -> anyhow::Result<(u32, u32, Vec<u8>)> {
+    let img = image::open(path).with_context(|| format!("decoding depth {}", path.display()))?;
+    if !matches!(img.color(), image::ColorType::L16 | image::ColorType::La16) {
+        bail!("{}: depth must be 16-bit grayscale, found {:?}", path.display(), img.color());
+    }
+    let img = img.into_luma16();
+    let (w, h) = img.dimensions();
+    let bytes = img.as_raw().iter().flat_map(|d| d.to_le_bytes()).collect();
+    Ok((w, h, bytes))
+}
+
+fn read_color(dir: &Path, stem: &str) -> Option<image::RgbImage> {
+    ["color.jpg", "color.png"]
+        .iter()
+        .map(|ext| dir.join(format!("frame-{stem}.{ext}")))
+        .find(|p| p.exists())
+        .and_then(|p| image::open(p).ok())
+        .map(|i| i.into_rgb8())
+}
+
+pub fn run(args: FuseArgs) -> anyhow::Result<()> {
+    let t_start = Instant::now();
+    let cfg = TsdfConfig {
+        voxel_size_m: f64::from(args.voxel_size_m),
+        truncation_m: f64::from(args.truncation_m),
+        max_ray_length_m: f64::from(args.max_depth_m),
+        free_space: match args.free_space.as_str() {
+            "band" => FreeSpace::Band,
+            "carve" => FreeSpace::Carve,
+            _ => FreeSpace::AllocatedBlocks,
+        },
+        ..TsdfConfig::default()
+    };
+    cfg.validate().context("fuse parameters")?;
+    let mut ids = frame_ids(&args.frames)?;
+    if ids.is_empty() {
+        bail!("{}: no frame-N.depth.png files", args.frames.display());
+    }
+    if args.max_frames > 0 {
+        ids.truncate(args.max_frames);
+    }
+    let intrinsics_path = args.frames.join("camera-intrinsics.txt");
+    let mut map = VolumetricMap::new(cfg.clone())?;
+    let mut integrator = MergedIntegrator::new(cfg);
+    let mut camera: Option<PinholeCamera> = None;
+
+    let bar = indicatif::ProgressBar::new(ids.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames {msg} [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let (mut integrated, mut skipped) = (0usize, 0usize);
+    let mut in_integration = Duration::ZERO;
+    for (n, stem) in &ids {
+        bar.inc(1);
+        let outcome = (|| -> anyhow::Result<()> {
+            let pose = read_pose(&args.frames.join(format!("frame-{stem}.pose.txt")))?;
+            let (w, h, depth) = read_depth(&args.frames.join(format!("frame-{stem}.depth.png")))?;
+            let cam = match camera {
+                Some(c) => c,
+                None => *camera.insert(read_intrinsics(&intrinsics_path, w, h)?),
+            };
+            let color = read_color(&args.frames, stem).filter(|c| c.dimensions() == (w, h));
+            let frame = DepthFrame {
+                depth: Depth::Mm(ImageView::<DepthMm>::tight(w, h, &depth)?),
+                color: color.as_ref().map(|c| ImageView::<Rgb8>::tight(w, h, c.as_raw())).transpose()?,
+                camera: cam,
+                world_from_camera: pose,
+                // 7-Scenes has no stamps: 30 Hz from the frame number.
+                stamp: Stamp::from_nanos((*n as i64).saturating_mul(33_333_333)),
+            };
+            let t0 = Instant::now();
+            integrator.integrate(&mut map, &frame, None).with_context(|| format!("frame {stem}"))?;
+            in_integration += t0.elapsed();
+            Ok(())
+        })();
+        match outcome {
+            Ok(()) => integrated += 1,
+            Err(e) => {
+                skipped += 1;
+                bar.println(format!("skipped frame {stem}: {e:#}"));
+            }
+        }
+        bar.set_message(format!("{} blocks", map.tsdf().block_count()));
+    }
+    bar.finish_and_clear();
+    if integrated == 0 {
+        bail!("{}: none of the {} frames could be fused", args.frames.display(), ids.len());
+    }
+    let t_mesh = Instant::now();
+    let mut mesher = Mesher::default();
+    mesher.update(map.tsdf(), None);
+    let mesh = mesher.combined();
+    let mesh_s = t_mesh.elapsed().as_secs_f64();
+    let file = std::fs::File::create(&args.output).with_context(|| format!("creating {}", args.output.display()))?;
+    let format = if args.ascii { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian };
+    write_ply(file, &mesh, format, false).with_context(|| format!("writing {}", args.output.display()))?;
+    println!(
+        "fused {integrated} frames ({skipped} skipped): {:.2} ms/frame integration (mean), meshing {:.0} ms, \
+         {} blocks, {:.1} MiB voxels, {} vertices, {} triangles -> {} ({:.2} s end to end)",
+        in_integration.as_secs_f64() * 1e3 / integrated as f64,
+        mesh_s * 1e3,
+        map.tsdf().block_count(),
+        map.memory_bytes() as f64 / (1024.0 * 1024.0),
+        mesh.positions.len(),
+        mesh.triangles.len(),
+        args.output.display(),
+        t_start.elapsed().as_secs_f64(),
+    );
+    Ok(())
 }
