@@ -36,8 +36,12 @@ pub fn candidates(project_root: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// The first candidate that exists, or an error that lists where it looked and how to get it.
+/// `ORT_DYLIB_PATH` when set (an error if that file is missing), else the first venv
+/// candidate that exists, or an error that lists where it looked and how to get it.
 pub fn locate(project_root: &Path) -> Result<PathBuf, crate::SegnetError> {
+    if let Some(explicit) = explicit_library()? {
+        return Ok(explicit);
+    }
     let c = candidates(project_root);
     if let Some(p) = c.iter().find(|p| p.is_file()) {
         return Ok(p.clone());
@@ -48,6 +52,22 @@ pub fn locate(project_root: &Path) -> Result<PathBuf, crate::SegnetError> {
         if looked.is_empty() { "-".to_owned() } else { looked.join(", ") },
         project_root.display()
     )))
+}
+
+/// `ORT_DYLIB_PATH` when set: the library the user asked for, or an error when that file does
+/// not exist (another library found elsewhere is not silently used instead).
+fn explicit_library() -> Result<Option<PathBuf>, crate::SegnetError> {
+    let Some(p) = std::env::var_os(ENV_VAR).filter(|p| !p.is_empty()) else { return Ok(None) };
+    let p = PathBuf::from(p);
+    if p.is_file() {
+        Ok(Some(p))
+    } else {
+        Err(crate::SegnetError::Runtime(format!(
+            "{ENV_VAR} is set to {}, which is not a file: point it at a libonnxruntime.so.1.x or unset it \
+             to use the project venv ({HOW_TO_GET})",
+            p.display()
+        )))
+    }
 }
 
 /// Directories that may hold the project's `.venv/`: the current directory and its
@@ -74,6 +94,9 @@ pub fn search_roots() -> Vec<PathBuf> {
 /// [`locate`] over every [`search_roots`] directory: the first library found, or an error that
 /// lists where it looked and how to get one.
 pub fn locate_from_search_roots() -> Result<PathBuf, crate::SegnetError> {
+    if let Some(explicit) = explicit_library()? {
+        return Ok(explicit);
+    }
     let roots = search_roots();
     for root in &roots {
         if let Ok(p) = locate(root) {
