@@ -158,7 +158,40 @@ fn excessive_thread_count_is_a_config_error() {
     assert!(matches!(Segmenter::load(&fixture("softmax5.onnx"), &config), Err(SegnetError::Config(_))));
 }
 
-/// The shipped models against PyTorch: every `python/tests/data/*.reference.json`.
+fn camvid_root() -> Option<PathBuf> {
+    let base = std::env::var_os("CHIRO_DATA_DIR").map_or_else(|| repo_root().join("../shared/data"), PathBuf::from);
+    let root = base.join("camvid");
+    root.join("val").is_dir().then_some(root)
+}
+
+/// Compares `out` with a reference entry (`probs` at `pixels_yx`) and returns the max
+/// probability difference; labels must agree wherever the reference's top two classes are
+/// more than twice the tolerance apart.
+fn compare(reference: &serde_json::Value, input: &str, out: &chiro_segnet::Segmentation) -> f32 {
+    let probs = out.probabilities().unwrap();
+    let w = out.width() as usize;
+    let pixels = reference["pixels_yx"].as_array().unwrap();
+    let want = reference["inputs"][input]["probs"].as_array().unwrap();
+    let mut max_diff = 0f32;
+    for (yx, row) in pixels.iter().zip(want) {
+        let (y, x) = (yx[0].as_u64().unwrap() as u32, yx[1].as_u64().unwrap() as u32);
+        let row: Vec<f32> = row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+        for (c, p) in row.iter().enumerate() {
+            max_diff = max_diff.max((probs.get(c, x, y).unwrap() - p).abs());
+        }
+        let mut sorted = row.clone();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        if sorted[0] - sorted[1] > 2e-4 {
+            let best = (0..row.len()).fold(0, |b, c| if row[c] > row[b] { c } else { b });
+            assert_eq!(usize::from(out.labels()[y as usize * w + x as usize]), best, "{input}: label at ({x},{y})");
+        }
+    }
+    assert!(max_diff <= 1e-4, "{input}: max |rust - torch| = {max_diff:e}");
+    max_diff
+}
+
+/// The shipped models against PyTorch: every `python/tests/data/*.reference.json`, on the
+/// synthetic image and (where the data set is present) on its CamVid val image.
 #[test]
 fn shipped_models_match_the_pytorch_reference() {
     if !runtime_available("shipped_models_match_the_pytorch_reference") {
@@ -178,28 +211,24 @@ fn shipped_models_match_the_pytorch_reference() {
         let hw: Vec<usize> =
             reference["input_hw"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
         assert_eq!(hw, vec![h, w]);
+
         let data = synthetic_rgb(w, h);
         let image = ImageView::<Rgb8>::tight(w as u32, h as u32, &data).unwrap();
-        let out = seg.segment(&image).unwrap();
-        let probs = out.probabilities().unwrap();
-        let pixels = reference["pixels_yx"].as_array().unwrap();
-        let want = reference["inputs"]["synthetic"]["probs"].as_array().unwrap();
-        let mut max_diff = 0f32;
-        for (yx, row) in pixels.iter().zip(want) {
-            let (y, x) = (yx[0].as_u64().unwrap() as u32, yx[1].as_u64().unwrap() as u32);
-            let row: Vec<f32> = row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
-            for (c, p) in row.iter().enumerate() {
-                max_diff = max_diff.max((probs.get(c, x, y).unwrap() - p).abs());
+        let d = compare(&reference, "synthetic", &seg.segment(&image).unwrap());
+        eprintln!("{}: synthetic: max |rust - torch| = {d:.2e}", model.display());
+
+        let val_name = reference["inputs"].as_object().unwrap().keys().find(|k| *k != "synthetic").unwrap().clone();
+        match camvid_root() {
+            Some(root) => {
+                let rgb = image::open(root.join("val").join(&val_name)).unwrap().to_rgb8();
+                let image = ImageView::<Rgb8>::tight(rgb.width(), rgb.height(), rgb.as_raw()).unwrap();
+                let d = compare(&reference, &val_name, &seg.segment_at_image_size(&image).unwrap());
+                eprintln!("{}: {val_name}: max |rust - torch| = {d:.2e}", model.display());
             }
-            let mut sorted = row.clone();
-            sorted.sort_by(|a, b| b.total_cmp(a));
-            if sorted[0] - sorted[1] > 2e-4 {
-                let best = (0..row.len()).fold(0, |b, c| if row[c] > row[b] { c } else { b });
-                assert_eq!(usize::from(out.labels()[y as usize * w + x as usize]), best, "label at ({x},{y})");
-            }
+            None => eprintln!(
+                "SKIPPED the CamVid part of shipped_models_match_the_pytorch_reference: no camvid/val (set CHIRO_DATA_DIR)"
+            ),
         }
-        assert!(max_diff <= 1e-4, "{}: max |rust - torch| = {max_diff:e}", model.display());
-        eprintln!("{}: max |rust - torch| = {max_diff:.2e} over {} pixels", model.display(), pixels.len());
         checked += 1;
     }
     assert!(checked > 0, "no reference in {}", dir.display());
