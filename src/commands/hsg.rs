@@ -57,17 +57,14 @@ pub fn run(args: HsgArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("reading scene graph {}", input.display()))?;
             let write_as = match to.map(Format::from).or_else(|| Format::from_extension(&output)) {
                 Some(f) => f,
-                None => anyhow::bail!(
-                    "cannot tell the output format of {} (give --to chiro|spark-dsg)",
-                    output.display()
-                ),
+                None => {
+                    anyhow::bail!("cannot tell the output format of {} (give --to chiro|spark-dsg)", output.display())
+                }
             };
             io::write_file(&graph, &output, write_as)
                 .with_context(|| format!("writing scene graph {}", output.display()))?;
-            let layers: Vec<String> = graph
-                .layers()
-                .map(|l| format!("{} {}", l.name, graph.layer_vertices(l.id).count()))
-                .collect();
+            let layers: Vec<String> =
+                graph.layers().map(|l| format!("{} {}", l.name, graph.layer_vertices(l.id).count())).collect();
             println!(
                 "{} ({read_as:?}) -> {} ({write_as:?}): {} vertices, {} edges [{}]",
                 input.display(),
