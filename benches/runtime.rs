@@ -1,0 +1,54 @@
+//! chiro-runtime: iceoryx2 publish→receive latency of a frame against a copy through a std
+//! channel, 64 KiB to 8 MiB (the 640×480 RGB frame is 921,600 B). Each iteration loans and
+//! fills the frame outside the timed span (the producer writes it once either way), then
+//! times send → receive → read the last byte; the baseline times clone → send → recv → read.
+
+#![allow(clippy::expect_used)] // a bench that cannot set up has nothing to measure
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use chiro_runtime::ipc::{ChiroNode, FrameHeader, ServiceSizing};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+
+const SIZES: [usize; 4] = [64 * 1024, 640 * 480 * 3, 2 * 1024 * 1024, 8 * 1024 * 1024];
+
+fn bench(c: &mut Criterion) {
+    let mut g = c.benchmark_group("runtime/frame_publish_receive");
+    let node = ChiroNode::new("chiro-bench").expect("iceoryx2 node");
+    for &size in &SIZES {
+        g.throughput(Throughput::Bytes(size as u64));
+        let name = format!("chiro-bench/{}/{size}", std::process::id());
+        let sizing = ServiceSizing { max_frame_bytes: size, max_subscribers: 1, subscriber_buffer: 2, max_loans: 2 };
+        let mut publisher = node.publisher(&name, sizing).expect("publisher");
+        let subscriber = node.subscriber(&name, sizing).expect("subscriber");
+        g.bench_with_input(BenchmarkId::new("iceoryx2", size), &size, |b, &size| {
+            b.iter_custom(|iters| {
+                let mut total = Duration::ZERO;
+                for i in 0..iters {
+                    let mut frame = publisher.loan(FrameHeader::default(), size).expect("loan");
+                    frame.bytes_mut()[size - 1] = i as u8;
+                    let t0 = Instant::now();
+                    frame.send().expect("send");
+                    let f = subscriber.receive().expect("receive").expect("a frame");
+                    black_box(f.bytes()[size - 1]);
+                    total += t0.elapsed();
+                }
+                total
+            })
+        });
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(2);
+        let src = vec![1u8; size];
+        g.bench_with_input(BenchmarkId::new("std_channel_copy", size), &size, |b, &size| {
+            b.iter(|| {
+                tx.send(src.clone()).expect("send");
+                let v = rx.recv().expect("recv");
+                black_box(v[size - 1]);
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
