@@ -109,7 +109,7 @@ fn integration(c: &mut Criterion) {
     let (frames, source) = load_frames();
     let mut group = c.benchmark_group(format!("tsdf_integrate_640x480_{source}"));
     group.sample_size(10);
-    for voxel_m in [0.02, 0.05] {
+    for voxel_m in [0.02f64, 0.05] {
         let cm = (voxel_m * 100.0).round() as u32;
         for threads in [1usize, 2] {
             let p = pool(threads);
