@@ -1145,6 +1145,11 @@ impl Scene {
         serde_json::to_string_pretty(&self.truth).unwrap_or_default()
     }
 
+    /// Writes the labelled static surface mesh as binary PLY ([`SurfaceMesh::write_ply`]).
+    pub fn write_ply<W: Write>(&self, w: W) -> std::io::Result<()> {
+        self.mesh().write_ply(w)
+    }
+
     /// The static surface mesh: vertices, triangles (outward normals, counter-clockwise), and
     /// per triangle its class and instance. Two triangles per box face, in box order.
     pub fn mesh(&self) -> SurfaceMesh {
