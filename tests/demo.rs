@@ -1,0 +1,59 @@
+//! `chiro demo` end to end on a short flight: the files exist and the report's figures are
+//! those of a working pipeline (measured against the simulator's truth by the demo itself).
+
+use std::path::Path;
+use std::process::Command;
+
+/// The value of a `` `key`: value `` line of the report, parsed as a number.
+fn figure(report: &str, key: &str) -> f64 {
+    let tag = format!("`{key}`: ");
+    let line = report.lines().find(|l| l.contains(&tag)).unwrap_or_else(|| panic!("no `{key}` in report:\n{report}"));
+    let rest = &line[line.find(&tag).unwrap() + tag.len()..];
+    let number: String = rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.' || *c == '-').collect();
+    number.parse().unwrap_or_else(|_| panic!("`{key}` is not a number in `{line}`"))
+}
+
+#[test]
+fn demo_runs_and_reports_measured_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
+        .args(["demo", "--duration", "5", "-o"])
+        .arg(&out)
+        .status()
+        .expect("running chiro demo");
+    assert!(status.success(), "chiro demo failed: {status}");
+    for f in [
+        "report.md",
+        "mesh.ply",
+        "mesh_labels.ply",
+        "truth_mesh.ply",
+        "spp.tum",
+        "truth.tum",
+        "scene_graph.json",
+        "scene_truth.json",
+    ] {
+        let p = out.join(f);
+        assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 0, "{} missing or empty", p.display());
+    }
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    // 5 s at 10 Hz, both ends included.
+    assert_eq!(figure(&report, "frames_fused"), 51.0);
+    assert!(figure(&report, "mesh_triangles") > 1000.0, "{report}");
+    // The mesh lies on the true surfaces: the median vertex is within a voxel (5 cm) of a face.
+    assert!(figure(&report, "mesh_error_median_m") < 0.05, "{report}");
+    // 5 s at 1 Hz outdoors (the flight starts on the apron): every epoch solves, to metres.
+    assert_eq!(figure(&report, "gnss_epochs"), 6.0);
+    assert!(figure(&report, "spp_solved") >= 5.0, "{report}");
+    let rms_3d = figure(&report, "spp_rms_3d_m");
+    assert!(rms_3d > 0.0 && rms_3d < 15.0, "SPP 3-D RMS {rms_3d} m\n{report}");
+    // The scene graph JSON is one the hsg crate reads back.
+    let (graph, _) = chiro_hsg::io::read_file(&out.join("scene_graph.json"), None).unwrap();
+    assert!(graph.num_vertices() >= 1, "no building vertex");
+    // TUM rows: 8 columns, one per solved epoch.
+    let spp = std::fs::read_to_string(out.join("spp.tum")).unwrap();
+    let rows: Vec<&str> = spp.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(rows.len() as f64, figure(&report, "spp_solved"));
+    assert!(rows.iter().all(|r| r.split_whitespace().count() == 8));
+    assert!(Path::new(&out.join("truth.tum")).is_file());
+}
