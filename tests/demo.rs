@@ -1,6 +1,8 @@
 //! `chiro demo` end to end on a short flight: the files exist and the report's figures are
 //! those of a working pipeline (measured against the simulator's truth by the demo itself).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::Path;
 use std::process::Command;
 
