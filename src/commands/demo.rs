@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, solve_all};
-use chiro_hsg::volume::TsdfVolume;
+use chiro_hsg::volume::{SemanticVolume, TsdfVolume};
 use chiro_hsg::{Builder, BuilderConfig, LayerId, SceneGraph};
 use chiro_sim::{Scenario, SimConfig, SimSample, Simulation};
 use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, Mesher, PlyFormat, TsdfConfig, VolumetricMap};
@@ -55,6 +55,8 @@ const TRUE_CLASS_PROBABILITY: f32 = 0.9;
 const TRUTH_DECIMATION: usize = 20;
 /// A true entity counts as seen when its instance covered at least this many pixels in all.
 const MIN_SEEN_PIXELS: u64 = 100;
+/// Floor surface a story needs in the scene-graph builder, m² (the builder's default is 2).
+const MIN_FLOOR_AREA_M2: f64 = 0.5;
 /// At most this many mesh vertices are compared with the true geometry (evenly strided).
 const MAX_ACCURACY_VERTICES: usize = 60_000;
 
@@ -354,8 +356,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     times.esdf = t_esdf.elapsed();
     let t_hsg = Instant::now();
     let mut graph = SceneGraph::new();
-    let mut builder = Builder::new(BuilderConfig::default()).context("scene-graph builder")?;
+    // The flight sees the floor only at grazing angles (its camera looks ahead): the default 2 m² of
+    // floor surface per story is lowered to what it observes.
+    let builder_cfg = BuilderConfig { min_floor_area_m2: MIN_FLOOR_AREA_M2, ..BuilderConfig::default() };
+    let mut builder = Builder::new(builder_cfg).context("scene-graph builder")?;
     let volume = TsdfVolume::new(&map, &esdf);
+    let mut surface_roles: BTreeMap<String, usize> = BTreeMap::new();
+    volume.occupied(&mut |o| *surface_roles.entry(o.role.as_str().to_owned()).or_default() += 1);
     let hsg_stats = builder.update(&mut graph, &volume, last_stamp).context("building the scene graph")?;
     times.hsg = t_hsg.elapsed();
     let truth = &sim.scene().truth;
@@ -389,7 +396,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .parse::<u8>()
             .ok()
             .and_then(chiro_sim::Class::from_id)
-            .map_or_else(|| c.class.clone(), |k| k.name().to_owned());
+            .map_or_else(|| format!("unlabelled ({})", c.class), |k| k.name().to_owned());
         *found_by_class.entry(name).or_default() += 1;
     }
     let mut seen_by_class: BTreeMap<String, usize> = BTreeMap::new();
@@ -549,6 +556,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         rooms_visited.len()
     );
     let _ = writeln!(r, "- `hsg_constructions`: {}", hsg_stats.constructions);
+    let roles: Vec<String> = surface_roles.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    let _ = writeln!(r, "- Builder: default config except `min_floor_area_m2` = {MIN_FLOOR_AREA_M2} (default 2).");
+    let _ = writeln!(r, "- Surface voxels the builder read, by role: {}", roles.join(", "));
     let _ = writeln!(
         r,
         "- `hsg_objects`: {}; truth {} static objects, {} of them seen (instance on at least {MIN_SEEN_PIXELS} pixels)",
