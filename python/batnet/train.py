@@ -111,8 +111,8 @@ def main(argv=None) -> None:
         torch.manual_seed(args.seed)
         if args.init is not None:
             ck = torch.load(args.init, map_location=device, weights_only=False)
-            state = {k: v.float() if v.is_floating_point() else v for k, v in ck.get("model", ck).items()}
-            model.load_state_dict(state)
+            weights = {k: v.float() if v.is_floating_point() else v for k, v in ck.get("model", ck).items()}
+            model.load_state_dict(weights)
             log(f"initialised from {args.init}")
 
     log(f"{args.model} ablation={args.ablation} params={count_parameters(model) / 1e6:.2f} M "
