@@ -2,6 +2,8 @@
 //! Jacobians, against a deltas-only reference loop as the baseline) and single-point
 //! positioning per epoch on the GEONET 0759 RINEX data (warm start vs a cold start from the
 //! earth's centre as the baseline).
+// A bench is a test harness: a failed setup should stop it loudly.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::hint::black_box;
 use std::path::PathBuf;

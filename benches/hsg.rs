@@ -1,6 +1,8 @@
 //! chiro-hsg hot paths: the builder on the synthetic two-story building (full rebuild,
 //! incremental update), graph build / query / discard at realistic sizes against a simple
 //! baseline (vertices and edges in flat vectors, every lookup a scan).
+// A bench is a test harness: a failed setup should stop it loudly.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::collections::BTreeSet;
 use std::hint::black_box;

@@ -2,6 +2,8 @@
 //! outdoor-to-indoor scene through parry3d's BVH, at 160×120, 320×240 and 640×480; and a
 //! baseline arm, the same rays against every triangle (Möller–Trumbore) at 40×30, beside the
 //! BVH at 40×30.
+// A bench is a test harness: a failed setup should stop it loudly.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::hint::black_box;
 

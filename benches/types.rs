@@ -1,5 +1,7 @@
 //! chiro-types hot path: depth conversion over a strided view, row iteration against
 //! per-pixel `get` (the simple reference).
+// A bench is a test harness: a failed setup should stop it loudly.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use chiro_types::{DepthMm, ImageView};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};

@@ -1,4 +1,5 @@
 //! The `chiro` binary's command layer: help, verbosity, exit codes.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::process::Command;
 

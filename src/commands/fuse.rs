@@ -45,10 +45,10 @@ fn frame_ids(dir: &Path) -> anyhow::Result<Vec<(u64, String)>> {
     for entry in std::fs::read_dir(dir).with_context(|| format!("reading frame folder {}", dir.display()))? {
         let name = entry.with_context(|| format!("listing {}", dir.display()))?.file_name();
         let Some(name) = name.to_str() else { continue };
-        if let Some(stem) = name.strip_prefix("frame-").and_then(|s| s.strip_suffix(".depth.png")) {
-            if let Ok(n) = stem.parse::<u64>() {
-                ids.push((n, stem.to_owned()));
-            }
+        if let Some(stem) = name.strip_prefix("frame-").and_then(|s| s.strip_suffix(".depth.png"))
+            && let Ok(n) = stem.parse::<u64>()
+        {
+            ids.push((n, stem.to_owned()));
         }
     }
     ids.sort();

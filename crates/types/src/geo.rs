@@ -143,7 +143,7 @@ mod tests {
     #[test]
     fn ecef_geodetic_round_trip() {
         // GEONET 0759's surveyed position (the gnss-rinex data set).
-        let station = Vector3::new(-3_976_219.5082, 3_382_372.5671, 3_652_512.9849);
+        let station = Vector3::new(-3_976_219.508_2, 3_382_372.567_1, 3_652_512.984_9);
         let g = Geodetic::from_ecef(&station).unwrap();
         assert!((35.0..36.0).contains(&g.lat_deg()) && (139.0..140.0).contains(&g.lon_deg()), "{g:?}");
         assert_relative_eq!(g.to_ecef(), station, epsilon = 1e-6);

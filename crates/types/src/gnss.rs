@@ -482,7 +482,7 @@ mod tests {
         assert_eq!(s.to_string(), "G05");
         assert_eq!(" 7".trim().parse::<SatId>().unwrap(), SatId::new(System::Gps, 7));
         assert_eq!("E11".parse::<SatId>().unwrap().to_string(), "E11");
-        assert_eq!("C01".parse::<SatId>().unwrap().is_beidou_geo(), true);
+        assert!("C01".parse::<SatId>().unwrap().is_beidou_geo());
         assert!("X01".parse::<SatId>().is_err());
         assert!("G".parse::<SatId>().is_err());
         assert!("G00".parse::<SatId>().is_err());
