@@ -43,6 +43,24 @@ pub enum LogError {
         /// Messages read.
         messages_read: u64,
     },
+    /// A chunk claims an uncompressed size that cannot be true; the mcap crate would try to
+    /// allocate it (and abort the process), so the file is read only up to that chunk.
+    #[error(
+        "{path}: chunk at byte {offset} claims {uncompressed_size} B uncompressed from {stored_size} B stored; \
+         read up to it ({messages_read} messages)"
+    )]
+    ImplausibleChunk {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the chunk record.
+        offset: usize,
+        /// The size the chunk header claims.
+        uncompressed_size: u64,
+        /// The bytes it actually stores.
+        stored_size: u64,
+        /// Messages read before it.
+        messages_read: u64,
+    },
     /// Writing failed.
     #[error("{path}: writing MCAP: {cause}")]
     Write {
@@ -124,8 +142,54 @@ pub fn summarize(path: &Path) -> Result<LogSummary, LogError> {
     Ok(summarize_bytes(&buf, path))
 }
 
+/// Largest uncompressed chunk accepted, bytes. Recorders (ours: 4 MiB) write far smaller ones.
+const MAX_CHUNK_UNCOMPRESSED: u64 = 256 << 20;
+
+/// The first chunk record whose header claims an impossible uncompressed size: above
+/// [`MAX_CHUNK_UNCOMPRESSED`], or different from the stored size when uncompressed. Returns its
+/// byte offset, the claimed and the stored size. Scans the record framing only (opcode, u64
+/// length) and stops quietly where the framing itself is broken: that damage the mcap reader
+/// reports as an error without allocating.
+fn implausible_chunk(buf: &[u8]) -> Option<(usize, u64, u64)> {
+    const MAGIC_LEN: usize = 8;
+    const OP_CHUNK: u8 = 0x06;
+    const OP_FOOTER: u8 = 0x02;
+    const OP_DATA_END: u8 = 0x0f;
+    let u64_at = |o: usize| buf.get(o..o + 8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes);
+    let u32_at = |o: usize| buf.get(o..o + 4).and_then(|b| b.try_into().ok()).map(u32::from_le_bytes);
+    let chunk_claim = |body: usize| -> Option<(u64, u64)> {
+        // start time, end time, uncompressed size, crc, compression string, records length.
+        let uncompressed = u64_at(body + 16)?;
+        if uncompressed > MAX_CHUNK_UNCOMPRESSED {
+            return Some((uncompressed, 0));
+        }
+        let compression_len = usize::try_from(u32_at(body + 28)?).ok()?;
+        let stored = u64_at(body.checked_add(32)?.checked_add(compression_len)?)?;
+        (compression_len == 0 && uncompressed != stored).then_some((uncompressed, stored))
+    };
+    let mut at = MAGIC_LEN;
+    while let (Some(&op), Some(len)) = (buf.get(at), u64_at(at + 1)) {
+        let body = at + 9;
+        // Checked before the framing: the reader starts decompressing a chunk (and reserving its
+        // claimed size) before it knows whether the record is complete.
+        if op == OP_CHUNK
+            && let Some((claimed, stored)) = chunk_claim(body)
+        {
+            return Some((at, claimed, stored));
+        }
+        let end = usize::try_from(len).ok().and_then(|l| body.checked_add(l))?;
+        if end > buf.len() || op == OP_FOOTER || op == OP_DATA_END {
+            return None;
+        }
+        at = end;
+    }
+    None
+}
+
 /// Scans MCAP bytes (`path` names them in errors).
 pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
+    let bad_chunk = implausible_chunk(buf);
+    let buf = bad_chunk.map_or(buf, |(offset, _, _)| buf.get(..offset).unwrap_or(buf));
     let mut s = LogSummary {
         path: path.to_owned(),
         file_bytes: buf.len() as u64,
@@ -147,7 +211,12 @@ pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
         s.profile = Some(h.profile);
         s.library = Some(h.library);
     }
-    let stream = mcap::MessageStream::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into());
+    // Chunk CRCs are checked before a chunk's records are parsed: a corrupt record length inside
+    // a chunk would otherwise make the mcap reader reserve it (up to exabytes) and abort.
+    let stream = mcap::MessageStream::new_with_options(
+        buf,
+        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
+    );
     let stream = match stream {
         Ok(st) => st,
         Err(cause) => {
@@ -183,6 +252,15 @@ pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
         s.start_ns = Some(s.start_ns.map_or(t, |x| x.min(t)));
         s.end_ns = Some(s.end_ns.map_or(t, |x| x.max(t)));
         s.message_count += 1;
+    }
+    if let Some((offset, uncompressed_size, stored_size)) = bad_chunk {
+        s.damage = Some(LogError::ImplausibleChunk {
+            path: path.to_owned(),
+            offset,
+            uncompressed_size,
+            stored_size,
+            messages_read: s.message_count,
+        });
     }
     if s.damage.is_none() && (buf.len() < 2 * mcap::MAGIC.len() || !buf.ends_with(mcap::MAGIC)) {
         s.damage = Some(LogError::Unfinished { path: path.to_owned(), messages_read: s.message_count });
@@ -394,13 +472,22 @@ pub struct LogMessage {
 /// how many messages came before it.
 pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
     let buf = read_file(path)?;
+    if let Some((offset, uncompressed_size, stored_size)) = implausible_chunk(&buf) {
+        let before = buf.get(..offset).unwrap_or(&[]);
+        let messages_read = mcap::MessageStream::new_with_options(before, mcap::read::Options::IgnoreEndMagic.into())
+            .map_or(0, |st| st.take_while(Result::is_ok).count() as u64);
+        return Err(LogError::ImplausibleChunk {
+            path: path.to_owned(),
+            offset,
+            uncompressed_size,
+            stored_size,
+            messages_read,
+        });
+    }
     let mut out = Vec::new();
     let mut schemas: BTreeMap<u16, std::sync::Arc<[u8]>> = BTreeMap::new();
-    let stream = mcap::MessageStream::new(&buf).map_err(|cause| LogError::Mcap {
-        path: path.to_owned(),
-        messages_read: 0,
-        cause,
-    })?;
+    let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::ValidateChunkCrcs.into())
+        .map_err(|cause| LogError::Mcap { path: path.to_owned(), messages_read: 0, cause })?;
     for item in stream {
         let m =
             item.map_err(|cause| LogError::Mcap { path: path.to_owned(), messages_read: out.len() as u64, cause })?;
