@@ -2,7 +2,10 @@
 //!
 //! Reading scans the data section record by record (it does not trust a summary section that
 //! may be missing or stale) and stops at the first damage: what was read before it is kept and
-//! the damage is reported with the number of messages read. Writing is chunked, compressed
+//! the damage is reported with its byte offset and the number of messages read. The top-level
+//! records are walked here with every length checked against the bytes there are; each chunk
+//! goes through mcap's sans-io reader with a record length limit of the chunk's own
+//! uncompressed size (at most 256 MiB), so no corrupt length makes the reader reserve more. Writing is chunked, compressed
 //! (zstd by default), indexed and gives each ROS 2 channel its `ros2msg` schema; every
 //! finished chunk goes straight to the file, so a crash loses at most the chunk being filled.
 
@@ -24,24 +27,32 @@ pub enum LogError {
         /// The cause.
         cause: std::io::Error,
     },
-    /// The MCAP structure is broken (`messages_read` were read before the damage).
-    #[error("{path}: broken MCAP after {messages_read} messages: {cause}")]
-    Mcap {
-        /// The file.
-        path: PathBuf,
-        /// Messages read before the damage.
-        messages_read: u64,
-        /// What the MCAP reader found.
-        cause: mcap::McapError,
-    },
-    /// The file ends before its footer: a recording that was not finished (a crash), or not
-    /// an MCAP file at all when nothing could be read.
-    #[error("{path}: not a finished MCAP file (no footer and end magic) after {messages_read} messages")]
+    /// The file ends before its footer: a recording that was not finished (a crash) or a
+    /// truncated copy; everything up to the last whole record (chunk) was read.
+    #[error(
+        "{path}: not a finished MCAP file: it ends inside or before the record at byte {offset} \
+         (no footer and end magic); read {messages_read} messages before it"
+    )]
     Unfinished {
         /// The file.
         path: PathBuf,
+        /// Byte offset of the first record that is not whole.
+        offset: u64,
         /// Messages read.
         messages_read: u64,
+    },
+    /// A record is malformed: bad magic, a record that does not parse, a chunk whose CRC or
+    /// compression is wrong, a message on an unknown channel.
+    #[error("{path}: damaged MCAP at byte {offset} after {messages_read} messages: {what}")]
+    Damaged {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the record (for a record inside a chunk: of the chunk).
+        offset: u64,
+        /// Messages read before the damage.
+        messages_read: u64,
+        /// What is wrong.
+        what: String,
     },
     /// A chunk claims an uncompressed size that cannot be true; the mcap crate would try to
     /// allocate it (and abort the process), so the file is read only up to that chunk.
@@ -142,99 +153,309 @@ pub fn summarize(path: &Path) -> Result<LogSummary, LogError> {
     Ok(summarize_bytes(&buf, path))
 }
 
-/// Largest uncompressed chunk accepted, bytes. Recorders (ours: 4 MiB) write far smaller ones.
+/// Largest uncompressed chunk accepted, bytes. Recorders (ours: 1 MiB) write far smaller ones.
 const MAX_CHUNK_UNCOMPRESSED: u64 = 256 << 20;
 
-/// The first chunk record whose header claims an impossible uncompressed size: above
-/// [`MAX_CHUNK_UNCOMPRESSED`], or different from the stored size when uncompressed. Returns its
-/// byte offset, the claimed and the stored size. Scans the record framing only (opcode, u64
-/// length) and stops quietly where the framing itself is broken: that damage the mcap reader
-/// reports as an error without allocating.
-fn implausible_chunk(buf: &[u8]) -> Option<(usize, u64, u64)> {
-    const MAGIC_LEN: usize = 8;
-    const OP_CHUNK: u8 = 0x06;
-    const OP_FOOTER: u8 = 0x02;
-    const OP_DATA_END: u8 = 0x0f;
-    let u64_at = |o: usize| buf.get(o..o + 8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes);
-    let u32_at = |o: usize| buf.get(o..o + 4).and_then(|b| b.try_into().ok()).map(u32::from_le_bytes);
-    let chunk_claim = |body: usize| -> Option<(u64, u64)> {
-        // start time, end time, uncompressed size, crc, compression string, records length.
-        let uncompressed = u64_at(body + 16)?;
-        if uncompressed > MAX_CHUNK_UNCOMPRESSED {
-            return Some((uncompressed, 0));
+/// MCAP opcodes the scan handles.
+mod op {
+    pub const HEADER: u8 = 0x01;
+    pub const FOOTER: u8 = 0x02;
+    pub const SCHEMA: u8 = 0x03;
+    pub const CHANNEL: u8 = 0x04;
+    pub const MESSAGE: u8 = 0x05;
+    pub const CHUNK: u8 = 0x06;
+    pub const STATISTICS: u8 = 0x0b;
+    pub const DATA_END: u8 = 0x0f;
+}
+
+/// CRC-32 (IEEE, as MCAP's CRCs), table driven.
+fn crc32(bytes: &[u8]) -> u32 {
+    const TABLE: [u32; 256] = {
+        let mut t = [0u32; 256];
+        let mut i = 0;
+        while i < 256 {
+            let mut c = i as u32;
+            let mut k = 0;
+            while k < 8 {
+                c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+                k += 1;
+            }
+            t[i] = c;
+            i += 1;
         }
-        let compression_len = usize::try_from(u32_at(body + 28)?).ok()?;
-        let stored = u64_at(body.checked_add(32)?.checked_add(compression_len)?)?;
-        (compression_len == 0 && uncompressed != stored).then_some((uncompressed, stored))
+        t
     };
-    let mut at = MAGIC_LEN;
-    while let (Some(&op), Some(len)) = (buf.get(at), u64_at(at + 1)) {
-        let body = at + 9;
-        // Checked before the framing: the reader starts decompressing a chunk (and reserving its
-        // claimed size) before it knows whether the record is complete.
-        if op == OP_CHUNK
-            && let Some((claimed, stored)) = chunk_claim(body)
-        {
-            return Some((at, claimed, stored));
-        }
-        let end = usize::try_from(len).ok().and_then(|l| body.checked_add(l))?;
-        if end > buf.len() || op == OP_FOOTER || op == OP_DATA_END {
-            return None;
-        }
-        at = end;
+    let mut c = !0u32;
+    for &b in bytes {
+        c = TABLE[usize::from((c as u8) ^ b)] ^ (c >> 8);
     }
-    None
+    !c
+}
+
+/// A schema as the scan links it to channels.
+#[derive(Debug, Clone, PartialEq)]
+struct ScanSchema {
+    name: String,
+    encoding: String,
+    data: std::sync::Arc<[u8]>,
+}
+
+/// A channel as the scan links it to messages.
+#[derive(Debug, Clone, PartialEq)]
+struct ScanChannel {
+    topic: String,
+    message_encoding: String,
+    schema: Option<std::sync::Arc<ScanSchema>>,
+}
+
+/// What a scan of the record framing found besides the messages.
+#[derive(Debug, Default)]
+struct Scan {
+    profile: Option<String>,
+    library: Option<String>,
+    messages_read: u64,
+    chunk_compressions: BTreeMap<String, u64>,
+    /// Set when a footer was reached: whether the file has a summary section, and the
+    /// message count of its statistics record when it has one.
+    summary_message_count: Option<Option<u64>>,
+    damage: Option<LogError>,
+}
+
+/// The scanner: walks the top-level records itself with every length checked against the
+/// bytes there are, and opens each chunk with mcap's sans-io reader limited to the chunk's own
+/// uncompressed size (so no corrupt length can make it reserve more than that).
+struct Scanner<'a, F> {
+    buf: &'a [u8],
+    path: &'a Path,
+    schemas: BTreeMap<u16, std::sync::Arc<ScanSchema>>,
+    channels: BTreeMap<u16, ScanChannel>,
+    scan: Scan,
+    on_message: F,
+}
+
+impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
+    fn damaged(&self, offset: usize, what: impl Into<String>) -> LogError {
+        LogError::Damaged {
+            path: self.path.to_owned(),
+            offset: offset as u64,
+            messages_read: self.scan.messages_read,
+            what: what.into(),
+        }
+    }
+
+    /// One record's body (schema, channel or message; others are skipped). `offset` names the
+    /// record (or its chunk) in errors.
+    fn record(&mut self, opcode: u8, body: &[u8], offset: usize) -> Result<(), LogError> {
+        if !matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+            return Ok(());
+        }
+        let rec = mcap::parse_record(opcode, body)
+            .map_err(|e| self.damaged(offset, format!("record 0x{opcode:02x}: {e}")))?;
+        match rec {
+            mcap::records::Record::Schema { header, data } => {
+                if header.id == 0 {
+                    return Err(self.damaged(offset, "schema with the reserved id 0"));
+                }
+                let s = ScanSchema { name: header.name, encoding: header.encoding, data: data.as_ref().into() };
+                match self.schemas.get(&header.id) {
+                    Some(old) if **old != s => {
+                        return Err(self.damaged(offset, format!("schema {} redefined differently", header.id)));
+                    }
+                    Some(_) => {}
+                    None => {
+                        self.schemas.insert(header.id, std::sync::Arc::new(s));
+                    }
+                }
+            }
+            mcap::records::Record::Channel(c) => {
+                let schema =
+                    match c.schema_id {
+                        0 => None,
+                        id => Some(self.schemas.get(&id).cloned().ok_or_else(|| {
+                            self.damaged(offset, format!("channel {} names unknown schema {id}", c.id))
+                        })?),
+                    };
+                let ch = ScanChannel { topic: c.topic, message_encoding: c.message_encoding, schema };
+                match self.channels.get(&c.id) {
+                    Some(old) if *old != ch => {
+                        return Err(self.damaged(offset, format!("channel {} redefined differently", c.id)));
+                    }
+                    Some(_) => {}
+                    None => {
+                        self.channels.insert(c.id, ch);
+                    }
+                }
+            }
+            mcap::records::Record::Message { header, data } => {
+                let Some(ch) = self.channels.get(&header.channel_id) else {
+                    return Err(self.damaged(offset, format!("message on unknown channel {}", header.channel_id)));
+                };
+                (self.on_message)(header.channel_id, ch, header.log_time, &data);
+                self.scan.messages_read += 1;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// One chunk record (`record` is the whole record, opcode and length included).
+    fn chunk(&mut self, record: &[u8], body: &[u8], offset: usize) -> Result<(), LogError> {
+        let (uncompressed_size, compression, stored) = match mcap::parse_record(op::CHUNK, body) {
+            Ok(mcap::records::Record::Chunk { header, data }) => {
+                (header.uncompressed_size, header.compression, data.len() as u64)
+            }
+            Ok(_) => return Err(self.damaged(offset, "chunk record did not parse as a chunk")),
+            Err(e) => return Err(self.damaged(offset, format!("chunk header: {e}"))),
+        };
+        if uncompressed_size > MAX_CHUNK_UNCOMPRESSED || (compression.is_empty() && uncompressed_size != stored) {
+            return Err(LogError::ImplausibleChunk {
+                path: self.path.to_owned(),
+                offset,
+                uncompressed_size,
+                stored_size: stored,
+                messages_read: self.scan.messages_read,
+            });
+        }
+        let limit = usize::try_from(uncompressed_size.max(stored)).unwrap_or(usize::MAX);
+        let mut reader = mcap::sans_io::LinearReader::new_with_options(
+            mcap::sans_io::LinearReaderOptions::default()
+                .with_skip_start_magic(true)
+                .with_skip_end_magic(true)
+                .with_prevalidate_chunk_crcs(true)
+                .with_record_length_limit(limit),
+        );
+        let mut rest = record;
+        let mut records = Vec::new();
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::LinearReadEvent::ReadRequest(n)) => {
+                    let (now, later) = rest.split_at(n.min(rest.len()));
+                    reader.insert(now.len()).copy_from_slice(now);
+                    reader.notify_read(now.len());
+                    rest = later;
+                }
+                Ok(mcap::sans_io::LinearReadEvent::Record { data, opcode }) => records.push((opcode, data.to_vec())),
+                Err(e) => {
+                    // Records before the damage are kept (the chunk CRC, when set, was checked
+                    // before any of them came out).
+                    for (opcode, data) in std::mem::take(&mut records) {
+                        self.record(opcode, &data, offset)?;
+                    }
+                    return Err(self.damaged(offset, format!("chunk: {e}")));
+                }
+            }
+            for (opcode, data) in std::mem::take(&mut records) {
+                self.record(opcode, &data, offset)?;
+            }
+        }
+        *self.scan.chunk_compressions.entry(compression).or_insert(0) += 1;
+        Ok(())
+    }
+
+    fn run(mut self) -> Scan {
+        if let Err(e) = self.walk() {
+            self.scan.damage = Some(e);
+        }
+        self.scan
+    }
+
+    fn walk(&mut self) -> Result<(), LogError> {
+        let buf = self.buf;
+        let magic = mcap::MAGIC;
+        if !buf.starts_with(magic) {
+            return Err(self.damaged(0, "no MCAP magic at the start (not an MCAP file)"));
+        }
+        let mut at = magic.len();
+        let mut in_summary = false;
+        let mut first = true;
+        let mut statistics = None;
+        loop {
+            let unfinished = |s: &Self| LogError::Unfinished {
+                path: s.path.to_owned(),
+                offset: at as u64,
+                messages_read: s.scan.messages_read,
+            };
+            let (Some(&opcode), Some(len)) =
+                (buf.get(at), buf.get(at + 1..at + 9).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes))
+            else {
+                return Err(unfinished(self));
+            };
+            let end = usize::try_from(len).ok().and_then(|l| l.checked_add(at + 9)).filter(|&e| e <= buf.len());
+            let Some(end) = end else {
+                return Err(unfinished(self));
+            };
+            let (record, body) = (&buf[at..end], &buf[at + 9..end]);
+            if first && opcode != op::HEADER {
+                return Err(self.damaged(at, format!("first record is 0x{opcode:02x}, not a header")));
+            }
+            match opcode {
+                op::HEADER if first => match mcap::parse_record(opcode, body) {
+                    Ok(mcap::records::Record::Header(h)) => {
+                        self.scan.profile = Some(h.profile);
+                        self.scan.library = Some(h.library);
+                    }
+                    _ => return Err(self.damaged(at, "header record does not parse")),
+                },
+                op::FOOTER => {
+                    let footer = match mcap::parse_record(opcode, body) {
+                        Ok(mcap::records::Record::Footer(f)) => f,
+                        _ => return Err(self.damaged(at, "footer record does not parse")),
+                    };
+                    if buf.get(end..) != Some(magic) {
+                        return Err(self.damaged(end, "no end magic after the footer"));
+                    }
+                    if footer.summary_crc != 0 {
+                        // From the summary start through the footer's fields before the CRC.
+                        let from = usize::try_from(footer.summary_start).ok().filter(|&f| f > 0 && f <= at);
+                        let calculated = buf.get(from.unwrap_or(at)..end - 4).map(crc32);
+                        if calculated != Some(footer.summary_crc) {
+                            return Err(self.damaged(at, "summary section CRC differs from the footer's"));
+                        }
+                    }
+                    self.scan.summary_message_count = (footer.summary_start != 0).then_some(statistics);
+                    return Ok(());
+                }
+                op::DATA_END => {
+                    // The CRC of everything before this record (0: not computed).
+                    let saved = body.get(..4).and_then(|b| b.try_into().ok()).map_or(0, u32::from_le_bytes);
+                    if saved != 0 {
+                        let calculated = crc32(&buf[..at]);
+                        if calculated != saved {
+                            return Err(self.damaged(
+                                at,
+                                format!("data section CRC {calculated:08x} differs from the saved {saved:08x}"),
+                            ));
+                        }
+                    }
+                    in_summary = true;
+                }
+                op::STATISTICS if in_summary => {
+                    if let Ok(mcap::records::Record::Statistics(s)) = mcap::parse_record(opcode, body) {
+                        statistics = Some(s.message_count);
+                    }
+                }
+                op::CHUNK if !in_summary => self.chunk(record, body, at)?,
+                op::MESSAGE if in_summary => return Err(self.damaged(at, "message in the summary section")),
+                _ => self.record(opcode, body, at)?,
+            }
+            first = false;
+            at = end;
+        }
+    }
+}
+
+/// Scans MCAP bytes, calling `on_message` for every message before the first damage.
+fn scan_bytes(buf: &[u8], path: &Path, on_message: impl FnMut(u16, &ScanChannel, u64, &[u8])) -> Scan {
+    Scanner { buf, path, schemas: BTreeMap::new(), channels: BTreeMap::new(), scan: Scan::default(), on_message }.run()
 }
 
 /// Scans MCAP bytes (`path` names them in errors).
 pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
-    let bad_chunk = implausible_chunk(buf);
-    let buf = bad_chunk.map_or(buf, |(offset, _, _)| buf.get(..offset).unwrap_or(buf));
-    let mut s = LogSummary {
-        path: path.to_owned(),
-        file_bytes: buf.len() as u64,
-        profile: None,
-        library: None,
-        channels: BTreeMap::new(),
-        message_count: 0,
-        start_ns: None,
-        end_ns: None,
-        chunk_compressions: BTreeMap::new(),
-        summary_message_count: None,
-        damage: None,
-    };
-    if let Some(Ok(mcap::records::Record::Header(h))) =
-        mcap::read::LinearReader::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
-            .ok()
-            .and_then(|mut r| r.next())
-    {
-        s.profile = Some(h.profile);
-        s.library = Some(h.library);
-    }
-    // Chunk CRCs are checked before a chunk's records are parsed: a corrupt record length inside
-    // a chunk would otherwise make the mcap reader reserve it (up to exabytes) and abort.
-    let stream = mcap::MessageStream::new_with_options(
-        buf,
-        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
-    );
-    let stream = match stream {
-        Ok(st) => st,
-        Err(cause) => {
-            s.damage = Some(LogError::Mcap { path: path.to_owned(), messages_read: 0, cause });
-            return s;
-        }
-    };
-    for item in stream {
-        let msg = match item {
-            Ok(m) => m,
-            Err(cause) => {
-                s.damage = Some(LogError::Mcap { path: path.to_owned(), messages_read: s.message_count, cause });
-                break;
-            }
-        };
-        let ch = &msg.channel;
-        let entry = s.channels.entry(ch.id).or_insert_with(|| ChannelSummary {
-            id: ch.id,
+    let mut channels: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
+    let (mut start_ns, mut end_ns): (Option<u64>, Option<u64>) = (None, None);
+    let scan = scan_bytes(buf, path, |id, ch, t, data| {
+        let entry = channels.entry(id).or_insert_with(|| ChannelSummary {
+            id,
             topic: ch.topic.clone(),
             message_encoding: ch.message_encoding.clone(),
             schema_name: ch.schema.as_ref().map(|x| x.name.clone()),
@@ -245,36 +466,25 @@ pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
             payload_bytes: 0,
         });
         entry.message_count += 1;
-        entry.payload_bytes += msg.data.len() as u64;
-        let t = msg.log_time;
+        entry.payload_bytes += data.len() as u64;
         entry.first_log_time_ns = Some(entry.first_log_time_ns.map_or(t, |x| x.min(t)));
         entry.last_log_time_ns = Some(entry.last_log_time_ns.map_or(t, |x| x.max(t)));
-        s.start_ns = Some(s.start_ns.map_or(t, |x| x.min(t)));
-        s.end_ns = Some(s.end_ns.map_or(t, |x| x.max(t)));
-        s.message_count += 1;
+        start_ns = Some(start_ns.map_or(t, |x| x.min(t)));
+        end_ns = Some(end_ns.map_or(t, |x| x.max(t)));
+    });
+    LogSummary {
+        path: path.to_owned(),
+        file_bytes: buf.len() as u64,
+        profile: scan.profile,
+        library: scan.library,
+        channels,
+        message_count: scan.messages_read,
+        start_ns,
+        end_ns,
+        chunk_compressions: scan.chunk_compressions,
+        summary_message_count: scan.summary_message_count,
+        damage: scan.damage,
     }
-    if let Some((offset, uncompressed_size, stored_size)) = bad_chunk {
-        s.damage = Some(LogError::ImplausibleChunk {
-            path: path.to_owned(),
-            offset,
-            uncompressed_size,
-            stored_size,
-            messages_read: s.message_count,
-        });
-    }
-    if s.damage.is_none() && (buf.len() < 2 * mcap::MAGIC.len() || !buf.ends_with(mcap::MAGIC)) {
-        s.damage = Some(LogError::Unfinished { path: path.to_owned(), messages_read: s.message_count });
-    }
-    // The summary section is only a cross-check: a scan that hit damage does not consult it.
-    if s.damage.is_none()
-        && let Ok(Some(summary)) = mcap::Summary::read(buf)
-    {
-        s.summary_message_count = Some(summary.stats.as_ref().map(|st| st.message_count));
-        for ci in &summary.chunk_indexes {
-            *s.chunk_compressions.entry(ci.compression.clone()).or_insert(0) += 1;
-        }
-    }
-    s
 }
 
 impl std::fmt::Display for LogSummary {
@@ -433,6 +643,20 @@ impl LogWriter {
         self.write(id, log_time_ns, &crate::wire::encode(msg))
     }
 
+    /// Writes an attachment (a whole file: a scene graph, a mesh) recorded at `log_time_ns`,
+    /// which is also its create time so that the same input gives the same bytes. Finishes the
+    /// open chunk first.
+    pub fn attach(&mut self, name: &str, media_type: &str, log_time_ns: u64, bytes: &[u8]) -> Result<(), LogError> {
+        let attachment = mcap::Attachment {
+            log_time: log_time_ns,
+            create_time: log_time_ns,
+            name: name.to_owned(),
+            media_type: media_type.to_owned(),
+            data: std::borrow::Cow::Borrowed(bytes),
+        };
+        self.writer.attach(&attachment).map_err(|e| self.err(e))
+    }
+
     /// Finishes the open chunk and pushes it to the file (what a crash after this keeps).
     pub fn flush(&mut self) -> Result<(), LogError> {
         self.writer.flush().map_err(|e| self.err(e))
@@ -468,40 +692,34 @@ pub struct LogMessage {
     pub data: Vec<u8>,
 }
 
-/// Reads all messages of a log in file order. Damage stops the read with an error that says
-/// how many messages came before it.
+/// Reads all messages of a log in file order. Damage (an unfinished file included) stops the
+/// read with an error that says where and how many messages came before it.
 pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
     let buf = read_file(path)?;
-    if let Some((offset, uncompressed_size, stored_size)) = implausible_chunk(&buf) {
-        let before = buf.get(..offset).unwrap_or(&[]);
-        let messages_read = mcap::MessageStream::new_with_options(before, mcap::read::Options::IgnoreEndMagic.into())
-            .map_or(0, |st| st.take_while(Result::is_ok).count() as u64);
-        return Err(LogError::ImplausibleChunk {
-            path: path.to_owned(),
-            offset,
-            uncompressed_size,
-            stored_size,
-            messages_read,
-        });
-    }
     let mut out = Vec::new();
-    let mut schemas: BTreeMap<u16, std::sync::Arc<[u8]>> = BTreeMap::new();
-    let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::ValidateChunkCrcs.into())
-        .map_err(|cause| LogError::Mcap { path: path.to_owned(), messages_read: 0, cause })?;
-    for item in stream {
-        let m =
-            item.map_err(|cause| LogError::Mcap { path: path.to_owned(), messages_read: out.len() as u64, cause })?;
-        let schema = m.channel.schema.as_ref();
-        let schema_data = schema.map(|s| schemas.entry(s.id).or_insert_with(|| s.data.as_ref().into()).clone());
+    let scan = scan_bytes(&buf, path, |_, ch, t, data| {
+        let schema = ch.schema.as_ref();
         out.push(LogMessage {
-            topic: m.channel.topic.clone(),
+            topic: ch.topic.clone(),
             schema_name: schema.map(|s| s.name.clone()),
             schema_encoding: schema.map(|s| s.encoding.clone()),
-            schema_data,
-            message_encoding: m.channel.message_encoding.clone(),
-            log_time_ns: m.log_time,
-            data: m.data.into_owned(),
+            schema_data: schema.map(|s| s.data.clone()),
+            message_encoding: ch.message_encoding.clone(),
+            log_time_ns: t,
+            data: data.to_vec(),
         });
+    });
+    match scan.damage {
+        Some(e) => Err(e),
+        None => Ok(out),
     }
-    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn crc32_check_value() {
+        assert_eq!(super::crc32(b"123456789"), 0xcbf4_3926);
+        assert_eq!(super::crc32(b""), 0);
+    }
 }

@@ -498,15 +498,11 @@ proptest::proptest! {
         proptest::prop_assert!(s.damage.is_some());
     }
 
-    /// KNOWN DEFECT, open: a real log with random bytes overwritten. mcap 0.26's
-    /// `read::LinearReader` reserves a corrupt record length found inside a chunk before checking
-    /// it (it sets no `record_length_limit`) and the allocation aborts the process: found by this
-    /// test, about 1 run in 3 at 64 cases. Corrupt chunk-header sizes are caught by
-    /// `log::implausible_chunk` (see the regression test below); the inner-record case needs a
-    /// reader of our own on mcap's sans-io `LinearReader` with a record length limit. Run with
-    /// `cargo test -p chiro-runtime --test runtime -- --ignored`.
+    /// A real log with random bytes overwritten anywhere: never a panic or an abort. mcap 0.26's
+    /// `MessageStream` reserved a corrupt record length found inside a chunk (it sets no record
+    /// length limit) and the process aborted; the scan now opens chunks with a limit. Every
+    /// message kept is one that was written, and fewer than all means damage was reported.
     #[test]
-    #[ignore = "known defect: mcap 0.26 aborts on a corrupt record length inside a chunk"]
     fn mcap_summary_of_corrupted_log(
         at in 0usize..4000,
         junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 1..16),
@@ -517,7 +513,9 @@ proptest::proptest! {
         for (i, b) in junk.iter().enumerate() {
             if let Some(x) = good.get_mut(at + i) { *x ^= b | 1; }
         }
-        let _ = log::summarize_bytes(&good, p);
+        let s = log::summarize_bytes(&good, p);
+        proptest::prop_assert!(s.message_count <= 100);
+        if s.message_count < 100 { proptest::prop_assert!(s.damage.is_some()); }
     }
 }
 
