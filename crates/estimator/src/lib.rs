@@ -14,9 +14,15 @@
 //! - [`preintegration`]: on-manifold IMU preintegration (Forster et al.) with covariance,
 //!   bias Jacobians, first-order bias correction, re-integration, and the IMU factor's
 //!   residual with analytic Jacobians.
+//! - [`window`]: the tightly coupled sliding-window factor graph (Eq. 1 states: orientation,
+//!   velocity, position, biases per keyframe; receiver clock bias and drift per GNSS epoch; the
+//!   odometry-to-world yaw ψ): IMU, bias-walk, pseudorange, Doppler, clock-walk, position and
+//!   prior factors with analytic Jacobians, Huber/Cauchy kernels and outlier rejection,
+//!   Levenberg–Marquardt on faer's sparse Cholesky, and Schur-complement marginalization of
+//!   the oldest keyframe into the prior of Eq. 2.
 //!
-//! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, the
-//! sliding-window factor graph (GNSS factors, marginalization), visual factors.
+//! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, visual
+//! factors (the window's [`window::Factor`] trait is where they drop in), carrier phase.
 //!
 //! ```
 //! use chiro_estimator::so3;
@@ -42,6 +48,7 @@
 pub mod gnss;
 pub mod preintegration;
 pub mod so3;
+pub mod window;
 
 /// What can go wrong in estimation.
 #[derive(Debug, thiserror::Error)]

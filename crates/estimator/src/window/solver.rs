@@ -1,0 +1,352 @@
+//! Levenberg–Marquardt on the sparse normal equations (faer sparse Cholesky), with robust
+//! kernels applied by iteratively reweighted least squares (√ρ′ scaling), and a dense
+//! Cholesky path for comparison.
+
+use std::collections::HashMap;
+
+use faer::Side;
+use faer::linalg::solvers::Solve;
+use faer::sparse::{SparseColMat, Triplet};
+use nalgebra::{DMatrix, DVector};
+
+use super::WindowError;
+use super::factors::{Factor, FactorKind, Linearization};
+use super::values::{Values, VarId, Variable};
+
+/// The window's factor graph: variables and factors (removed factors leave holes).
+#[derive(Debug, Default)]
+pub struct Graph {
+    /// The current estimate.
+    pub values: Values,
+    factors: Vec<Option<Box<dyn Factor>>>,
+}
+
+/// Index of a factor in a [`Graph`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct FactorId(pub usize);
+
+impl Graph {
+    /// An empty graph.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Adds a factor.
+    pub fn add(&mut self, f: Box<dyn Factor>) -> FactorId {
+        self.factors.push(Some(f));
+        FactorId(self.factors.len() - 1)
+    }
+    /// Removes a factor.
+    pub fn remove(&mut self, id: FactorId) -> Option<Box<dyn Factor>> {
+        self.factors.get_mut(id.0).and_then(Option::take)
+    }
+    /// The factor `id`.
+    pub fn factor(&self, id: FactorId) -> Option<&dyn Factor> {
+        self.factors.get(id.0).and_then(|f| f.as_deref())
+    }
+    /// All present factors with their ids.
+    pub fn factors(&self) -> impl Iterator<Item = (FactorId, &dyn Factor)> + '_ {
+        self.factors.iter().enumerate().filter_map(|(i, f)| f.as_deref().map(|f| (FactorId(i), f)))
+    }
+    /// Number of present factors.
+    pub fn num_factors(&self) -> usize {
+        self.factors.iter().filter(|f| f.is_some()).count()
+    }
+    /// Ids of the factors that touch `var`.
+    pub fn factors_of(&self, var: VarId) -> Vec<FactorId> {
+        self.factors().filter(|(_, f)| f.keys().contains(&var)).map(|(id, _)| id).collect()
+    }
+    /// ½ Σ ρ(‖r‖²) over all factors.
+    pub fn cost(&self) -> Result<f64, WindowError> {
+        let mut c = 0.0;
+        for (_, f) in self.factors() {
+            let l = f.linearize(&self.values)?;
+            c += 0.5 * f.kernel().evaluate(l.residual.norm_squared()).0;
+        }
+        Ok(c)
+    }
+    /// The squared whitened residual norm of each factor of `kind`.
+    pub fn chi2_of(&self, kind: FactorKind) -> Result<Vec<(FactorId, f64)>, WindowError> {
+        let mut v = Vec::new();
+        for (id, f) in self.factors().filter(|(_, f)| f.kind() == kind) {
+            v.push((id, f.linearize(&self.values)?.residual.norm_squared()));
+        }
+        Ok(v)
+    }
+    fn update_factors(&mut self) {
+        let values = &self.values;
+        for f in self.factors.iter_mut().flatten() {
+            f.update(values);
+        }
+    }
+}
+
+/// How the normal equations are solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LinearSolver {
+    /// faer sparse Cholesky (supernodal/simplicial as faer chooses).
+    #[default]
+    SparseCholesky,
+    /// nalgebra dense Cholesky (the baseline).
+    DenseCholesky,
+}
+
+/// Levenberg–Marquardt settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverConfig {
+    /// Most iterations (accepted or not).
+    pub max_iterations: usize,
+    /// Initial damping λ (relative to diag(H)).
+    pub initial_lambda: f64,
+    /// Stop when the relative cost decrease falls below this.
+    pub relative_tolerance: f64,
+    /// Stop when the cost decrease falls below this.
+    pub absolute_tolerance: f64,
+    /// Stop when the step norm falls below this.
+    pub step_tolerance: f64,
+    /// The linear solver.
+    pub linear_solver: LinearSolver,
+}
+
+impl Default for SolverConfig {
+    fn default() -> Self {
+        SolverConfig {
+            max_iterations: 50,
+            initial_lambda: 1e-4,
+            relative_tolerance: 1e-9,
+            absolute_tolerance: 1e-12,
+            step_tolerance: 1e-10,
+            linear_solver: LinearSolver::SparseCholesky,
+        }
+    }
+}
+
+/// What a solve did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolveReport {
+    /// Cost before.
+    pub initial_cost: f64,
+    /// Cost after.
+    pub final_cost: f64,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Tangent dimension of the system.
+    pub dimension: usize,
+}
+
+/// Column offsets of the variables that factors touch.
+#[derive(Debug, Clone, Default)]
+pub struct Ordering {
+    /// (variable, offset, dim) in column order.
+    pub blocks: Vec<(VarId, usize, usize)>,
+    index: HashMap<VarId, usize>,
+    /// Total dimension.
+    pub dim: usize,
+}
+
+impl Ordering {
+    /// Every variable touched by a factor of `graph`, in id order; `first` variables come first.
+    pub fn new(graph: &Graph, first: &[VarId]) -> Result<Self, WindowError> {
+        let mut ids: Vec<VarId> = graph.factors().flat_map(|(_, f)| f.keys().iter().copied()).collect();
+        ids.sort();
+        ids.dedup();
+        ids.retain(|id| !first.contains(id));
+        let mut o = Ordering::default();
+        for id in first.iter().chain(ids.iter()) {
+            let v = graph.values.get(*id).ok_or(WindowError::MissingVariable { id: id.0, what: "ordering" })?;
+            o.index.insert(*id, o.blocks.len());
+            o.blocks.push((*id, o.dim, v.dim()));
+            o.dim += v.dim();
+        }
+        Ok(o)
+    }
+    /// Offset and dim of `id`.
+    pub fn block(&self, id: VarId) -> Option<(usize, usize)> {
+        self.index.get(&id).and_then(|&k| self.blocks.get(k)).map(|(_, o, d)| (*o, *d))
+    }
+}
+
+/// A robustly reweighted linearization: `√ρ′·r`, `√ρ′·J`, and ρ.
+fn reweighted(f: &dyn Factor, values: &Values) -> Result<(Linearization, f64), WindowError> {
+    let mut l = f.linearize(values)?;
+    let (rho, drho) = f.kernel().evaluate(l.residual.norm_squared());
+    if drho != 1.0 {
+        let s = drho.max(0.0).sqrt();
+        l.residual *= s;
+        for j in &mut l.jacobians {
+            *j *= s;
+        }
+    }
+    Ok((l, rho))
+}
+
+/// Accumulates `JᵀJ` and `Jᵀr` of every factor; calls `put(row, col, value)` for the lower
+/// triangle (row ≥ col) and returns (g, cost).
+fn accumulate(
+    graph: &Graph,
+    ordering: &Ordering,
+    mut put: impl FnMut(usize, usize, f64),
+) -> Result<(DVector<f64>, f64), WindowError> {
+    let mut g = DVector::<f64>::zeros(ordering.dim);
+    let mut cost = 0.0;
+    for (_, f) in graph.factors() {
+        let (l, rho) = reweighted(f, &graph.values)?;
+        cost += 0.5 * rho;
+        let blocks: Vec<Option<(usize, usize)>> = f.keys().iter().map(|k| ordering.block(*k)).collect();
+        for (a, ja) in l.jacobians.iter().enumerate() {
+            let Some(Some((oa, _))) = blocks.get(a) else { continue };
+            let jta_r = ja.transpose() * &l.residual;
+            let mut seg = g.rows_mut(*oa, jta_r.len());
+            seg += &jta_r;
+            for (b, jb) in l.jacobians.iter().enumerate() {
+                let Some(Some((ob, _))) = blocks.get(b) else { continue };
+                if ob > oa {
+                    continue;
+                }
+                let h = ja.transpose() * jb;
+                for c in 0..h.ncols() {
+                    for r in 0..h.nrows() {
+                        let (row, col) = (oa + r, ob + c);
+                        if row >= col && h[(r, c)] != 0.0 {
+                            put(row, col, h[(r, c)]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok((g, cost))
+}
+
+/// The dense normal equations `H δ = −g` of `graph` in `ordering` and the cost.
+pub fn normal_equations(graph: &Graph, ordering: &Ordering) -> Result<(DMatrix<f64>, DVector<f64>, f64), WindowError> {
+    let n = ordering.dim;
+    let mut h = DMatrix::<f64>::zeros(n, n);
+    let (g, cost) = accumulate(graph, ordering, |r, c, v| h[(r, c)] += v)?;
+    for c in 0..n {
+        for r in (c + 1)..n {
+            h[(c, r)] = h[(r, c)];
+        }
+    }
+    Ok((h, g, cost))
+}
+
+/// Solves `(H + λ·diag(H)) δ = −g` once, sparse or dense.
+fn damped_step(
+    graph: &Graph,
+    ordering: &Ordering,
+    lambda: f64,
+    solver: LinearSolver,
+) -> Result<(DVector<f64>, f64), WindowError> {
+    let n = ordering.dim;
+    // Predicted decrease of the quadratic model: ½(−gᵀδ + λ δᵀDδ).
+    let predicted = |delta: &DVector<f64>, g: &DVector<f64>, d: &[f64]| {
+        let dd: f64 = delta.iter().zip(d).map(|(x, di)| x * x * lambda * di.clamp(1e-6, 1e32)).sum();
+        0.5 * (dd - g.dot(delta))
+    };
+    match solver {
+        LinearSolver::DenseCholesky => {
+            let (mut h, g, _) = normal_equations(graph, ordering)?;
+            let d: Vec<f64> = (0..n).map(|k| h[(k, k)]).collect();
+            for k in 0..n {
+                h[(k, k)] += lambda * d[k].clamp(1e-6, 1e32) + 1e-12;
+            }
+            let chol = h.cholesky().ok_or(WindowError::Singular)?;
+            let delta = chol.solve(&(-&g));
+            let p = predicted(&delta, &g, &d);
+            Ok((delta, p))
+        }
+        LinearSolver::SparseCholesky => {
+            let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::with_capacity(64 * n);
+            let mut diag = vec![0.0; n];
+            let (g, _) = accumulate(graph, ordering, |r, c, v| {
+                if r == c {
+                    diag[r] += v;
+                } else {
+                    triplets.push(Triplet::new(r, c, v));
+                }
+            })?;
+            for (k, d) in diag.iter().enumerate() {
+                triplets.push(Triplet::new(k, k, d + lambda * d.clamp(1e-6, 1e32) + 1e-12));
+            }
+            let h = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
+                .map_err(|_| WindowError::Singular)?;
+            let llt = h.sp_cholesky(Side::Lower).map_err(|_| WindowError::Singular)?;
+            let mut rhs = faer::Mat::<f64>::from_fn(n, 1, |r, _| -g[r]);
+            llt.solve_in_place(rhs.as_mut());
+            let delta = DVector::from_fn(n, |r, _| rhs[(r, 0)]);
+            let p = predicted(&delta, &g, &diag);
+            Ok((delta, p))
+        }
+    }
+}
+
+/// `values ⊞ δ` for the variables in `ordering`.
+pub fn retract_all(values: &Values, ordering: &Ordering, delta: &DVector<f64>) -> Result<Values, WindowError> {
+    let mut out = values.clone();
+    for (id, off, dim) in &ordering.blocks {
+        let v = values.get(*id).ok_or(WindowError::MissingVariable { id: id.0, what: "retract" })?;
+        let moved: Variable = v.retract(delta.rows(*off, *dim).as_slice());
+        out.set(*id, moved);
+    }
+    Ok(out)
+}
+
+/// Levenberg–Marquardt until convergence; the estimate in `graph.values` is updated in place.
+pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, WindowError> {
+    graph.update_factors();
+    let ordering = Ordering::new(graph, &[])?;
+    let initial_cost = graph.cost()?;
+    let mut cost = initial_cost;
+    let mut lambda = config.initial_lambda;
+    let mut nu = 2.0;
+    let mut iterations = 0;
+    while iterations < config.max_iterations {
+        iterations += 1;
+        let (delta, predicted) = match damped_step(graph, &ordering, lambda, config.linear_solver) {
+            Ok(s) => s,
+            Err(WindowError::Singular) if lambda < 1e8 => {
+                lambda = (lambda * 10.0).max(1e-6);
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
+        if !delta.iter().all(|d| d.is_finite()) {
+            lambda = (lambda * 10.0).max(1e-6);
+            continue;
+        }
+        if delta.norm() < config.step_tolerance {
+            break;
+        }
+        let trial = retract_all(&graph.values, &ordering, &delta)?;
+        let old = std::mem::replace(&mut graph.values, trial);
+        let new_cost = graph.cost()?;
+        let actual = cost - new_cost;
+        let rho = if predicted > 0.0 { actual / predicted } else { -1.0 };
+        if new_cost.is_finite() && actual >= 0.0 && rho > 0.0 {
+            // Nielsen's update: shrink λ by up to 3× when the model predicted well.
+            lambda *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+            lambda = lambda.max(1e-15);
+            nu = 2.0;
+            graph.update_factors();
+            cost = graph.cost()?;
+            if actual <= config.relative_tolerance * cost || actual <= config.absolute_tolerance {
+                break;
+            }
+        } else {
+            graph.values = old;
+            lambda = (lambda * nu).max(1e-9);
+            nu *= 2.0;
+            if lambda > 1e12 {
+                break;
+            }
+        }
+    }
+    Ok(SolveReport { initial_cost, final_cost: cost, iterations, dimension: ordering.dim })
+}
+
+/// The covariance of the variables in `ordering` at the current estimate (dense inverse of
+/// the undamped normal matrix).
+pub fn covariance(graph: &Graph, ordering: &Ordering) -> Result<DMatrix<f64>, WindowError> {
+    let (h, _, _) = normal_equations(graph, ordering)?;
+    h.cholesky().ok_or(WindowError::Singular).map(|c| c.inverse())
+}
