@@ -46,6 +46,11 @@ use crate::{Aabb, Attributes, Common, EdgeKind, HsgError, LayerId, NodeId, RoomK
 pub struct BuilderConfig {
     /// A floor surface needs at least this area of floor voxels, m² (2).
     pub min_floor_area_m2: f64,
+    /// A floor surface with less area still counts, down to this, m², when it tops a slab whose
+    /// underside is seen as a ceiling of `min_floor_area_m2` just below it (0.25).
+    pub min_slab_floor_area_m2: f64,
+    /// The thickest slab between a ceiling and the floor above it, m (0.6).
+    pub max_slab_m: f64,
     /// Floor peaks closer than this merge into one surface, m (0.35).
     pub floor_merge_m: f64,
     /// Stories are at least this tall; a floor peak closer to the one below is ignored, m (1.8).
@@ -56,6 +61,9 @@ pub struct BuilderConfig {
     pub band_high_m: f64,
     /// ESDF value a cell needs to seed a room, m (0.6: doors up to 1.2 m wide separate rooms).
     pub room_clearance_m: f64,
+    /// Free-space regions sharing a boundary at least this long merge into one room, m (2:
+    /// twice a door).
+    pub room_merge_contact_m: f64,
     /// Rooms smaller than this are dropped, m² (1).
     pub min_room_area_m2: f64,
     /// A room longer than this times its width is a corridor (3).
@@ -70,19 +78,28 @@ pub struct BuilderConfig {
     pub entity_match_m: f64,
     /// Time-varying clusters with fewer voxels are ignored (5).
     pub min_dynamic_voxels: usize,
-    /// A time-varying cluster continues a track whose last position is this close, m (1.5).
+    /// A time-varying cluster continues a track whose last position is this close, m (1.5),
+    /// plus `max_speed_mps` times the time since the track's last sample.
     pub track_match_m: f64,
+    /// Fastest a person, animal or agent moves, m/s (2).
+    pub max_speed_mps: f64,
+    /// Time-varying voxels last seen longer than this before the update are where a person was,
+    /// not where it is: they are ignored, s (1).
+    pub dynamic_window_s: f64,
 }
 
 impl Default for BuilderConfig {
     fn default() -> Self {
         BuilderConfig {
             min_floor_area_m2: 2.0,
+            min_slab_floor_area_m2: 0.25,
+            max_slab_m: 0.6,
             floor_merge_m: 0.35,
             min_story_height_m: 1.8,
             band_low_m: 0.3,
             band_high_m: 1.8,
             room_clearance_m: 0.6,
+            room_merge_contact_m: 2.0,
             min_room_area_m2: 1.0,
             corridor_aspect: 3.0,
             wall_reach_m: 0.45,
@@ -91,6 +108,8 @@ impl Default for BuilderConfig {
             entity_match_m: 0.5,
             min_dynamic_voxels: 5,
             track_match_m: 1.5,
+            max_speed_mps: 2.0,
+            dynamic_window_s: 1.0,
         }
     }
 }
@@ -100,15 +119,20 @@ impl BuilderConfig {
     pub fn validate(&self) -> Result<(), HsgError> {
         let pos = [
             ("min_floor_area_m2", self.min_floor_area_m2),
+            ("min_slab_floor_area_m2", self.min_slab_floor_area_m2),
+            ("max_slab_m", self.max_slab_m),
             ("floor_merge_m", self.floor_merge_m),
             ("min_story_height_m", self.min_story_height_m),
             ("band_high_m", self.band_high_m),
             ("room_clearance_m", self.room_clearance_m),
+            ("room_merge_contact_m", self.room_merge_contact_m),
             ("min_room_area_m2", self.min_room_area_m2),
             ("corridor_aspect", self.corridor_aspect),
             ("wall_reach_m", self.wall_reach_m),
             ("entity_match_m", self.entity_match_m),
             ("track_match_m", self.track_match_m),
+            ("max_speed_mps", self.max_speed_mps),
+            ("dynamic_window_s", self.dynamic_window_s),
         ];
         for (field, v) in pos {
             if !(v > 0.0 && v.is_finite()) {
@@ -172,6 +196,9 @@ pub struct Builder {
     entity_voxels: HashMap<Voxel, NodeId>,
     entity_meta: BTreeMap<NodeId, (Role, u16, Point3<f64>)>,
     tracked: BTreeMap<NodeId, Role>,
+    stairs: BTreeMap<NodeId, Aabb>,
+    last_rooms: Vec<(FoundStory, StoryRooms)>,
+    voxel_size_m: f64,
 }
 
 /// A story as found in one update.
@@ -196,12 +223,29 @@ impl Builder {
             entity_voxels: HashMap::new(),
             entity_meta: BTreeMap::new(),
             tracked: BTreeMap::new(),
+            stairs: BTreeMap::new(),
+            last_rooms: Vec::new(),
+            voxel_size_m: 0.0,
         })
     }
 
     /// The configuration.
     pub fn config(&self) -> &BuilderConfig {
         &self.cfg
+    }
+
+    /// The room whose free-space cells hold a point, as labelled by the last update (finer
+    /// than [`SceneGraph::room_of_point`], which only knows the rooms' bounding boxes).
+    pub fn room_containing(&self, p: &Point3<f64>) -> Option<NodeId> {
+        let s = self.voxel_size_m;
+        let v = crate::volume::voxel_containing(p, s)?;
+        let k = self.last_rooms.iter().rposition(|(st, _)| v[2] >= st.floor_vz.0)?;
+        self.last_rooms.get(k)?.1.cells.get(&[v[0], v[1]]).copied()
+    }
+
+    /// A room's free-space cells `(x, y)` (voxel columns at the last update's voxel size).
+    pub fn room_cells(&self, room: NodeId) -> Option<&[[i32; 2]]> {
+        self.room_cells.get(&room).map(|(_, c)| c.as_slice())
     }
 
     /// Brings the graph up to date with the volume, as seen at `now`.
@@ -216,6 +260,7 @@ impl Builder {
         if !(s > 0.0 && s.is_finite()) {
             return Err(HsgError::NonFinite { what: "voxel size" });
         }
+        self.voxel_size_m = s;
         let mut occupied = Vec::new();
         volume.occupied(&mut |o| occupied.push(o));
         occupied.sort_by_key(|o| o.voxel);
@@ -272,6 +317,9 @@ impl Builder {
             }
         }
 
+        // ---- stairs ----
+        self.build_stairs(graph, &occupied, &found, &story_ids, &story_rooms, s, now)?;
+
         // ---- constructions ----
         self.build_constructions(graph, &occupied, &found, &story_rooms, s, now)?;
 
@@ -279,13 +327,14 @@ impl Builder {
         self.build_entities(graph, &occupied, &found, &story_rooms, s, now)?;
 
         // ---- persons, animals, agents ----
-        self.track_dynamic(graph, volume, &found, &story_rooms, s)?;
+        self.track_dynamic(graph, volume, &found, &story_rooms, s, now)?;
+        self.last_rooms = found.into_iter().zip(story_rooms).collect();
 
         let after = graph.pending_changes();
         let changed = |a: &BTreeSet<NodeId>, b: &BTreeSet<NodeId>| a.difference(b).count();
         Ok(UpdateStats {
             stories: story_ids.len(),
-            rooms: all_rooms.len(),
+            rooms: all_rooms.len() + self.stairs.len(),
             constructions: self.constructions.len(),
             entities: self.entity_meta.len(),
             tracked: self.tracked.len(),
@@ -301,22 +350,44 @@ impl Builder {
         s: f64,
         volume: &dyn SemanticVolume,
     ) -> Vec<FoundStory> {
-        let mut hist: BTreeMap<i32, usize> = BTreeMap::new();
-        for o in occupied.iter().filter(|o| o.role == Role::Floor) {
-            *hist.entry(o.voxel[2]).or_default() += 1;
-        }
+        let hist_of = |role: Role| {
+            let mut hist: BTreeMap<i32, usize> = BTreeMap::new();
+            for o in occupied.iter().filter(|o| o.role == role) {
+                *hist.entry(o.voxel[2]).or_default() += 1;
+            }
+            hist
+        };
         let min_count = (self.cfg.min_floor_area_m2 / (s * s)).ceil() as usize;
+        let weak_count = (self.cfg.min_slab_floor_area_m2 / (s * s)).ceil().max(1.0) as usize;
         let merge = (self.cfg.floor_merge_m / s).round().max(1.0) as i32;
-        let mut groups: Vec<(i32, i32)> = Vec::new();
-        for (&z, &n) in &hist {
-            if n < min_count {
-                continue;
+        // Surfaces: runs of heights with at least `weak_count` voxels each, merged across gaps of
+        // up to `merge` voxels, with their total voxel count.
+        let surfaces = |hist: &BTreeMap<i32, usize>| {
+            let mut out: Vec<(i32, i32, usize)> = Vec::new();
+            for (&z, &n) in hist.iter().filter(|(_, n)| **n >= weak_count) {
+                match out.last_mut() {
+                    Some(g) if z - g.1 <= merge => {
+                        g.1 = z;
+                        g.2 += n;
+                    }
+                    _ => out.push((z, z, n)),
+                }
             }
-            match groups.last_mut() {
-                Some(g) if z - g.1 <= merge => g.1 = z,
-                _ => groups.push((z, z)),
-            }
-        }
+            out
+        };
+        let ceilings = surfaces(&hist_of(Role::Ceiling));
+        let slab = (self.cfg.max_slab_m / s).ceil() as i32 + 1;
+        // A floor surface counts with `min_floor_area_m2` of floor voxels, or with less (down to
+        // `min_slab_floor_area_m2`) when it is the top of a slab whose underside is seen as a
+        // ceiling of that area just below it: a flight looking ahead sees the ceiling below an
+        // upper story far better than the floor it flies over.
+        let groups: Vec<(i32, i32)> = surfaces(&hist_of(Role::Floor))
+            .into_iter()
+            .filter(|&(lo, _, n)| {
+                n >= min_count || ceilings.iter().any(|c| c.2 >= min_count && c.1 < lo && lo - c.1 <= slab)
+            })
+            .map(|(lo, hi, _)| (lo, hi))
+            .collect();
         let mut floors: Vec<(i32, i32)> = Vec::new();
         for g in groups {
             let top = f64::from(g.1 + 1) * s;
@@ -473,11 +544,53 @@ impl Builder {
                 }
             }
         }
+        // Regions that share a boundary longer than `room_merge_contact_m` are one room: a door
+        // is narrower, so no wall stands between them (furniture split the seeds).
+        let merge_contacts = (self.cfg.room_merge_contact_m / s).ceil() as usize;
+        let mut contact: BTreeMap<(u32, u32), usize> = BTreeMap::new();
+        for y in min[1]..=max[1] {
+            for x in min[0]..=max[0] {
+                let Some(&a) = label.get(idx(x, y)).filter(|&&l| l != u32::MAX) else { continue };
+                for [dx, dy] in [[1, 0], [0, 1]] {
+                    let (bx, by) = (x + dx, y + dy);
+                    if inside(bx, by)
+                        && let Some(&b) = label.get(idx(bx, by))
+                        && b != u32::MAX
+                        && b != a
+                    {
+                        *contact.entry((a.min(b), a.max(b))).or_default() += 1;
+                    }
+                }
+            }
+        }
+        let mut root: Vec<u32> = (0..n_labels).collect();
+        fn find(root: &mut [u32], mut a: u32) -> u32 {
+            while let Some(&p) = root.get(a as usize) {
+                if p == a {
+                    break;
+                }
+                a = p;
+            }
+            a
+        }
+        for (&(a, b), &n) in &contact {
+            if n >= merge_contacts {
+                let (ra, rb) = (find(&mut root, a), find(&mut root, b));
+                if let Some(slot) = root.get_mut(ra.max(rb) as usize) {
+                    *slot = ra.min(rb);
+                }
+            }
+        }
         let min_cells = (self.cfg.min_room_area_m2 / (s * s)).ceil() as usize;
         let mut rooms: Vec<Vec<[i32; 2]>> = vec![Vec::new(); n_labels as usize];
         for y in min[1]..=max[1] {
             for x in min[0]..=max[0] {
-                if let Some(r) = label.get(idx(x, y)).and_then(|&l| rooms.get_mut(l as usize)) {
+                if let Some(r) = label
+                    .get(idx(x, y))
+                    .filter(|&&l| l != u32::MAX)
+                    .map(|&l| find(&mut root, l))
+                    .and_then(|l| rooms.get_mut(l as usize))
+                {
                     r.push([x, y]);
                 }
             }
@@ -589,7 +702,7 @@ impl Builder {
             let siblings: Vec<NodeId> =
                 graph.vertex(id).map(|v| v.siblings().iter().copied().collect()).unwrap_or_default();
             for o in siblings {
-                if !touching.contains(&(id.min(o), id.max(o))) {
+                if !touching.contains(&(id.min(o), id.max(o))) && !self.stairs.contains_key(&o) {
                     graph.remove_edge(id, o)?;
                 }
             }
@@ -600,6 +713,115 @@ impl Builder {
             }
         }
         Ok(out)
+    }
+
+    /// Staircases: 26-connected clusters of stair voxels that climb from one story's floor to
+    /// within `max_slab_m` + a voxel of the next one's. Each is a [`RoomKind::Stairs`] room, child
+    /// of the lower story, `connected` to the rooms of both stories its footprint touches (the
+    /// stair hall below and the landing above), so that a room path crosses stories through it.
+    /// Matched to earlier staircases by footprint overlap.
+    #[allow(clippy::too_many_arguments)]
+    fn build_stairs(
+        &mut self,
+        graph: &mut SceneGraph,
+        occupied: &[crate::volume::OccupiedVoxel],
+        found: &[FoundStory],
+        story_ids: &[NodeId],
+        story_rooms: &[StoryRooms],
+        s: f64,
+        now: Stamp,
+    ) -> Result<(), HsgError> {
+        let voxels: Vec<Voxel> = occupied.iter().filter(|o| o.role == Role::Stairs).map(|o| o.voxel).collect();
+        // Steps are seen apart (a tread here, a riser there): voxels within a tread's depth join.
+        let link = (self.cfg.floor_merge_m / s).ceil().max(1.0) as i32;
+        let clusters = cluster_within(&voxels, link);
+        let reach = (self.cfg.wall_reach_m / s).ceil().max(1.0) as i32;
+        let mut keep = BTreeSet::new();
+        for c in clusters.iter().filter(|c| c.len() >= self.cfg.min_construction_voxels) {
+            let lo = c.iter().map(|v| v[2]).min().unwrap_or(0);
+            let hi = c.iter().map(|v| v[2]).max().unwrap_or(0);
+            // The story it starts from: the highest whose floor is at or below its lowest step.
+            let Some(k) = found.iter().rposition(|st| f64::from(lo) * s >= st.floor_z_m - 2.0 * s) else { continue };
+            // It starts at that floor (its lowest step within a slab's thickness of it) ...
+            if f64::from(lo) * s > found.get(k).map_or(f64::NEG_INFINITY, |st| st.floor_z_m) + self.cfg.max_slab_m {
+                continue;
+            }
+            let (Some(upper), Some(&story)) = (found.get(k + 1), story_ids.get(k)) else { continue };
+            if f64::from(hi + 1) * s < upper.floor_z_m - self.cfg.max_slab_m - s {
+                continue;
+            }
+            let (bbox, blocks) = bbox_and_blocks(c, s);
+            let existing = self
+                .stairs
+                .iter()
+                .filter(|(id, b)| !keep.contains(*id) && graph.vertex(**id).is_some() && overlap_xy(b, &bbox) > 0.0)
+                .map(|(id, _)| *id)
+                .next();
+            let id = match existing {
+                Some(id) => {
+                    graph.update_vertex(id, |a| {
+                        let cm = a.common_mut();
+                        if cm.bbox != Some(bbox) || cm.mesh_blocks != blocks {
+                            cm.bbox = Some(bbox);
+                            cm.position = bbox.center();
+                            cm.mesh_blocks = blocks.clone();
+                            cm.last_seen = cm.last_seen.max(now);
+                        }
+                    })?;
+                    if graph.parent(id) != Some(story) {
+                        if let Some(p) = graph.parent(id) {
+                            graph.remove_edge(p, id)?;
+                        }
+                        graph.add_parent(story, id, now)?;
+                    }
+                    id
+                }
+                None => {
+                    let mut cm = Common::at(bbox.center()).with_bbox(bbox).with_role(Role::Stairs).seen(now, now);
+                    cm.name = format!("stairs {k}-{}", k + 1);
+                    cm.class = "stairs".to_owned();
+                    cm.mesh_blocks = blocks;
+                    let id = graph.add_vertex(LayerId::ROOMS, Attributes::room(cm, RoomKind::Stairs))?;
+                    graph.add_parent(story, id, now)?;
+                    id
+                }
+            };
+            keep.insert(id);
+            self.stairs.insert(id, bbox);
+            // The rooms of both stories within reach of the footprint.
+            let (x0, y0) = ((bbox.min.x / s).round() as i32 - reach, (bbox.min.y / s).round() as i32 - reach);
+            let (x1, y1) = ((bbox.max.x / s).round() as i32 + reach, (bbox.max.y / s).round() as i32 + reach);
+            let mut want = BTreeSet::new();
+            for sr in [story_rooms.get(k), story_rooms.get(k + 1)].into_iter().flatten() {
+                for y in y0..y1 {
+                    for x in x0..x1 {
+                        if let Some(&r) = sr.cells.get(&[x, y]) {
+                            want.insert(r);
+                        }
+                    }
+                }
+            }
+            let have: Vec<NodeId> =
+                graph.vertex(id).map(|v| v.siblings().iter().copied().collect()).unwrap_or_default();
+            for o in &have {
+                if !want.contains(o) {
+                    graph.remove_edge(id, *o)?;
+                }
+            }
+            for r in want {
+                if graph.edge(id, r).is_none() {
+                    graph.add_relation(id, r, EdgeKind::Connected, None, now)?;
+                }
+            }
+        }
+        let stale: Vec<NodeId> = self.stairs.keys().filter(|id| !keep.contains(id)).copied().collect();
+        for id in stale {
+            self.stairs.remove(&id);
+            if graph.vertex(id).is_some() {
+                graph.remove_vertex(id)?;
+            }
+        }
+        Ok(())
     }
 
     /// The story index a voxel height belongs to (floor voxels to the story they carry).
@@ -873,10 +1095,12 @@ impl Builder {
         found: &[FoundStory],
         story_rooms: &[StoryRooms],
         s: f64,
+        now: Stamp,
     ) -> Result<(), HsgError> {
         let mut dynamic: HashMap<Voxel, (Role, Stamp)> = HashMap::new();
+        let window_ns = (self.cfg.dynamic_window_s * 1e9) as i64;
         volume.dynamic(&mut |d| {
-            if d.role.is_time_varying() {
+            if d.role.is_time_varying() && d.stamp.as_nanos() >= now.as_nanos().saturating_sub(window_ns) {
                 dynamic.insert(d.voxel, (d.role, d.stamp));
             }
         });
@@ -896,11 +1120,16 @@ impl Builder {
                 .filter(|(id, r)| **r == role && !taken.contains(*id))
                 .filter_map(|(id, _)| {
                     let a = graph.attributes(*id)?;
-                    let last =
-                        a.track().and_then(|t| t.samples().last()).map(|x| x.position).unwrap_or(a.common().position);
-                    Some((*id, (last - centroid).norm()))
+                    let (last, at) = a
+                        .track()
+                        .and_then(|t| t.samples().last())
+                        .map(|x| (x.position, x.stamp))
+                        .unwrap_or((a.common().position, a.common().last_seen));
+                    let dt_s = (stamp.as_nanos().saturating_sub(at.as_nanos())).max(0) as f64 * 1e-9;
+                    let gate = self.cfg.track_match_m + self.cfg.max_speed_mps * dt_s;
+                    let d = (last - centroid).norm();
+                    (d < gate).then_some((*id, d))
                 })
-                .filter(|(_, d)| *d < self.cfg.track_match_m)
                 .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
             let id = match best {
                 Some((id, _)) => {
@@ -949,6 +1178,13 @@ impl Builder {
     }
 }
 
+/// Overlap area of two boxes' footprints (x, y), m².
+fn overlap_xy(a: &Aabb, b: &Aabb) -> f64 {
+    let dx = (a.max.x.min(b.max.x) - a.min.x.max(b.min.x)).max(0.0);
+    let dy = (a.max.y.min(b.max.y) - a.min.y.max(b.min.y)).max(0.0);
+    dx * dy
+}
+
 /// The voxels' bounding box (voxel faces) and the blocks that hold them.
 fn bbox_and_blocks(voxels: &[Voxel], s: f64) -> (Aabb, BTreeSet<BlockIndex>) {
     let mut lo = [i32::MAX; 3];
@@ -966,6 +1202,47 @@ fn bbox_and_blocks(voxels: &[Voxel], s: f64) -> (Aabb, BTreeSet<BlockIndex>) {
     }
     let p = |v: [i32; 3]| Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])) * s;
     (Aabb { min: p(lo), max: p(hi.map(|x| x + 1)) }, blocks)
+}
+
+/// Components of voxels linked when within `link` voxels along every axis; each component
+/// sorted, components ordered by their smallest voxel.
+fn cluster_within(voxels: &[Voxel], link: i32) -> Vec<Vec<Voxel>> {
+    let mut sorted = voxels.to_vec();
+    sorted.sort_unstable();
+    sorted.dedup();
+    let index: HashMap<Voxel, usize> = sorted.iter().enumerate().map(|(i, v)| (*v, i)).collect();
+    let mut seen = vec![false; sorted.len()];
+    let mut out = Vec::new();
+    for (i, &start) in sorted.iter().enumerate() {
+        if seen.get(i).copied().unwrap_or(true) {
+            continue;
+        }
+        if let Some(f) = seen.get_mut(i) {
+            *f = true;
+        }
+        let mut comp = vec![start];
+        let mut stack = vec![start];
+        while let Some(v) = stack.pop() {
+            for dz in -link..=link {
+                for dy in -link..=link {
+                    for dx in -link..=link {
+                        let w = [v[0] + dx, v[1] + dy, v[2] + dz];
+                        if let Some(&j) = index.get(&w)
+                            && let Some(f) = seen.get_mut(j)
+                            && !*f
+                        {
+                            *f = true;
+                            comp.push(w);
+                            stack.push(w);
+                        }
+                    }
+                }
+            }
+        }
+        comp.sort_unstable();
+        out.push(comp);
+    }
+    out
 }
 
 /// 26-connected components of sorted voxels where `same` holds between neighbours; each
