@@ -1,7 +1,8 @@
 //! chiro-sim render speed: one camera frame (RGB, depth, labels, instances) by ray casting the
 //! outdoor-to-indoor scene through parry3d's BVH, at 160×120, 320×240 and 640×480; and a
-//! baseline arm, the same rays against every triangle (Möller–Trumbore) at 40×30, beside the
-//! BVH at 40×30.
+//! baseline arm, the same rays against every triangle (`chiro_sim::render::cast_all_triangles`,
+//! Möller–Trumbore, compiled in chiro-sim at the same optimisation level as the BVH cast) at
+//! 40×30, beside the BVH at 40×30.
 // A bench is a test harness: a failed setup should stop it loudly.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
@@ -17,30 +18,6 @@ fn sim(width: u32, height: u32) -> Simulation {
         Ok(s) => s,
         Err(e) => panic!("simulation: {e}"),
     }
-}
-
-/// Nearest hit over all triangles: the reference without acceleration structure.
-fn brute_force(vertices: &[[f64; 3]], triangles: &[[u32; 3]], o: &Vector3<f64>, d: &Vector3<f64>) -> f64 {
-    let mut best = f64::INFINITY;
-    for t in triangles {
-        let p = |k: usize| Vector3::from(vertices[t[k] as usize]);
-        let (a, b, c) = (p(0), p(1), p(2));
-        let (e1, e2) = (b - a, c - a);
-        let pv = d.cross(&e2);
-        let det = e1.dot(&pv);
-        if det.abs() < 1e-12 {
-            continue;
-        }
-        let s = o - a;
-        let u = s.dot(&pv) / det;
-        let q = s.cross(&e1);
-        let v = d.dot(&q) / det;
-        let tt = e2.dot(&q) / det;
-        if u >= 0.0 && v >= 0.0 && u + v <= 1.0 && tt > 1e-9 && tt < best {
-            best = tt;
-        }
-    }
-    best
 }
 
 fn render(c: &mut Criterion) {
@@ -72,8 +49,7 @@ fn render(c: &mut Criterion) {
     group.bench_function("baseline_all_triangles", |b| {
         b.iter(|| {
             rays.iter()
-                .map(|d| brute_force(&mesh.vertices, &mesh.triangles, &origin, d))
-                .filter(|t| t.is_finite())
+                .map(|d| chiro_sim::render::cast_all_triangles(&mesh, &origin, d).map_or(0.0, |h| h.0))
                 .sum::<f64>()
         })
     });

@@ -1032,3 +1032,465 @@ mod tests {
         }
     }
 }
+
+// ---- simulator and raw GNSS messages (chiro_msgs) ----
+//
+// Message types that ROS 2 has no standard for: raw GNSS observations per receiver epoch, and
+// the simulator's ground truth (body state with IMU biases, GNSS geometry with the receiver
+// clock). Their `ros2msg` definitions live in the package `chiro_msgs`; a quantity that was not
+// measured is NaN (as in `sensor_msgs/NavSatFix`), satellites are RINEX 3 ids (`G05`) and
+// signals RINEX 3 code suffixes (`1C`).
+
+/// `std_msgs/String`: a text document (chiro writes JSON this way on latched topics).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct StringMsg {
+    /// The text.
+    pub data: String,
+}
+
+impl RosMessage<'_> for StringMsg {
+    const TYPE_NAME: &'static str = "std_msgs/msg/String";
+    const SCHEMA: &'static str = "string data\n";
+    fn write(&self, w: &mut CdrWriter) {
+        w.string(&self.data);
+    }
+    fn read(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        Ok(StringMsg { data: r.string("data")? })
+    }
+}
+
+/// One tracked signal of a receiver epoch (`chiro_msgs/GnssObservation`); NaN = not measured.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GnssObservationMsg {
+    /// RINEX 3 satellite id (`G05`).
+    pub sat_id: String,
+    /// RINEX 3 signal code suffix (`1C`).
+    pub signal: String,
+    /// Pseudorange, m.
+    pub pseudorange_m: f64,
+    /// Carrier phase, cycles.
+    pub carrier_phase_cycles: f64,
+    /// Doppler, Hz (positive when approaching).
+    pub doppler_hz: f64,
+    /// Carrier-to-noise density, dB-Hz.
+    pub cn0_dbhz: f64,
+    /// Time tracked without a slip, s.
+    pub lock_time_s: f64,
+    /// Pseudorange standard deviation the receiver reports, m.
+    pub pseudorange_std_m: f64,
+}
+
+const GNSS_OBSERVATION_FIELDS: usize = 6;
+/// Smallest CDR size of a `GnssObservation`: two empty strings, six float64.
+const MIN_GNSS_OBSERVATION_BYTES: usize = 4 + 4 + GNSS_OBSERVATION_FIELDS * 8;
+
+impl GnssObservationMsg {
+    fn write_fields(&self, w: &mut CdrWriter) {
+        w.string(&self.sat_id);
+        w.string(&self.signal);
+        w.f64_array(&[
+            self.pseudorange_m,
+            self.carrier_phase_cycles,
+            self.doppler_hz,
+            self.cn0_dbhz,
+            self.lock_time_s,
+            self.pseudorange_std_m,
+        ]);
+    }
+    fn read_fields(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        Ok(GnssObservationMsg {
+            sat_id: r.string("observations.sat_id")?,
+            signal: r.string("observations.signal")?,
+            pseudorange_m: r.f64("observations.pseudorange_m")?,
+            carrier_phase_cycles: r.f64("observations.carrier_phase_cycles")?,
+            doppler_hz: r.f64("observations.doppler_hz")?,
+            cn0_dbhz: r.f64("observations.cn0_dbhz")?,
+            lock_time_s: r.f64("observations.lock_time_s")?,
+            pseudorange_std_m: r.f64("observations.pseudorange_std_m")?,
+        })
+    }
+}
+
+/// `chiro_msgs/msg/GnssEpoch`: the raw observations of one receiver epoch. `header.stamp` is
+/// the epoch in UTC; `gps_week` / `gps_tow_s` the receiver's time tag on the GPS scale.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GnssEpochMsg {
+    /// `header` (frame: the antenna, `gnss`).
+    pub header: Header,
+    /// GPS week of the receiver time.
+    pub gps_week: u32,
+    /// GPS seconds of week of the receiver time.
+    pub gps_tow_s: f64,
+    /// The observations, one per satellite and signal.
+    pub observations: Vec<GnssObservationMsg>,
+}
+
+impl RosMessage<'_> for GnssEpochMsg {
+    const TYPE_NAME: &'static str = "chiro_msgs/msg/GnssEpoch";
+    const SCHEMA: &'static str = schema!(
+        "std_msgs/Header header\nuint32 gps_week\nfloat64 gps_tow_s\nchiro_msgs/GnssObservation[] observations\n",
+        "std_msgs/Header" => "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "builtin_interfaces/Time" => "int32 sec\nuint32 nanosec\n",
+        "chiro_msgs/GnssObservation" => "string sat_id\nstring signal\nfloat64 pseudorange_m\nfloat64 carrier_phase_cycles\nfloat64 doppler_hz\nfloat64 cn0_dbhz\nfloat64 lock_time_s\nfloat64 pseudorange_std_m\n",
+    );
+    fn write(&self, w: &mut CdrWriter) {
+        self.header.write(w);
+        w.u32(self.gps_week);
+        w.f64(self.gps_tow_s);
+        w.seq_len(self.observations.len());
+        for o in &self.observations {
+            o.write_fields(w);
+        }
+    }
+    fn read(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        let header = Header::read(r)?;
+        let gps_week = r.u32("gps_week")?;
+        let gps_tow_s = r.f64("gps_tow_s")?;
+        let n = r.seq_len("observations", MIN_GNSS_OBSERVATION_BYTES)?;
+        let observations = (0..n).map(|_| GnssObservationMsg::read_fields(r)).collect::<Result<_, _>>()?;
+        Ok(GnssEpochMsg { header, gps_week, gps_tow_s, observations })
+    }
+}
+
+/// The truth of one tracked observation (`chiro_msgs/GnssSatelliteTruth`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GnssSatelliteTruthMsg {
+    /// RINEX 3 satellite id.
+    pub sat_id: String,
+    /// Satellite position at transmission in the earth-fixed frame at reception, m.
+    pub sat_position_ecef: Vector3,
+    /// Geometric range (Sagnac included), m.
+    pub geometric_range_m: f64,
+    /// Range rate, m/s.
+    pub range_rate_mps: f64,
+    /// Satellite clock offset (relativistic term included), s.
+    pub sat_clock_bias_s: f64,
+    /// Satellite clock drift, s/s.
+    pub sat_clock_drift: f64,
+    /// Broadcast group delay, s.
+    pub tgd_s: f64,
+    /// Ionospheric delay, m.
+    pub iono_m: f64,
+    /// Tropospheric delay, m.
+    pub tropo_m: f64,
+    /// Multipath / NLOS error, m.
+    pub multipath_m: f64,
+    /// White pseudorange noise, m.
+    pub noise_m: f64,
+    /// Azimuth, rad.
+    pub azimuth_rad: f64,
+    /// Elevation, rad.
+    pub elevation_rad: f64,
+    /// Attenuation by obstacles, dB.
+    pub attenuation_db: f64,
+}
+
+const GNSS_SATELLITE_TRUTH_SCALARS: usize = 12;
+/// Smallest CDR size of a `GnssSatelliteTruth`: an empty string, 3 + 12 float64.
+const MIN_GNSS_SATELLITE_TRUTH_BYTES: usize = 4 + (3 + GNSS_SATELLITE_TRUTH_SCALARS) * 8;
+/// Smallest CDR size of a string (a zero length).
+const MIN_STRING_BYTES: usize = 4;
+
+impl GnssSatelliteTruthMsg {
+    fn write_fields(&self, w: &mut CdrWriter) {
+        w.string(&self.sat_id);
+        self.sat_position_ecef.write(w);
+        w.f64_array(&[
+            self.geometric_range_m,
+            self.range_rate_mps,
+            self.sat_clock_bias_s,
+            self.sat_clock_drift,
+            self.tgd_s,
+            self.iono_m,
+            self.tropo_m,
+            self.multipath_m,
+            self.noise_m,
+            self.azimuth_rad,
+            self.elevation_rad,
+            self.attenuation_db,
+        ]);
+    }
+    fn read_fields(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        Ok(GnssSatelliteTruthMsg {
+            sat_id: r.string("satellites.sat_id")?,
+            sat_position_ecef: Vector3::read(r, "satellites.sat_position_ecef")?,
+            geometric_range_m: r.f64("satellites.geometric_range_m")?,
+            range_rate_mps: r.f64("satellites.range_rate_mps")?,
+            sat_clock_bias_s: r.f64("satellites.sat_clock_bias_s")?,
+            sat_clock_drift: r.f64("satellites.sat_clock_drift")?,
+            tgd_s: r.f64("satellites.tgd_s")?,
+            iono_m: r.f64("satellites.iono_m")?,
+            tropo_m: r.f64("satellites.tropo_m")?,
+            multipath_m: r.f64("satellites.multipath_m")?,
+            noise_m: r.f64("satellites.noise_m")?,
+            azimuth_rad: r.f64("satellites.azimuth_rad")?,
+            elevation_rad: r.f64("satellites.elevation_rad")?,
+            attenuation_db: r.f64("satellites.attenuation_db")?,
+        })
+    }
+}
+
+/// `chiro_msgs/msg/SimGnssTruth`: the truth behind one simulated receiver epoch (antenna
+/// position, receiver clock, per-satellite geometry and error terms, blocked satellites).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SimGnssTruthMsg {
+    /// `header` (frame: `ecef`).
+    pub header: Header,
+    /// True antenna position, ECEF, m.
+    pub receiver_ecef: Vector3,
+    /// Receiver clock bias, s.
+    pub rx_clock_bias_s: f64,
+    /// Receiver clock drift, s/s.
+    pub rx_clock_drift: f64,
+    /// Per tracked observation, in the order of the epoch's observations.
+    pub satellites: Vec<GnssSatelliteTruthMsg>,
+    /// Satellites above the elevation mask that were not tracked (blocked).
+    pub blocked: Vec<String>,
+}
+
+impl RosMessage<'_> for SimGnssTruthMsg {
+    const TYPE_NAME: &'static str = "chiro_msgs/msg/SimGnssTruth";
+    const SCHEMA: &'static str = schema!(
+        "std_msgs/Header header\ngeometry_msgs/Point receiver_ecef\nfloat64 rx_clock_bias_s\nfloat64 rx_clock_drift\nchiro_msgs/GnssSatelliteTruth[] satellites\nstring[] blocked\n",
+        "std_msgs/Header" => "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "builtin_interfaces/Time" => "int32 sec\nuint32 nanosec\n",
+        "geometry_msgs/Point" => "float64 x\nfloat64 y\nfloat64 z\n",
+        "chiro_msgs/GnssSatelliteTruth" => "string sat_id\ngeometry_msgs/Point sat_position_ecef\nfloat64 geometric_range_m\nfloat64 range_rate_mps\nfloat64 sat_clock_bias_s\nfloat64 sat_clock_drift\nfloat64 tgd_s\nfloat64 iono_m\nfloat64 tropo_m\nfloat64 multipath_m\nfloat64 noise_m\nfloat64 azimuth_rad\nfloat64 elevation_rad\nfloat64 attenuation_db\n",
+    );
+    fn write(&self, w: &mut CdrWriter) {
+        self.header.write(w);
+        self.receiver_ecef.write(w);
+        w.f64(self.rx_clock_bias_s);
+        w.f64(self.rx_clock_drift);
+        w.seq_len(self.satellites.len());
+        for s in &self.satellites {
+            s.write_fields(w);
+        }
+        w.seq_len(self.blocked.len());
+        for b in &self.blocked {
+            w.string(b);
+        }
+    }
+    fn read(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        let header = Header::read(r)?;
+        let receiver_ecef = Vector3::read(r, "receiver_ecef")?;
+        let rx_clock_bias_s = r.f64("rx_clock_bias_s")?;
+        let rx_clock_drift = r.f64("rx_clock_drift")?;
+        let n = r.seq_len("satellites", MIN_GNSS_SATELLITE_TRUTH_BYTES)?;
+        let satellites = (0..n).map(|_| GnssSatelliteTruthMsg::read_fields(r)).collect::<Result<_, _>>()?;
+        let n = r.seq_len("blocked", MIN_STRING_BYTES)?;
+        let blocked = (0..n).map(|_| r.string("blocked")).collect::<Result<_, _>>()?;
+        Ok(SimGnssTruthMsg { header, receiver_ecef, rx_clock_bias_s, rx_clock_drift, satellites, blocked })
+    }
+}
+
+/// `chiro_msgs/msg/SimState`: the simulator's true body (IMU) state at an IMU tick, with the
+/// IMU biases in effect in that tick's sample.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SimStateMsg {
+    /// `header` (frame: the parent, `world`).
+    pub header: Header,
+    /// The body frame (`body`).
+    pub child_frame_id: String,
+    /// `world_from_body` translation, m.
+    pub position: Vector3,
+    /// `world_from_body` rotation.
+    pub orientation: Quaternion,
+    /// Velocity in the world frame, m/s.
+    pub velocity: Vector3,
+    /// Acceleration in the world frame (gravity excluded), m/s².
+    pub acceleration: Vector3,
+    /// Angular rate in the body frame, rad/s.
+    pub angular_velocity_body: Vector3,
+    /// Gyro bias, rad/s.
+    pub gyro_bias: Vector3,
+    /// Accelerometer bias, m/s².
+    pub accel_bias: Vector3,
+}
+
+impl RosMessage<'_> for SimStateMsg {
+    const TYPE_NAME: &'static str = "chiro_msgs/msg/SimState";
+    const SCHEMA: &'static str = schema!(
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Pose pose\ngeometry_msgs/Vector3 velocity\ngeometry_msgs/Vector3 acceleration\ngeometry_msgs/Vector3 angular_velocity_body\ngeometry_msgs/Vector3 gyro_bias\ngeometry_msgs/Vector3 accel_bias\n",
+        "std_msgs/Header" => "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "builtin_interfaces/Time" => "int32 sec\nuint32 nanosec\n",
+        "geometry_msgs/Pose" => "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n",
+        "geometry_msgs/Point" => "float64 x\nfloat64 y\nfloat64 z\n",
+        "geometry_msgs/Quaternion" => "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n",
+        "geometry_msgs/Vector3" => "float64 x\nfloat64 y\nfloat64 z\n",
+    );
+    fn write(&self, w: &mut CdrWriter) {
+        self.header.write(w);
+        w.string(&self.child_frame_id);
+        self.position.write(w);
+        self.orientation.write(w);
+        for v in [&self.velocity, &self.acceleration, &self.angular_velocity_body, &self.gyro_bias, &self.accel_bias] {
+            v.write(w);
+        }
+    }
+    fn read(r: &mut CdrReader<'_>) -> Result<Self, WireError> {
+        Ok(SimStateMsg {
+            header: Header::read(r)?,
+            child_frame_id: r.string("child_frame_id")?,
+            position: Vector3::read(r, "pose.position")?,
+            orientation: Quaternion::read(r, "pose.orientation")?,
+            velocity: Vector3::read(r, "velocity")?,
+            acceleration: Vector3::read(r, "acceleration")?,
+            angular_velocity_body: Vector3::read(r, "angular_velocity_body")?,
+            gyro_bias: Vector3::read(r, "gyro_bias")?,
+            accel_bias: Vector3::read(r, "accel_bias")?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod chiro_msgs_tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn header() -> impl Strategy<Value = Header> {
+        (any::<i32>(), 0u32..1_000_000_000, "[a-z_]{0,8}").prop_map(|(sec, nanosec, frame_id)| Header {
+            sec,
+            nanosec,
+            frame_id,
+        })
+    }
+    fn f() -> impl Strategy<Value = f64> {
+        -1e9f64..1e9
+    }
+    fn v3() -> impl Strategy<Value = Vector3> {
+        (f(), f(), f()).prop_map(|(x, y, z)| Vector3 { x, y, z })
+    }
+    fn observation() -> impl Strategy<Value = GnssObservationMsg> {
+        ("[A-Z][0-9]{2}", "[0-9][A-Z]", proptest::array::uniform6(f())).prop_map(|(sat_id, signal, v)| {
+            GnssObservationMsg {
+                sat_id,
+                signal,
+                pseudorange_m: v[0],
+                carrier_phase_cycles: v[1],
+                doppler_hz: v[2],
+                cn0_dbhz: v[3],
+                lock_time_s: v[4],
+                pseudorange_std_m: v[5],
+            }
+        })
+    }
+    fn sat_truth() -> impl Strategy<Value = GnssSatelliteTruthMsg> {
+        ("[A-Z][0-9]{2}", v3(), proptest::array::uniform12(f())).prop_map(|(sat_id, p, v)| GnssSatelliteTruthMsg {
+            sat_id,
+            sat_position_ecef: p,
+            geometric_range_m: v[0],
+            range_rate_mps: v[1],
+            sat_clock_bias_s: v[2],
+            sat_clock_drift: v[3],
+            tgd_s: v[4],
+            iono_m: v[5],
+            tropo_m: v[6],
+            multipath_m: v[7],
+            noise_m: v[8],
+            azimuth_rad: v[9],
+            elevation_rad: v[10],
+            attenuation_db: v[11],
+        })
+    }
+
+    /// Round trip, and every strict prefix either fails cleanly or (trailing padding cut only)
+    /// decodes to the same message.
+    fn check<'a, M: RosMessage<'a> + PartialEq + std::fmt::Debug>(msg: &M, bytes: &'a [u8]) {
+        let back: M = decode(bytes).unwrap();
+        assert_eq!(&back, msg);
+        for cut in 0..bytes.len() {
+            if let Ok(m) = decode::<M>(&bytes[..cut]) {
+                assert_eq!(&m, msg, "prefix {cut} decoded to something else");
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        #[test]
+        fn string_round_trip(data in "\\PC{0,40}") {
+            let msg = StringMsg { data };
+            check(&msg, &encode(&msg));
+        }
+
+        #[test]
+        fn gnss_epoch_round_trip(header in header(), week in any::<u32>(), tow in f(),
+                                 obs in proptest::collection::vec(observation(), 0..5)) {
+            let msg = GnssEpochMsg { header, gps_week: week, gps_tow_s: tow, observations: obs };
+            check(&msg, &encode(&msg));
+        }
+
+        #[test]
+        fn sim_gnss_truth_round_trip(header in header(), p in v3(), b in f(), d in f(),
+                                     sats in proptest::collection::vec(sat_truth(), 0..4),
+                                     blocked in proptest::collection::vec("[A-Z][0-9]{2}", 0..4)) {
+            let msg = SimGnssTruthMsg { header, receiver_ecef: p, rx_clock_bias_s: b, rx_clock_drift: d,
+                satellites: sats, blocked };
+            check(&msg, &encode(&msg));
+        }
+
+        #[test]
+        fn sim_state_round_trip(header in header(), child in "[a-z]{0,6}", v in proptest::array::uniform7(v3()),
+                                q in proptest::array::uniform4(f())) {
+            let msg = SimStateMsg { header, child_frame_id: child, position: v[0],
+                orientation: Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] }, velocity: v[1], acceleration: v[2],
+                angular_velocity_body: v[3], gyro_bias: v[4], accel_bias: v[5] };
+            check(&msg, &encode(&msg));
+        }
+
+        #[test]
+        fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..400)) {
+            let _ = decode::<StringMsg>(&bytes);
+            let _ = decode::<GnssEpochMsg>(&bytes);
+            let _ = decode::<SimGnssTruthMsg>(&bytes);
+            let _ = decode::<SimStateMsg>(&bytes);
+        }
+    }
+
+    #[test]
+    fn unmeasured_is_nan_and_survives_the_round_trip() {
+        let obs = GnssObservationMsg {
+            sat_id: "G05".into(),
+            signal: "1C".into(),
+            pseudorange_m: 2.1e7,
+            carrier_phase_cycles: f64::NAN,
+            doppler_hz: -1234.5,
+            cn0_dbhz: 41.0,
+            lock_time_s: f64::NAN,
+            pseudorange_std_m: f64::NAN,
+        };
+        let msg = GnssEpochMsg { observations: vec![obs.clone()], ..Default::default() };
+        let back: GnssEpochMsg = decode(&encode(&msg)).unwrap();
+        let o = &back.observations[0];
+        assert_eq!((o.sat_id.as_str(), o.signal.as_str(), o.pseudorange_m), ("G05", "1C", 2.1e7));
+        assert!(o.carrier_phase_cycles.is_nan() && o.lock_time_s.is_nan() && o.pseudorange_std_m.is_nan());
+    }
+
+    #[test]
+    fn corrupt_counts_are_errors_not_allocations() {
+        let mut b = encode(&GnssEpochMsg::default());
+        // header: sec, nanosec, frame "" (len 1 + NUL) → 13 bytes; week at 16, tow at 24, count at 32.
+        let at = b.len() - 4;
+        b[at..].copy_from_slice(&u32::MAX.to_le_bytes());
+        let e = decode::<GnssEpochMsg>(&b).unwrap_err();
+        assert!(matches!(e, WireError::Truncated { field: "observations", .. }), "{e}");
+        let mut b = encode(&SimGnssTruthMsg::default());
+        let at = b.len() - 4;
+        b[at..].copy_from_slice(&u32::MAX.to_le_bytes());
+        let e = decode::<SimGnssTruthMsg>(&b).unwrap_err();
+        assert!(matches!(e, WireError::Truncated { field: "blocked", .. }), "{e}");
+    }
+
+    #[test]
+    fn schemas_name_their_nested_types() {
+        for (schema, nested) in [
+            (GnssEpochMsg::SCHEMA, "chiro_msgs/GnssObservation"),
+            (SimGnssTruthMsg::SCHEMA, "chiro_msgs/GnssSatelliteTruth"),
+            (SimStateMsg::SCHEMA, "geometry_msgs/Pose"),
+        ] {
+            assert!(schema.contains(&format!("{SEP}MSG: {nested}\n")), "{schema}");
+        }
+    }
+}

@@ -14,8 +14,9 @@
 //!   and bias random walks.
 //! - [`gnss`]: GPS L1 pseudorange, Doppler and C/N0 from real broadcast ephemerides, with
 //!   clock, ionosphere, troposphere, multipath and blockage by the building.
-//! - [`Simulation::samples`]: the log as a time-ordered stream of [`SimSample`]s. Writing it
-//!   to MCAP is the runtime's job (chiro-runtime); this crate does no log I/O.
+//! - [`Simulation::samples`]: the log as a time-ordered stream of [`SimSample`]s. This crate
+//!   does no log I/O: `chiro sim -o log.mcap` writes the stream through chiro-runtime's MCAP
+//!   writer and ROS 2 wire types.
 //!
 //! ```
 //! use chiro_sim::{Scenario, SimConfig, SimSample, Simulation};
@@ -244,6 +245,11 @@ impl SimConfig {
         self.imu.validate()?;
         self.depth.validate()?;
         self.gnss.validate()
+    }
+
+    /// The configuration as pretty JSON (reads back with serde; the log's record of what made it).
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
     }
 
     /// Parses a `WxH` resolution such as `320x240`.
@@ -591,6 +597,7 @@ mod tests {
         assert_eq!(SimConfig::parse_resolution("640x480"), Some((640, 480)));
         assert_eq!(SimConfig::parse_resolution("640*480"), None);
         let text = serde_json::to_string(&SimConfig::default()).unwrap();
+        assert_eq!(serde_json::from_str::<SimConfig>(&SimConfig::default().to_json()).unwrap(), SimConfig::default());
         let back: SimConfig = serde_json::from_str(&text).unwrap();
         assert_eq!(back, SimConfig::default());
         assert!(serde_json::from_str::<SimConfig>(r#"{"sede": 3}"#).is_err());

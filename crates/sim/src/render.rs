@@ -13,7 +13,7 @@ use parry3d::shape::{Cuboid, TriMesh};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::scene::{Agent, Class, FACE_NORMALS, STORY_HEIGHT_M, Scene};
+use crate::scene::{Agent, Class, FACE_NORMALS, STORY_HEIGHT_M, Scene, SurfaceMesh};
 use crate::texture::{albedo, gaussian, hash3, sky, unit};
 use crate::{SimError, Stamp};
 
@@ -438,36 +438,38 @@ impl Renderer {
     }
 }
 
+/// The reference ray cast without an acceleration structure: the nearest hit of
+/// `origin + t·dir`, `t > 0`, over every triangle of `mesh` (Möller–Trumbore in f64), as
+/// (t, triangle index). The BVH cast ([`Renderer::cast_static`]) must agree with it; the render
+/// bench measures both. Triangles with an index outside the vertex list are skipped.
+pub fn cast_all_triangles(mesh: &SurfaceMesh, origin: &Vector3<f64>, dir: &Vector3<f64>) -> Option<(f64, usize)> {
+    let mut best: Option<(f64, usize)> = None;
+    for (i, t) in mesh.triangles.iter().enumerate() {
+        let p = |k: usize| mesh.vertices.get(t[k] as usize).map(|v| Vector3::from(*v));
+        let (Some(a), Some(b), Some(c)) = (p(0), p(1), p(2)) else { continue };
+        let (e1, e2) = (b - a, c - a);
+        let pv = dir.cross(&e2);
+        let det = e1.dot(&pv);
+        if det.abs() < 1e-12 {
+            continue;
+        }
+        let s = origin - a;
+        let u = s.dot(&pv) / det;
+        let q = s.cross(&e1);
+        let v = dir.dot(&q) / det;
+        let tt = e2.dot(&q) / det;
+        if u >= 0.0 && v >= 0.0 && u + v <= 1.0 && tt > 1e-9 && best.is_none_or(|(bt, _)| tt < bt) {
+            best = Some((tt, i));
+        }
+    }
+    best
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::Scenario;
-    use crate::scene::SurfaceMesh;
     use nalgebra::{Translation3, UnitQuaternion};
-
-    /// Möller–Trumbore, in f64: the reference the BVH ray cast must agree with.
-    fn brute_force(mesh: &SurfaceMesh, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, usize)> {
-        let mut best: Option<(f64, usize)> = None;
-        for (i, t) in mesh.triangles.iter().enumerate() {
-            let p = |k: usize| Vector3::from(mesh.vertices[t[k] as usize]);
-            let (a, b, c) = (p(0), p(1), p(2));
-            let (e1, e2) = (b - a, c - a);
-            let pv = d.cross(&e2);
-            let det = e1.dot(&pv);
-            if det.abs() < 1e-12 {
-                continue;
-            }
-            let s = o - a;
-            let u = s.dot(&pv) / det;
-            let q = s.cross(&e1);
-            let v = d.dot(&q) / det;
-            let tt = e2.dot(&q) / det;
-            if u >= 0.0 && v >= 0.0 && u + v <= 1.0 && tt > 1e-9 && best.is_none_or(|(bt, _)| tt < bt) {
-                best = Some((tt, i));
-            }
-        }
-        best
-    }
 
     fn look(origin: Vector3<f64>, yaw: f64) -> Isometry3<f64> {
         // Camera looking along +x rotated by yaw, level: optical z = forward, x = right, y = down.
@@ -491,7 +493,7 @@ mod tests {
                 let i = y * 48 + x;
                 let d_cam = Vector3::new((x as f64 - 24.0) / 30.0, (y as f64 - 18.0) / 30.0, 1.0);
                 let dir = pose.rotation * d_cam;
-                let truth = brute_force(&mesh, &pose.translation.vector, &dir);
+                let truth = cast_all_triangles(&mesh, &pose.translation.vector, &dir);
                 let z = frame.depth_true_m[i];
                 if frame.labels[i] == Class::Person.id() || frame.labels[i] == Class::Pet.id() {
                     continue;
