@@ -4,8 +4,20 @@
 
 use std::time::Instant;
 
-use chiro_tsdf::{Depth, DepthFrame, FreeSpace, MergedIntegrator, ReferenceIntegrator, TsdfConfig, VolumetricMap};
+use chiro_tsdf::{
+    Depth, DepthFrame, FreeSpace, MergedIntegrator, ProjectiveIntegrator, ReferenceIntegrator, TsdfConfig,
+    VolumetricMap,
+};
 use chiro_types::{DepthMm, ImageView, PinholeCamera, Stamp, Transform};
+
+/// CPU time of all the process's threads, ns (Linux /proc; 0 elsewhere): under a loaded machine
+/// this is what the work costs, whatever the wall clock says.
+fn cpu_ns() -> u64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0 };
+    dir.filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum()
+}
 
 fn main() {
     let mut args = std::env::args().skip(1);
@@ -32,11 +44,19 @@ fn main() {
             free_space,
             ..TsdfConfig::default()
         };
-        for merged in [true, false] {
+        for which in ["projective", "merged", "reference"] {
+            if which == "reference" && std::env::var_os("SKIP_REFERENCE").is_some() {
+                continue;
+            }
+            if std::env::var("ONLY").is_ok_and(|o| o != which) || std::env::var("FREE").is_ok_and(|o| o != name) {
+                continue;
+            }
             let mut map = VolumetricMap::new(cfg.clone()).unwrap();
             let mut mi = MergedIntegrator::new(cfg.clone());
+            let mut pi = ProjectiveIntegrator::new(cfg.clone());
             let mut ri = ReferenceIntegrator::new(cfg.clone());
             let t0 = Instant::now();
+            let c0 = cpu_ns();
             let mut rays = 0;
             for (i, (d, pose)) in frames.iter().enumerate() {
                 let f = DepthFrame {
@@ -46,13 +66,17 @@ fn main() {
                     world_from_camera: *pose,
                     stamp: Stamp::from_nanos(i as i64),
                 };
-                let s = if merged { mi.integrate(&mut map, &f, None) } else { ri.integrate(&mut map, &f, None) };
+                let s = match which {
+                    "projective" => pi.integrate(&mut map, &f, None),
+                    "merged" => mi.integrate(&mut map, &f, None),
+                    _ => ri.integrate(&mut map, &f, None),
+                };
                 rays += s.unwrap().rays;
             }
             let ms = t0.elapsed().as_secs_f64() * 1e3 / n as f64;
+            let cpu_ms = (cpu_ns() - c0) as f64 * 1e-6 / n as f64;
             println!(
-                "{name:9} {:9}: {ms:7.1} ms/frame, {} rays/frame, {} blocks",
-                if merged { "merged" } else { "reference" },
+                "{name:9} {which:10}: {ms:7.1} ms/frame wall, {cpu_ms:7.1} ms/frame CPU, {} rays/frame, {} blocks",
                 rays / n,
                 map.tsdf().block_count()
             );

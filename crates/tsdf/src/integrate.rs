@@ -33,6 +33,8 @@ pub struct IntegrationStats {
     pub rays: usize,
     /// Blocks written (static layer).
     pub blocks_touched: usize,
+    /// Voxel updates (measurements fused), all layers; filled by [`crate::ProjectiveIntegrator`].
+    pub voxels_updated: usize,
 }
 
 /// One valid pixel turned into a world point.
@@ -48,11 +50,11 @@ pub(crate) struct PixelPoint {
     label: u8,
 }
 
-const KIND_INVALID: u8 = 0;
-const KIND_STATIC: u8 = 1;
-const KIND_DYNAMIC: u8 = 2;
-const KIND_SKY: u8 = 3;
-const GRAY: [u8; 3] = [128, 128, 128];
+pub(crate) const KIND_INVALID: u8 = 0;
+pub(crate) const KIND_STATIC: u8 = 1;
+pub(crate) const KIND_DYNAMIC: u8 = 2;
+pub(crate) const KIND_SKY: u8 = 3;
+pub(crate) const GRAY: [u8; 3] = [128, 128, 128];
 
 /// Per-frame constants.
 #[derive(Debug, Clone, Copy)]
@@ -169,6 +171,14 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 /// Largest voxel coordinate magnitude a ray may reach (keeps i32 arithmetic far from overflow).
 const MAX_VOXEL_COORD: f32 = 1.0e8;
 
+/// `x.floor() as i32` without the libm call (the baseline x86-64 target has no SSE4.1 `roundss`):
+/// exact for finite `|x| < 2³¹`, which every caller checks first.
+#[inline(always)]
+pub(crate) fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    if (t as f32) > x { t - 1 } else { t }
+}
+
 /// Visits every voxel the segment `a → b` (voxel units) passes through, in order (Amanatides &
 /// Woo). Never steps past `b`'s voxel on any axis, so it always terminates.
 #[inline]
@@ -176,8 +186,8 @@ pub(crate) fn traverse(a: [f32; 3], b: [f32; 3], mut f: impl FnMut([i32; 3])) {
     if a.iter().chain(b.iter()).any(|c| c.is_nan() || c.abs() >= MAX_VOXEL_COORD) {
         return;
     }
-    let mut v = [a[0].floor() as i32, a[1].floor() as i32, a[2].floor() as i32];
-    let end = [b[0].floor() as i32, b[1].floor() as i32, b[2].floor() as i32];
+    let mut v = [floor_i32(a[0]), floor_i32(a[1]), floor_i32(a[2])];
+    let end = [floor_i32(b[0]), floor_i32(b[1]), floor_i32(b[2])];
     let d = sub(b, a);
     let mut step = [0i32; 3];
     let mut t_max = [f32::INFINITY; 3];
@@ -261,23 +271,23 @@ impl RayTable {
 }
 
 /// How the pixels of a frame are classified (static / time-varying / sky) from the semantics.
-struct Semantics<'a> {
-    probs: ProbabilityView<'a>,
+pub(crate) struct Semantics<'a> {
+    pub(crate) probs: ProbabilityView<'a>,
     /// Role of each class.
-    roles: Vec<Option<Role>>,
+    pub(crate) roles: Vec<Option<Role>>,
 }
 
 impl Semantics<'_> {
     /// The probability-image pixel for a depth pixel (the network may run at another size).
     #[inline]
-    fn pixel(&self, x: u32, y: u32, w: u32, h: u32) -> (u32, u32) {
+    pub(crate) fn pixel(&self, x: u32, y: u32, w: u32, h: u32) -> (u32, u32) {
         let px = (u64::from(x) * u64::from(self.probs.width()) / u64::from(w)) as u32;
         let py = (u64::from(y) * u64::from(self.probs.height()) / u64::from(h)) as u32;
         (px, py)
     }
 }
 
-fn check_semantics<'a>(
+pub(crate) fn check_semantics<'a>(
     map: &VolumetricMap,
     frame: &DepthFrame,
     probs: Option<&ProbabilityView<'a>>,
@@ -484,14 +494,14 @@ fn bundle_key(p: [f32; 3], inv_voxel: f32, dynamic: bool) -> Option<u64> {
 }
 
 #[inline]
-fn block_key(b: BlockIndex) -> u64 {
+pub(crate) fn block_key(b: BlockIndex) -> u64 {
     const HALF: i64 = 1 << 20;
     let f = |c: i32| ((i64::from(c) + HALF) as u64) & ((1 << 21) - 1);
     (f(b.x) << 42) | (f(b.y) << 21) | f(b.z)
 }
 
 #[inline]
-fn block_of_key(k: u64) -> BlockIndex {
+pub(crate) fn block_of_key(k: u64) -> BlockIndex {
     const HALF: i64 = 1 << 20;
     let f = |s: u32| (((k >> s) & ((1 << 21) - 1)) as i64 - HALF) as i32;
     BlockIndex::new(f(42), f(21), f(0))

@@ -190,6 +190,11 @@ impl<V: Copy + Default> Layer<V> {
         Some(removed)
     }
 
+    /// Block indices in the map's (deterministic, unsorted) order.
+    pub(crate) fn keys(&self) -> impl Iterator<Item = BlockIndex> + '_ {
+        self.blocks.keys().copied()
+    }
+
     pub(crate) fn block_mut(&mut self, index: BlockIndex) -> Option<&mut Block<V>> {
         self.blocks.get_mut(&index)
     }

@@ -13,10 +13,13 @@
 //! - [`VolumetricMap`]: the static TSDF layer ([`TsdfVoxel`]: signed distance, weight, color), the
 //!   semantic layer ([`SemanticLayer`], allocated only near surfaces) and the short-lived layer of
 //!   time-varying classes ([`DynamicVoxel`]: person, animal, agent, with the time seen).
-//! - Two integrators with the same volume semantics: [`MergedIntegrator`] (the paper's packaged
-//!   raycasting, voxblox's "merged": one ray per end voxel bundle, rayon-parallel with one writer
-//!   per block, byte-identical for any thread count) and [`ReferenceIntegrator`] (one ray per pixel,
-//!   sequential: the simple reference the fast one is tested against).
+//! - Three integrators with the same volume semantics: [`ProjectiveIntegrator`] (the fast one:
+//!   blocks allocated from the depth points' truncation bands, then every voxel of every block in
+//!   view projected into the depth image, as Open3D and nvblox do; see [`projective`]),
+//!   [`MergedIntegrator`] (the paper's packaged raycasting, voxblox's "merged": one ray per end
+//!   voxel bundle) and [`ReferenceIntegrator`] (one ray per pixel, sequential: the simple
+//!   reference the fast ones are tested against). The two parallel ones use rayon with one
+//!   writer per block and are byte-identical for any thread count.
 //!   Sign and truncation follow Eqs. 9–10 with the distance measured along the ray; weights are
 //!   Eq. 11's constant 1 (or voxblox's 1/z² with drop-off behind the surface, [`WeightMode`]),
 //!   summed and capped at W_max (Eq. 12) and fused by the running average of Eq. 13. How much
@@ -85,15 +88,17 @@ mod integrate;
 mod layer;
 mod map;
 pub mod mesh;
+pub mod projective;
 mod semantic;
 mod voxel;
 
-pub use esdf::{Esdf, EsdfConfig, EsdfVoxel};
+pub use esdf::{Esdf, EsdfConfig, EsdfUpdateStats, EsdfVoxel};
 pub use frame::{Depth, DepthFrame};
 pub use integrate::{IntegrationStats, MergedIntegrator, ReferenceIntegrator};
 pub use layer::{Block, Layer, VOXELS_PER_BLOCK};
 pub use map::{PruneStats, VolumetricMap};
 pub use mesh::{BlockMesh, Mesher, PlyFormat, write_ply};
+pub use projective::{DEFAULT_ALLOCATION_STRIDE, ProjectiveIntegrator};
 pub use semantic::{SemanticBlock, SemanticLayer};
 pub use voxel::{DynamicVoxel, SdfVoxel, TsdfVoxel};
 

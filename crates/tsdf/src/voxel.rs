@@ -104,10 +104,11 @@ fn fuse_common(sdf: &mut f32, weight: &mut f32, color: &mut [u8; 3], m: &Measure
         // A voxel seen so far only as free space (distance at the truncation limit) has no color
         // yet: its old weight does not count for the color.
         let w_color = if *sdf < m.free_limit_m { w_old } else { 0.0 };
-        let wc_sum = w_color + m.weight;
+        let inv = 1.0 / (w_color + m.weight);
         for (c, mc) in color.iter_mut().zip(m.color) {
-            let v = (w_color * f32::from(*c) + m.weight * f32::from(mc)) / wc_sum;
-            *c = v.round().clamp(0.0, 255.0) as u8;
+            let v = (w_color * f32::from(*c) + m.weight * f32::from(mc)) * inv;
+            // Round half up without the libm call; v is in [0, 255] (a convex combination).
+            *c = (v + 0.5).clamp(0.0, 255.0) as u8;
         }
     }
     *sdf = (w_old * *sdf + m.weight * m.sdf_m) / w_sum;

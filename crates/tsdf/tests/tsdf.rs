@@ -4,7 +4,8 @@
 
 use chiro_tsdf::{
     BlockIndex, Depth, DepthFrame, Esdf, EsdfConfig, FreeSpace, GlobalVoxelIndex, MergedIntegrator, Mesher, PlyFormat,
-    ReferenceIntegrator, SemanticLayer, TsdfConfig, TsdfError, TsdfVoxel, VolumetricMap, write_ply,
+    ProjectiveIntegrator, ReferenceIntegrator, SemanticLayer, TsdfConfig, TsdfError, TsdfVoxel, VolumetricMap,
+    write_ply,
 };
 use chiro_types::{
     Camera, DepthM, ImageView, Label, LabelEntry, LabelMap, PinholeCamera, ProbabilityView, Rgb8, Role, Stamp,
@@ -713,4 +714,258 @@ fn allocated_blocks_free_space_agrees_between_integrators() {
     }
     assert_eq!(banded.tsdf().sorted_indices(), merged.tsdf().sorted_indices());
     assert!(free(&banded) < fm, "allocated-blocks mode marks more free space than band mode");
+}
+
+/// Voxels the reference saw within the band (|sdf| < τ) and how the other map compares there:
+/// (voxels in both, voxels only in the reference, mean |Δsdf|, p99 |Δsdf|, max |Δsdf|), metres.
+fn compare_to_reference(reference: &VolumetricMap, other: &VolumetricMap, tau: f32) -> (usize, usize, f64, f64, f64) {
+    let (mut both, mut only_ref, mut diffs) = (0usize, 0usize, Vec::new());
+    for (k, b) in reference.tsdf().sorted_blocks() {
+        for (i, v) in b.voxels().iter().enumerate() {
+            if v.weight <= 0.0 || v.sdf_m.abs() >= tau {
+                continue;
+            }
+            match other.tsdf().voxel(k.voxel([i % 8, (i / 8) % 8, i / 64])).filter(|m| m.weight > 0.0) {
+                Some(m) => {
+                    both += 1;
+                    diffs.push(f64::from((m.sdf_m - v.sdf_m).abs()));
+                }
+                None => only_ref += 1,
+            }
+        }
+    }
+    diffs.sort_by(f64::total_cmp);
+    let n = diffs.len().max(1);
+    let mean = diffs.iter().sum::<f64>() / n as f64;
+    (both, only_ref, mean, diffs.get(n * 99 / 100).copied().unwrap_or(0.0), diffs.last().copied().unwrap_or(0.0))
+}
+
+#[test]
+fn projective_agrees_with_the_reference_and_the_truth_on_the_sphere() {
+    let s = sphere();
+    let poses = sphere_poses();
+    let depths: Vec<Vec<u8>> = poses.iter().map(|p| render(&s, p)).collect();
+    for free_space in [FreeSpace::Band, FreeSpace::AllocatedBlocks] {
+        let c = TsdfConfig { free_space, ..cfg(0.03, 0.12, false) };
+        let mut reference = VolumetricMap::new(c.clone()).unwrap();
+        let mut projective = VolumetricMap::new(c.clone()).unwrap();
+        let mut exact = VolumetricMap::new(c.clone()).unwrap();
+        let mut ri = ReferenceIntegrator::new(c.clone());
+        let mut pi = ProjectiveIntegrator::new(c.clone());
+        let mut pe = ProjectiveIntegrator::new(c.clone()).with_allocation_stride(1);
+        for (i, (p, d)) in poses.iter().zip(&depths).enumerate() {
+            let f = frame(d, *p, i as f64);
+            let sr = ri.integrate(&mut reference, &f, None).unwrap();
+            let sp = pi.integrate(&mut projective, &f, None).unwrap();
+            pe.integrate(&mut exact, &f, None).unwrap();
+            assert_eq!(sr.pixels_integrated, sp.pixels_integrated);
+            assert!(sp.voxels_updated > 1000, "{sp:?}");
+        }
+        // Against the truth: the bound the ray casters meet (mean under 0.8 voxel, 90 % within
+        // 1.7 voxels, voxels within one voxel of the sphere).
+        let mut errors = voxel_errors(&projective, &s, c.voxel_size_m);
+        errors.sort_by(f64::total_cmp);
+        let n = errors.len();
+        let mean = errors.iter().sum::<f64>() / n as f64 / c.voxel_size_m;
+        let p90 = errors[n * 9 / 10] / c.voxel_size_m;
+        println!("{free_space:?} projective vs truth: {n} voxels, mean {mean:.2} voxel, p90 {p90:.2}");
+        assert!(n > 2000 && mean < 0.8 && p90 < 1.7, "{free_space:?}: n {n} mean {mean} p90 {p90}");
+        // Against the reference (the oracle), the stated bound: of the voxels the reference holds
+        // within two voxels of the surface (|sdf| < 6 cm), the projective integrator holds at
+        // least 97 %, with distances differing by a mean under 0.3 voxel and a 99th percentile
+        // under 2 voxels (measured: 98.3 %, 0.23, 1.6; max 2.3). Not equal: the reference fuses
+        // every ray crossing a voxel (its distance is an average over them), the projective one
+        // the ray of the pixel the centre lands on; they part at grazing views and silhouettes,
+        // where one voxel spans rays of very different length. The allocation stride (4, as in
+        // Open3D, against every pixel) changes none of these figures here.
+        let vs = c.voxel_size_m;
+        let mut fails = Vec::new();
+        for (name, map) in [("stride 4", &projective), ("stride 1", &exact)] {
+            let (both, only_ref, mean, p99, max) = compare_to_reference(&reference, map, 0.06);
+            let frac = both as f64 / (both + only_ref) as f64;
+            println!(
+                "{free_space:?} {name}: {both} voxels in both, {only_ref} only in the reference ({:.2} %), \
+                 mean |d| {:.3} voxel, p99 {:.3}, max {:.3}",
+                100.0 * frac,
+                mean / vs,
+                p99 / vs,
+                max / vs
+            );
+            if !(frac >= 0.97 && mean < 0.3 * vs && p99 < 2.0 * vs) {
+                fails.push(format!("{free_space:?} {name}: coverage {frac} mean {mean} p99 {p99}"));
+            }
+        }
+        assert!(fails.is_empty(), "{fails:?}");
+    }
+}
+
+#[test]
+fn projective_is_byte_identical_for_1_2_and_8_threads() {
+    let s = sphere();
+    let c = cfg(0.03, 0.12, true);
+    let poses = sphere_poses();
+    let depths: Vec<Vec<u8>> = poses.iter().map(|p| render(&s, p)).collect();
+    let colors: Vec<u8> = (0..W * H * 3).map(|i| (i * 7 % 251) as u8).collect();
+    for free_space in [FreeSpace::Carve, FreeSpace::AllocatedBlocks] {
+        let c = TsdfConfig { free_space, ..c.clone() };
+        let run = || {
+            let mut map = VolumetricMap::with_semantics(c.clone(), two_class_map()).unwrap();
+            let mut pi = ProjectiveIntegrator::new(c.clone());
+            for (i, (p, d)) in poses.iter().zip(&depths).enumerate() {
+                let mut f = frame(d, *p, i as f64 * 0.1);
+                f.color = Some(ImageView::<Rgb8>::tight(W, H, &colors).unwrap());
+                let probs = probabilities(i);
+                let pv = ProbabilityView::new(3, W, H, &probs).unwrap();
+                pi.integrate(&mut map, &f, Some(&pv)).unwrap();
+            }
+            assert!(map.semantic().unwrap().block_count() > 10);
+            fingerprint(&map)
+        };
+        let prints: Vec<Vec<u64>> = [1, 2, 8]
+            .iter()
+            .map(|&n| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(run))
+            .collect();
+        assert!(prints[0].len() > 10_000);
+        assert_eq!(prints[0], prints[1], "{free_space:?}: 1 vs 2 threads");
+        assert_eq!(prints[0], prints[2], "{free_space:?}: 1 vs 8 threads");
+    }
+}
+
+#[test]
+fn projective_keeps_people_out_of_the_static_layer_and_rejects_bad_input() {
+    let wall = Plane { point: Point3::new(0.0, 0.0, 0.0), normal: Vector3::z() };
+    let pose = look_at(Point3::new(0.0, 0.0, 2.0), Point3::new(0.0, 0.0, 0.0));
+    let wall_depth = render(&wall, &pose);
+    let person_px = |x: u32, y: u32| (60..100).contains(&x) && (40..80).contains(&y);
+    let (mut with_person, mut masked) = (wall_depth.clone(), wall_depth.clone());
+    let mut probs = vec![0.05f32; 3 * (W * H) as usize];
+    for y in 0..H {
+        for x in 0..W {
+            let i = (y * W + x) as usize;
+            probs[if person_px(x, y) { 2 } else { 0 } * (W * H) as usize + i] = 0.9;
+            if person_px(x, y) {
+                with_person[4 * i..4 * i + 4].copy_from_slice(&1.0f32.to_le_bytes());
+                masked[4 * i..4 * i + 4].copy_from_slice(&0.0f32.to_le_bytes());
+            }
+        }
+    }
+    let c = cfg(0.04, 0.16, true);
+    let pv = ProbabilityView::new(3, W, H, &probs).unwrap();
+    let mut map = VolumetricMap::with_semantics(c.clone(), two_class_map()).unwrap();
+    let mut reference = VolumetricMap::with_semantics(c.clone(), two_class_map()).unwrap();
+    let (mut pi, mut pr) = (ProjectiveIntegrator::new(c.clone()), ProjectiveIntegrator::new(c.clone()));
+    for i in 0..3 {
+        let s = pi.integrate(&mut map, &frame(&with_person, pose, f64::from(i)), Some(&pv)).unwrap();
+        assert_eq!(s.pixels_time_varying, 40 * 40);
+        pr.integrate(&mut reference, &frame(&masked, pose, f64::from(i)), Some(&pv)).unwrap();
+    }
+    let head = map.dynamic().voxel_at_point(&Point3::new(0.01, 0.01, 0.99)).unwrap();
+    assert_eq!((head.label, head.last_seen_ns), (2, Stamp::from_secs_f64(2.0).as_nanos()));
+    assert!(head.sdf_m.abs() < 0.04, "{head:?}");
+    assert_eq!(fingerprint_static(&map), fingerprint_static(&reference));
+    let wall_voxel = map.tsdf().voxel_at_point(&Point3::new(0.5, 0.3, 0.01)).unwrap();
+    assert!(wall_voxel.weight > 0.0 && wall_voxel.sdf_m.abs() < 0.03, "{wall_voxel:?}");
+    assert_eq!(
+        map.label(GlobalVoxelIndex::containing(&Point3::new(0.5, 0.3, 0.01), 0.04).unwrap()).unwrap().0,
+        Label(0)
+    );
+    // Bad input: wrong size, a non-finite pose, NaN/inf depth (counted), all zeros.
+    let small = vec![0u8; 10 * 10 * 4];
+    let mut f = frame(&wall_depth, pose, 9.0);
+    f.depth = Depth::M(ImageView::<DepthM>::tight(10, 10, &small).unwrap());
+    assert!(matches!(pi.integrate(&mut map, &f, None), Err(TsdfError::SizeMismatch { what: "depth", .. })));
+    let nan_pose: Transform<World, Camera> = Transform::new(Isometry3::translation(f64::NAN, 0.0, 0.0));
+    assert!(matches!(pi.integrate(&mut map, &frame(&wall_depth, nan_pose, 9.0), None), Err(TsdfError::Pose { .. })));
+    let mut bad = Vec::new();
+    for i in 0..W * H {
+        bad.extend_from_slice(&[f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -1.0, 1.0][i as usize % 5].to_le_bytes());
+    }
+    let mut fresh = VolumetricMap::new(c.clone()).unwrap();
+    let s = pi.integrate(&mut fresh, &frame(&bad, pose, 9.0), None).unwrap();
+    assert_eq!((s.pixels_integrated, s.pixels_invalid), ((W * H / 5) as usize, (W * H * 4 / 5) as usize));
+    let zeros = vec![0u8; (W * H * 4) as usize];
+    let mut empty = VolumetricMap::new(c).unwrap();
+    let s = pi.integrate(&mut empty, &frame(&zeros, pose, 9.0), None).unwrap();
+    assert_eq!((s.pixels_invalid, empty.tsdf().block_count()), ((W * H) as usize, 0));
+}
+
+#[test]
+fn a_streaming_memory_bound_keeps_the_block_count_under_budget_and_counts_the_drops() {
+    // What `chiro fuse --keep-radius R --max-blocks N` does after every frame: the map never holds
+    // more than N blocks after pruning, and every allocated block is either kept or counted.
+    let s = sphere();
+    let c = cfg(0.03, 0.12, false);
+    let mut map = VolumetricMap::new(c.clone()).unwrap();
+    let mut pi = ProjectiveIntegrator::new(c.clone());
+    let budget = 60;
+    let (mut allocated, mut dropped) = (0usize, 0usize);
+    for (i, p) in sphere_poses().iter().enumerate() {
+        let before = map.tsdf().block_count();
+        let d = render(&s, p);
+        pi.integrate(&mut map, &frame(&d, *p, i as f64), None).unwrap();
+        allocated += map.tsdf().block_count() - before;
+        let eye = Point3::from(p.translation());
+        let st = map.prune(&eye, 2.0, budget);
+        dropped += st.beyond_radius + st.over_budget;
+        assert!(map.tsdf().block_count() <= budget);
+        // Nothing kept lies beyond the radius.
+        let bs = map.tsdf().block_size_m();
+        for k in map.tsdf().sorted_indices() {
+            let centre = k.origin(bs) + Vector3::repeat(bs / 2.0);
+            assert!((centre - eye).norm() <= 2.0);
+        }
+    }
+    assert!(dropped > 0 && allocated > budget);
+    assert_eq!(map.dropped_blocks() as usize, dropped);
+    assert_eq!(allocated, dropped + map.tsdf().block_count());
+}
+
+#[test]
+fn incremental_esdf_matches_the_full_recomputation_frame_by_frame() {
+    // The sphere, seen from the 8 poses in turn with carved free
+    // space; after every frame the incremental ESDF (only what changed) is compared with a full
+    // recomputation of the same region (the oracle).
+    let s = sphere();
+    let c = cfg(0.05, 0.2, true);
+    let ecfg = EsdfConfig { max_distance_m: 0.4, ..EsdfConfig::default() };
+    let mut map = VolumetricMap::new(c.clone()).unwrap();
+    let mut pi = ProjectiveIntegrator::new(c.clone());
+    let mut inc = Esdf::new(ecfg, c.voxel_size_m);
+    let center = Point3::new(0.0, 0.0, 1.0);
+    let mut partial = 0;
+    for (i, p) in sphere_poses().iter().enumerate() {
+        let d = render(&s, p);
+        pi.integrate(&mut map, &frame(&d, *p, i as f64), None).unwrap();
+        let st = inc.update_incremental(map.tsdf(), &center, 2.5);
+        let mut full = Esdf::new(ecfg, c.voxel_size_m);
+        full.update(map.tsdf(), &center, 2.5);
+        if st.recomputed_blocks < st.region_blocks {
+            partial += 1;
+        }
+        let (mut n, mut differ, mut max_diff) = (0usize, 0usize, 0.0f32);
+        for (k, b) in full.layer().sorted_blocks() {
+            for (lin, f) in b.voxels().iter().enumerate() {
+                let g = k.voxel([lin % 8, (lin / 8) % 8, lin / 64]);
+                let mine = inc.layer().voxel(g).copied().unwrap_or_default();
+                assert_eq!(mine.observed, f.observed, "frame {i} voxel {g:?}");
+                if !f.observed {
+                    continue;
+                }
+                n += 1;
+                let dd = (mine.distance_m - f.distance_m).abs();
+                if dd > 0.0 {
+                    differ += 1;
+                }
+                max_diff = max_diff.max(dd);
+            }
+        }
+        println!("frame {i}: {st:?}, {n} observed voxels, {differ} differ, max {max_diff:.4} m");
+        // Stated bound: the same distances, bit for bit (measured: 0 voxels differ on every
+        // frame, while 55–85 % of the region is recomputed from frame 2 on).
+        assert!(n > 1000 && differ == 0 && max_diff == 0.0, "frame {i}: {differ} differ, max {max_diff}");
+    }
+    assert!(partial > 0, "some updates must recompute less than the whole region");
+    // No change: nothing recomputed.
+    let st = inc.update_incremental(map.tsdf(), &center, 2.5);
+    assert_eq!(st.recomputed_blocks, 0);
 }

@@ -1,0 +1,581 @@
+//! The projective per-block integrator ([`ProjectiveIntegrator`]): what KinectFusion, Open3D's
+//! VoxelBlockGrid and nvblox do. Blocks are allocated from the depth points' truncation bands
+//! (bundled per block, sorted, deduplicated); then every voxel of every block to update is
+//! projected into the depth image and fused with the measurement of the pixel it lands on.
+//!
+//! Per voxel centre `x` (camera frame) landing on pixel `q` with depth `z` and unit ray `d`, the
+//! measurement is the reference's: `sdf = (p − x)·d` with `p = z·r(q)` the pixel's point — the
+//! distance along the pixel's ray, as [`crate::ReferenceIntegrator`] computes it for the voxels
+//! its rays cross — clamped at τ, skipped below −τ, with the pixel's weight (Eq. 11 or 1/z²) and
+//! color. The difference from the ray casters: a voxel gets one measurement per frame (from the
+//! pixel its centre projects to) instead of one per ray crossing it, so weights count frames, not
+//! rays (as in Open3D); the distances agree within a bound the tests state.
+//!
+//! Which voxels are updated follows [`FreeSpace`]: `Band` — voxels with `sdf < τ` in the blocks
+//! allocated by this frame's bands; `AllocatedBlocks` — also free space (`sdf ≥ τ`) in every
+//! block that existed before the frame and lies in the view frustum; `Carve` — also the blocks
+//! crossed by rays from the camera (cast at every [`CARVE_STRIDE`]-th pixel in x and y, block by
+//! block), all voxels.
+//!
+//! Deterministic: the block list is sorted, each block is written by one task from read-only
+//! frame data, so the volume is byte-identical for any thread count.
+
+use chiro_types::{PinholeCamera, ProbabilityView};
+use rayon::prelude::*;
+
+use crate::frame::DepthFrame;
+use crate::integrate::{
+    GRAY, IntegrationStats, KIND_DYNAMIC, KIND_INVALID, KIND_SKY, KIND_STATIC, Semantics, block_key, block_of_key,
+    check_semantics, floor_i32, traverse,
+};
+use crate::layer::{Block, Layer, VOXELS_PER_BLOCK};
+use crate::map::VolumetricMap;
+use crate::semantic::{SemanticBlock, SemanticLayer, log_likelihood_units};
+use crate::voxel::{FusableVoxel, Measurement};
+use crate::{BlockIndex, FreeSpace, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
+
+/// With [`FreeSpace::Carve`], a free-space ray (block by block) is cast from the camera at every
+/// this many pixels in x and y (of those the allocation stride visits). At 585 px focal length and 4 m this is a 2.7 cm spacing against
+/// 16 cm blocks (2 cm voxels), so only block corners grazed by the gaps can be missed.
+pub const CARVE_STRIDE: usize = 4;
+
+/// Default pixel stride of block allocation, in x and y: what Open3D's VoxelBlockGrid uses
+/// (`down_factor` 4 in `GetUniqueBlockCoordinates`). At 585 px focal length a 4-pixel step is
+/// 2.7 cm at 4 m against a 16 cm block (2 cm voxels) and a 16 cm band, so a block is missed only
+/// where the bands of the sampled pixels all pass beside it while an unsampled pixel's band grazes
+/// its corner; the tests bound what this loses against the every-pixel reference.
+pub const DEFAULT_ALLOCATION_STRIDE: usize = 4;
+
+/// One pixel of the frame as the voxels see it.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sample {
+    /// Depth z, m (0 when unusable).
+    z_m: f32,
+    /// w_i.
+    w: f32,
+    color: [u8; 3],
+    /// [`KIND_STATIC`] … (`KIND_INVALID` when unusable).
+    kind: u8,
+    label: u8,
+}
+
+/// Cached per-pixel rays of one camera: unit direction (camera frame) and |r| for r = (x, y, 1).
+#[derive(Debug, Default)]
+struct Rays {
+    camera: Option<PinholeCamera>,
+    /// `[ux, uy, uz, |r|]`; NaN where the model cannot unproject.
+    rays: Vec<[f32; 4]>,
+}
+
+impl Rays {
+    fn update(&mut self, camera: &PinholeCamera) {
+        if self.camera.as_ref() == Some(camera) {
+            return;
+        }
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        self.rays.clear();
+        self.rays.reserve(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let r = camera.unproject(&nalgebra::Point2::new(x as f64, y as f64));
+                self.rays.push(r.map_or([f32::NAN; 4], |r| {
+                    let n = r.norm();
+                    [(r.x / n) as f32, (r.y / n) as f32, (r.z / n) as f32, n as f32]
+                }));
+            }
+        }
+        self.camera = Some(*camera);
+    }
+}
+
+/// Per-frame constants every block task reads.
+struct Ctx<'a> {
+    samples: &'a [Sample],
+    /// Depth of the pixels of the kind being integrated, 0 elsewhere: the one array every voxel
+    /// reads (1.2 MB at 640×480, so it stays in cache better than the samples).
+    zbuf: &'a [f32],
+    rays: &'a [[f32; 4]],
+    camera: &'a PinholeCamera,
+    width: usize,
+    height: usize,
+    pinhole: bool,
+    /// camera_from_world rotation, row-major.
+    rot_cw: [[f32; 3]; 3],
+    origin_w: [f64; 3],
+    voxel_size_m: f64,
+    tau: f32,
+    vs: f32,
+    dropoff: bool,
+    max_weight: f32,
+    semantic_band_m: f32,
+    stamp_ns: i64,
+    sem: Option<&'a Semantics<'a>>,
+    /// Quantised log-likelihoods per probability pixel (classes each).
+    ll: &'a [i16],
+    classes: usize,
+}
+
+impl Ctx<'_> {
+    /// The pixel a camera-frame point lands on (nearest pixel centre).
+    #[inline]
+    fn pixel(&self, pc: [f32; 3]) -> Option<(usize, usize)> {
+        if pc[2] <= 1e-6 {
+            return None;
+        }
+        let (u, v) = if self.pinhole {
+            let inv = 1.0 / pc[2];
+            let c = self.camera;
+            (c.fx as f32 * pc[0] * inv + c.cx as f32, c.fy as f32 * pc[1] * inv + c.cy as f32)
+        } else {
+            let q =
+                self.camera.project(&nalgebra::Point3::new(f64::from(pc[0]), f64::from(pc[1]), f64::from(pc[2])))?;
+            (q.x as f32, q.y as f32)
+        };
+        // Nearest pixel centre; truncation is floor for the non-negative values that pass.
+        let (ui, vi) = (u + 0.5, v + 0.5);
+        if !(ui >= 0.0 && vi >= 0.0 && ui < self.width as f32 && vi < self.height as f32) {
+            return None;
+        }
+        Some((ui as usize, vi as usize))
+    }
+
+    /// Voxel (0, 0, 0)'s centre of a block and the per-voxel steps, camera frame.
+    fn block_frame(&self, index: BlockIndex) -> ([f32; 3], [[f32; 3]; 3]) {
+        let vs = self.voxel_size_m;
+        let side = VOXELS_PER_SIDE as f64;
+        let c = [
+            (f64::from(index.x) * side + 0.5) * vs - self.origin_w[0],
+            (f64::from(index.y) * side + 0.5) * vs - self.origin_w[1],
+            (f64::from(index.z) * side + 0.5) * vs - self.origin_w[2],
+        ];
+        let c = [c[0] as f32, c[1] as f32, c[2] as f32];
+        let r = &self.rot_cw;
+        let base = [
+            r[0][0] * c[0] + r[0][1] * c[1] + r[0][2] * c[2],
+            r[1][0] * c[0] + r[1][1] * c[1] + r[1][2] * c[2],
+            r[2][0] * c[0] + r[2][1] * c[1] + r[2][2] * c[2],
+        ];
+        let s = self.vs;
+        let steps = [
+            [r[0][0] * s, r[1][0] * s, r[2][0] * s],
+            [r[0][1] * s, r[1][1] * s, r[2][1] * s],
+            [r[0][2] * s, r[1][2] * s, r[2][2] * s],
+        ];
+        (base, steps)
+    }
+
+    /// Fuses the frame into one block's voxels; returns the voxels updated.
+    #[inline(never)]
+    fn integrate_block<V: FusableVoxel>(
+        &self,
+        index: BlockIndex,
+        voxels: &mut [V; VOXELS_PER_BLOCK],
+        mut semantic: Option<&mut Option<SemanticBlock>>,
+        kind: u8,
+        free_here: bool,
+    ) -> usize {
+        let (base, [ex, ey, ez]) = self.block_frame(index);
+        let tau = self.tau;
+        let free_limit_m = tau * (1.0 - 1e-4);
+        let with_semantics = self.classes > 0 && kind == KIND_STATIC;
+        let reject_m = tau + self.vs;
+        let (cx, cy) = (self.camera.cx as f32, self.camera.cy as f32);
+        let (inv_fx, inv_fy) = ((1.0 / self.camera.fx) as f32, (1.0 / self.camera.fy) as f32);
+        let mut updated = 0;
+        let mut lin = 0usize;
+        let mut pz = base;
+        for _z in 0..VOXELS_PER_SIDE {
+            let mut py = pz;
+            for _y in 0..VOXELS_PER_SIDE {
+                let mut pc = py;
+                for _x in 0..VOXELS_PER_SIDE {
+                    let here = lin;
+                    let p = pc;
+                    lin += 1;
+                    pc = [pc[0] + ex[0], pc[1] + ex[1], pc[2] + ex[2]];
+                    let Some((u, v)) = self.pixel(p) else { continue };
+                    let pix = v * self.width + u;
+                    let z_m = self.zbuf.get(pix).copied().unwrap_or(0.0);
+                    if z_m.is_nan() || z_m <= 0.0 {
+                        continue;
+                    }
+                    // Cheap rejection by the projective distance z − p_z: the distance along the
+                    // ray differs from it by the factor |r| ≥ 1 and by the half-pixel offset of
+                    // the centre from the pixel's ray (millimetres), far inside the one-voxel margin.
+                    let dz = z_m - p[2];
+                    if dz < -reject_m || (dz > reject_m && !free_here) {
+                        continue;
+                    }
+                    let r = if self.pinhole {
+                        // The pixel's ray, computed rather than loaded (one array less to miss in).
+                        let rx = (u as f32 - cx) * inv_fx;
+                        let ry = (v as f32 - cy) * inv_fy;
+                        let n = (rx * rx + ry * ry + 1.0).sqrt();
+                        let inv_n = 1.0 / n;
+                        [rx * inv_n, ry * inv_n, inv_n, n]
+                    } else {
+                        self.rays.get(pix).copied().unwrap_or([f32::NAN; 4])
+                    };
+                    let sdf = z_m * r[3] - (p[0] * r[0] + p[1] * r[1] + p[2] * r[2]);
+                    if sdf.is_nan() || sdf < -tau || (sdf >= tau && !free_here) {
+                        continue;
+                    }
+                    let (Some(s), Some(vox)) = (self.samples.get(pix), voxels.get_mut(here)) else { continue };
+                    let mut weight = s.w;
+                    if self.dropoff && sdf < -self.vs {
+                        weight *= (tau + sdf) / (tau - self.vs);
+                    }
+                    if weight.is_nan() || weight <= 0.0 {
+                        continue;
+                    }
+                    let m = Measurement {
+                        sdf_m: sdf.min(tau),
+                        weight,
+                        color: s.color,
+                        near_surface: sdf < tau,
+                        free_limit_m,
+                        label: s.label,
+                        stamp_ns: self.stamp_ns,
+                    };
+                    vox.fuse(&m, self.max_weight);
+                    updated += 1;
+                    if let (true, Some(sem), Some(slot)) = (with_semantics, self.sem, semantic.as_deref_mut())
+                        && m.sdf_m.abs() <= self.semantic_band_m
+                    {
+                        let (qx, qy) = sem.pixel(u as u32, v as u32, self.width as u32, self.height as u32);
+                        let at = (qy as usize * sem.probs.width() as usize + qx as usize) * self.classes;
+                        if let Some(l) = self.ll.get(at..at + self.classes) {
+                            slot.get_or_insert_with(|| SemanticBlock::new(self.classes)).fuse(here, l);
+                        }
+                    }
+                }
+                py = [py[0] + ey[0], py[1] + ey[1], py[2] + ey[2]];
+            }
+            pz = [pz[0] + ez[0], pz[1] + ez[1], pz[2] + ez[2]];
+        }
+        updated
+    }
+}
+
+/// A block's share of one frame.
+struct Task<V> {
+    index: BlockIndex,
+    block: Block<V>,
+    semantic: Option<SemanticBlock>,
+    existed: bool,
+    updated: usize,
+}
+
+/// The projective per-block integrator (see the [module docs](self)): the fast mode, checked
+/// against [`crate::ReferenceIntegrator`] by the tests.
+#[derive(Debug)]
+pub struct ProjectiveIntegrator {
+    cfg: TsdfConfig,
+    rays: Rays,
+    samples: Vec<Sample>,
+    keys: Vec<u64>,
+    ll: Vec<i16>,
+    zbuf: Vec<f32>,
+    allocation_stride: usize,
+}
+
+impl ProjectiveIntegrator {
+    /// An integrator for maps built with `cfg`.
+    pub fn new(cfg: TsdfConfig) -> Self {
+        ProjectiveIntegrator {
+            cfg,
+            rays: Rays::default(),
+            samples: Vec::new(),
+            keys: Vec::new(),
+            ll: Vec::new(),
+            zbuf: Vec::new(),
+            allocation_stride: DEFAULT_ALLOCATION_STRIDE,
+        }
+    }
+
+    /// Blocks are allocated from the bands of every `stride`-th pixel in x and y (1: every
+    /// pixel, exact; default [`DEFAULT_ALLOCATION_STRIDE`]). Values below 1 count as 1.
+    pub fn with_allocation_stride(mut self, stride: usize) -> Self {
+        self.allocation_stride = stride.max(1);
+        self
+    }
+
+    /// Fuses one frame (and, with a semantic map, its class probabilities).
+    pub fn integrate(
+        &mut self,
+        map: &mut VolumetricMap,
+        frame: &DepthFrame,
+        probabilities: Option<&ProbabilityView>,
+    ) -> Result<IntegrationStats, TsdfError> {
+        frame.validate()?;
+        let sem = check_semantics(map, frame, probabilities)?;
+        self.rays.update(&frame.camera);
+        self.samples(frame, sem.as_ref());
+        let mut stats = IntegrationStats::default();
+        for s in &self.samples {
+            match s.kind {
+                KIND_STATIC => stats.pixels_integrated += 1,
+                KIND_DYNAMIC => stats.pixels_time_varying += 1,
+                KIND_SKY => stats.pixels_sky += 1,
+                _ => stats.pixels_invalid += 1,
+            }
+        }
+        let classes = sem.as_ref().map_or(0, |s| s.probs.classes());
+        self.ll.clear();
+        if let Some(s) = sem.as_ref() {
+            let (pw, ph) = (s.probs.width() as usize, s.probs.height() as usize);
+            self.ll.resize(pw * ph * classes, 0);
+            self.ll.par_chunks_mut(classes * pw.max(1)).enumerate().for_each_init(Vec::new, |tmp, (py, row)| {
+                for (px, dst) in row.chunks_exact_mut(classes).enumerate() {
+                    log_likelihood_units(
+                        (0..classes).map(|c| s.probs.get(c, px as u32, py as u32).unwrap_or(0.0)),
+                        tmp,
+                    );
+                    dst.copy_from_slice(tmp);
+                }
+            });
+        }
+        let iso = frame.world_from_camera.isometry();
+        let rm = iso.rotation.to_rotation_matrix();
+        let m = rm.matrix();
+        let t = iso.translation.vector;
+        self.zbuf.clear();
+        self.zbuf.extend(self.samples.iter().map(|s| if s.kind == KIND_STATIC { s.z_m } else { 0.0 }));
+        let mut ctx = Ctx {
+            samples: &self.samples,
+            zbuf: &self.zbuf,
+            rays: &self.rays.rays,
+            camera: &frame.camera,
+            width: frame.camera.width as usize,
+            height: frame.camera.height as usize,
+            pinhole: frame.camera.distortion == chiro_types::Distortion::None,
+            // camera_from_world = transpose.
+            rot_cw: [
+                [m[(0, 0)] as f32, m[(1, 0)] as f32, m[(2, 0)] as f32],
+                [m[(0, 1)] as f32, m[(1, 1)] as f32, m[(2, 1)] as f32],
+                [m[(0, 2)] as f32, m[(1, 2)] as f32, m[(2, 2)] as f32],
+            ],
+            origin_w: [t.x, t.y, t.z],
+            voxel_size_m: self.cfg.voxel_size_m,
+            tau: self.cfg.truncation_m as f32,
+            vs: self.cfg.voxel_size_m as f32,
+            dropoff: self.cfg.weight_mode == WeightMode::InverseSquareDepth,
+            max_weight: self.cfg.max_weight as f32,
+            semantic_band_m: (self.cfg.semantic_band_voxels * self.cfg.voxel_size_m) as f32,
+            stamp_ns: frame.stamp.as_nanos(),
+            sem: sem.as_ref(),
+            ll: &self.ll,
+            classes,
+        };
+        let (tsdf, semantic, dynamic) = map.layers_mut();
+        let semantic = if sem.is_some() { semantic } else { None };
+        let free = self.cfg.free_space;
+        band_blocks(&ctx, KIND_STATIC, free == FreeSpace::Carve, self.allocation_stride, &self.cfg, &mut self.keys);
+        let (written, voxels) = fuse_blocks(tsdf, semantic, &ctx, KIND_STATIC, free, &self.cfg, &self.keys);
+        stats.blocks_touched = written;
+        stats.voxels_updated = voxels;
+        if stats.pixels_time_varying > 0 {
+            let zdyn: Vec<f32> =
+                self.samples.iter().map(|s| if s.kind == KIND_DYNAMIC { s.z_m } else { 0.0 }).collect();
+            ctx.zbuf = &zdyn;
+            band_blocks(&ctx, KIND_DYNAMIC, false, self.allocation_stride, &self.cfg, &mut self.keys);
+            let (_, v) = fuse_blocks(dynamic, None, &ctx, KIND_DYNAMIC, FreeSpace::Band, &self.cfg, &self.keys);
+            stats.voxels_updated += v;
+        } else {
+            dynamic.next_generation();
+        }
+        map.expire_dynamic(frame.stamp);
+        Ok(stats)
+    }
+
+    /// Depth, weight, color and class of every pixel (rows in parallel).
+    fn samples(&mut self, frame: &DepthFrame, sem: Option<&Semantics>) {
+        let (w, h) = (frame.camera.width, frame.camera.height);
+        let (min_z, max_z) = (self.cfg.min_ray_length_m as f32, self.cfg.max_ray_length_m as f32);
+        let inverse_square = self.cfg.weight_mode == WeightMode::InverseSquareDepth;
+        let rays = &self.rays.rays;
+        self.samples.clear();
+        self.samples.resize(w as usize * h as usize, Sample::default());
+        self.samples.par_chunks_mut(w.max(1) as usize).enumerate().for_each_init(Vec::new, |depth_row, (y, row)| {
+            let y = y as u32;
+            frame.depth.row_metres(y, depth_row);
+            let color_row = frame.color.as_ref().and_then(|c| c.row_bytes(y));
+            let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
+            for (x, ((s, &z), r)) in row.iter_mut().zip(depth_row.iter()).zip(ray_row).enumerate() {
+                if !(z >= min_z && z <= max_z && r[3].is_finite()) {
+                    continue;
+                }
+                let color = color_row.and_then(|c| c.get(3 * x..3 * x + 3)).map_or(GRAY, |c| [c[0], c[1], c[2]]);
+                let (mut kind, mut label) = (KIND_STATIC, 0u8);
+                if let Some(s) = sem {
+                    let (px, py) = s.pixel(x as u32, y, w, h);
+                    if let Some((l, _)) = s.probs.argmax(px, py) {
+                        label = l.0;
+                        match s.roles.get(usize::from(l.0)).copied().flatten() {
+                            Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
+                            Some(chiro_types::Role::Sky) => kind = KIND_SKY,
+                            _ => {}
+                        }
+                    }
+                }
+                let wgt = if inverse_square { 1.0 / (z * z) } else { 1.0 };
+                *s = Sample { z_m: z, w: wgt, color, kind, label };
+            }
+        });
+        debug_assert!(self.samples.iter().all(|s| s.kind != KIND_INVALID || s.z_m == 0.0));
+    }
+}
+
+/// The blocks crossed by the truncation bands `[p − τd, p + τd]` of every `stride`-th pixel (in x
+/// and y) of `kind` (and,
+/// with `carve`, by the rays from the camera at every [`CARVE_STRIDE`]-th pixel), as sorted,
+/// deduplicated block keys. Rows in parallel; the result does not depend on the thread count.
+fn band_blocks(ctx: &Ctx, kind: u8, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mut Vec<u64>) {
+    let inv_block = (1.0 / cfg.block_size_m()) as f32;
+    let o = [ctx.origin_w[0] as f32, ctx.origin_w[1] as f32, ctx.origin_w[2] as f32];
+    let r = &ctx.rot_cw;
+    let tau = ctx.tau;
+    let w = ctx.width.max(1);
+    let rows: Vec<Vec<u64>> = ctx
+        .samples
+        .par_chunks(w)
+        .zip(ctx.rays.par_chunks(w))
+        .enumerate()
+        .filter(|(y, _)| y % stride == 0)
+        .map(|(y, (samples, rays))| {
+            let mut keys = Vec::new();
+            // The last few keys pushed: neighbouring pixels cross the same one to three blocks.
+            let mut recent = [u64::MAX; 4];
+            let mut slot = 0usize;
+            let mut push = |v: [i32; 3], keys: &mut Vec<u64>| {
+                let k = block_key(BlockIndex::new(v[0], v[1], v[2]));
+                if !recent.contains(&k) {
+                    recent[slot % 4] = k;
+                    slot += 1;
+                    keys.push(k);
+                }
+            };
+            for (x, (s, ray)) in samples.iter().zip(rays).enumerate().step_by(stride) {
+                if s.kind != kind {
+                    continue;
+                }
+                // World direction: camera_from_world transposed.
+                let d = [
+                    r[0][0] * ray[0] + r[1][0] * ray[1] + r[2][0] * ray[2],
+                    r[0][1] * ray[0] + r[1][1] * ray[1] + r[2][1] * ray[2],
+                    r[0][2] * ray[0] + r[1][2] * ray[1] + r[2][2] * ray[2],
+                ];
+                let len = s.z_m * ray[3];
+                let back = if carve && x % CARVE_STRIDE == 0 && y % CARVE_STRIDE == 0 { len } else { tau.min(len) };
+                let a = [
+                    (o[0] + d[0] * (len - back)) * inv_block,
+                    (o[1] + d[1] * (len - back)) * inv_block,
+                    (o[2] + d[2] * (len - back)) * inv_block,
+                ];
+                let b = [
+                    (o[0] + d[0] * (len + tau)) * inv_block,
+                    (o[1] + d[1] * (len + tau)) * inv_block,
+                    (o[2] + d[2] * (len + tau)) * inv_block,
+                ];
+                let (fa, fb) = (a.map(floor_i32), b.map(floor_i32));
+                if fa == fb && a.iter().all(|c| c.abs() < 1.0e8) {
+                    push(fa, &mut keys);
+                } else {
+                    traverse(a, b, |v| push(v, &mut keys));
+                }
+            }
+            // Neighbouring pixels share blocks: deduplicate per row before the global sort.
+            keys.sort_unstable();
+            keys.dedup();
+            keys
+        })
+        .collect();
+    out.clear();
+    for r in rows {
+        out.extend_from_slice(&r);
+    }
+    out.par_sort_unstable();
+    out.dedup();
+}
+
+/// `true` when a block may be seen by the camera (its bounding sphere meets the frustum within
+/// the depth range).
+fn in_frustum(ctx: &Ctx, index: BlockIndex, max_depth_m: f32) -> bool {
+    let (base, [ex, ey, ez]) = ctx.block_frame(index);
+    let h = 3.5;
+    let c = [
+        base[0] + h * (ex[0] + ey[0] + ez[0]),
+        base[1] + h * (ex[1] + ey[1] + ez[1]),
+        base[2] + h * (ex[2] + ey[2] + ez[2]),
+    ];
+    let radius = ctx.vs * VOXELS_PER_SIDE as f32 * 0.87;
+    if c[2] < -radius || c[2] > max_depth_m + ctx.tau + radius {
+        return false;
+    }
+    if !ctx.pinhole || c[2] <= radius * 1.01 {
+        return true;
+    }
+    let cam = ctx.camera;
+    let (fx, fy) = (cam.fx as f32, cam.fy as f32);
+    let depth = c[2] - radius;
+    let (u, v) = (fx * c[0] / c[2] + cam.cx as f32, fy * c[1] / c[2] + cam.cy as f32);
+    let (mu, mv) = (fx * radius / depth + 1.0, fy * radius / depth + 1.0);
+    u >= -mu && u <= ctx.width as f32 + mu && v >= -mv && v <= ctx.height as f32 + mv
+}
+
+/// Updates the blocks of one layer, one task per block; returns (blocks written, voxels updated).
+fn fuse_blocks<V: FusableVoxel>(
+    layer: &mut Layer<V>,
+    mut semantic: Option<&mut SemanticLayer>,
+    ctx: &Ctx,
+    kind: u8,
+    free: FreeSpace,
+    cfg: &TsdfConfig,
+    band: &[u64],
+) -> (usize, usize) {
+    let generation = layer.next_generation();
+    let mut keys: Vec<u64> = band.to_vec();
+    if free != FreeSpace::Band {
+        let max_depth = cfg.max_ray_length_m as f32;
+        keys.extend(layer.keys().filter(|&k| in_frustum(ctx, k, max_depth)).map(block_key));
+        keys.par_sort_unstable();
+        keys.dedup();
+    }
+    let mut tasks: Vec<Task<V>> = keys
+        .iter()
+        .map(|&k| {
+            let index = block_of_key(k);
+            let (block, existed) = match layer.take_block(index) {
+                Some(b) => (b, true),
+                None => (Block::new(generation), false),
+            };
+            let sem_block = semantic.as_deref_mut().and_then(|s| s.take_block(index));
+            Task { index, block, semantic: sem_block, existed, updated: 0 }
+        })
+        .collect();
+    let with_semantics = semantic.is_some();
+    tasks.par_iter_mut().for_each(|task| {
+        let free_here = match free {
+            FreeSpace::Band => false,
+            FreeSpace::AllocatedBlocks => task.existed,
+            FreeSpace::Carve => true,
+        };
+        let sem_slot = if with_semantics { Some(&mut task.semantic) } else { None };
+        task.updated = ctx.integrate_block(task.index, task.block.voxels_mut(), sem_slot, kind, free_here);
+        if task.updated > 0 {
+            task.block.touch(generation);
+        }
+    });
+    let (mut written, mut voxels) = (0, 0);
+    for task in tasks {
+        written += usize::from(task.updated > 0);
+        voxels += task.updated;
+        if task.updated > 0 || task.existed {
+            layer.put_block(task.index, task.block);
+        }
+        if let (Some(s), Some(sb)) = (semantic.as_deref_mut(), task.semantic) {
+            s.put_block(task.index, sb);
+        }
+    }
+    (written, voxels)
+}
