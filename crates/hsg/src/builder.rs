@@ -32,6 +32,7 @@
 //! their meshes. The building vertex `B0` is the root.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::hash::{BuildHasherDefault, Hasher};
 
 use chiro_tsdf::BlockIndex;
 use chiro_types::{Role, Stamp};
@@ -39,6 +40,40 @@ use nalgebra::Point3;
 
 use crate::volume::{SemanticVolume, Voxel, block_of, voxel_center};
 use crate::{Aabb, Attributes, Common, EdgeKind, HsgError, LayerId, NodeId, RoomKind, SceneGraph};
+
+/// A fast hasher for small integer keys (voxel and cell indices, ids): the builder's maps are
+/// keyed by data it computed, not by input an adversary chooses.
+#[derive(Debug, Default, Clone, Copy)]
+struct FxHasher(u64);
+
+impl Hasher for FxHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            if let Some(d) = b.get_mut(..chunk.len()) {
+                d.copy_from_slice(chunk);
+            }
+            self.write_u64(u64::from_le_bytes(b));
+        }
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_u32(&mut self, i: u32) {
+        self.write_u64(u64::from(i));
+    }
+    fn write_i32(&mut self, i: i32) {
+        self.write_u64(u64::from(i as u32));
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type FastMap<K, V> = HashMap<K, V, BuildHasherDefault<FxHasher>>;
 
 /// Builder parameters.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -182,7 +217,7 @@ struct StoryState {
 /// One story's room labelling of the (x, y) cells.
 #[derive(Debug, Clone, Default)]
 struct StoryRooms {
-    cells: HashMap<[i32; 2], NodeId>,
+    cells: FastMap<[i32; 2], NodeId>,
 }
 
 /// The incremental builder. Holds what it needs to keep ids stable between updates.
@@ -193,12 +228,16 @@ pub struct Builder {
     stories: Vec<StoryState>,
     room_cells: BTreeMap<NodeId, (NodeId, Vec<[i32; 2]>)>,
     constructions: BTreeMap<(Role, Vec<NodeId>), NodeId>,
-    entity_voxels: HashMap<Voxel, NodeId>,
+    entity_voxels: FastMap<Voxel, NodeId>,
     entity_meta: BTreeMap<NodeId, (Role, u16, Point3<f64>)>,
     tracked: BTreeMap<NodeId, Role>,
     stairs: BTreeMap<NodeId, Aabb>,
     last_rooms: Vec<(FoundStory, StoryRooms)>,
     voxel_size_m: f64,
+    /// The volume's change stamp at the last update that derived the static layers.
+    static_stamp: Option<u64>,
+    /// Per block: its generation when read, and its occupied voxels.
+    block_cache: FastMap<BlockIndex, (u64, Vec<crate::volume::OccupiedVoxel>)>,
 }
 
 /// A story as found in one update.
@@ -220,12 +259,14 @@ impl Builder {
             stories: Vec::new(),
             room_cells: BTreeMap::new(),
             constructions: BTreeMap::new(),
-            entity_voxels: HashMap::new(),
+            entity_voxels: FastMap::default(),
             entity_meta: BTreeMap::new(),
             tracked: BTreeMap::new(),
             stairs: BTreeMap::new(),
             last_rooms: Vec::new(),
             voxel_size_m: 0.0,
+            static_stamp: None,
+            block_cache: FastMap::default(),
         })
     }
 
@@ -260,10 +301,22 @@ impl Builder {
         if !(s > 0.0 && s.is_finite()) {
             return Err(HsgError::NonFinite { what: "voxel size" });
         }
+        let stamp = volume.static_change_stamp();
+        if stamp.is_some() && stamp == self.static_stamp && self.voxel_size_m == s {
+            // The static map is as it was: only the time-varying layer can have changed.
+            let (found, story_rooms): (Vec<FoundStory>, Vec<StoryRooms>) =
+                std::mem::take(&mut self.last_rooms).into_iter().unzip();
+            let tracked = self.track_dynamic(graph, volume, &found, &story_rooms, s, now);
+            self.last_rooms = found.into_iter().zip(story_rooms).collect();
+            tracked?;
+            return Ok(self.stats(graph, &before, self.stories.len()));
+        }
+        self.static_stamp = None;
+        if self.voxel_size_m != s {
+            self.block_cache.clear();
+        }
         self.voxel_size_m = s;
-        let mut occupied = Vec::new();
-        volume.occupied(&mut |o| occupied.push(o));
-        occupied.sort_by_key(|o| o.voxel);
+        let occupied = self.read_occupied(volume);
 
         // ---- building ----
         let building = match self.building.filter(|&b| graph.vertex(b).is_some()) {
@@ -330,18 +383,50 @@ impl Builder {
         self.track_dynamic(graph, volume, &found, &story_rooms, s, now)?;
         self.last_rooms = found.into_iter().zip(story_rooms).collect();
 
+        self.static_stamp = stamp;
+        Ok(self.stats(graph, &before, story_ids.len()))
+    }
+
+    fn stats(&self, graph: &SceneGraph, before: &crate::ChangeSet, stories: usize) -> UpdateStats {
         let after = graph.pending_changes();
         let changed = |a: &BTreeSet<NodeId>, b: &BTreeSet<NodeId>| a.difference(b).count();
-        Ok(UpdateStats {
-            stories: story_ids.len(),
-            rooms: all_rooms.len() + self.stairs.len(),
+        UpdateStats {
+            stories,
+            rooms: self.room_cells.len() + self.stairs.len(),
             constructions: self.constructions.len(),
             entities: self.entity_meta.len(),
             tracked: self.tracked.len(),
             vertices_changed: changed(&after.vertices_added, &before.vertices_added)
                 + changed(&after.vertices_updated, &before.vertices_updated)
                 + changed(&after.vertices_removed, &before.vertices_removed),
-        })
+        }
+    }
+
+    /// The occupied voxels, sorted. Where the volume tracks block generations only the blocks
+    /// changed since the last update are read again; the others come from the cache.
+    fn read_occupied(&mut self, volume: &dyn SemanticVolume) -> Vec<crate::volume::OccupiedVoxel> {
+        let mut generations: Vec<(BlockIndex, u64)> = Vec::new();
+        let mut occupied = Vec::new();
+        if volume.block_generations(&mut |b, g| generations.push((b, g))) {
+            let live: std::collections::HashSet<BlockIndex> = generations.iter().map(|x| x.0).collect();
+            self.block_cache.retain(|b, _| live.contains(b));
+            for (b, g) in generations {
+                let fresh = self.block_cache.get(&b).is_some_and(|c| c.0 == g);
+                if !fresh {
+                    let mut voxels = Vec::new();
+                    volume.occupied_in_block(b, &mut |o| voxels.push(o));
+                    self.block_cache.insert(b, (g, voxels));
+                }
+                if let Some((_, v)) = self.block_cache.get(&b) {
+                    occupied.extend_from_slice(v);
+                }
+            }
+        } else {
+            self.block_cache.clear();
+            volume.occupied(&mut |o| occupied.push(o));
+        }
+        occupied.sort_unstable_by_key(|o| o.voxel);
+        occupied
     }
 
     fn find_stories(
@@ -473,21 +558,16 @@ impl Builder {
         let idx = |x: i32, y: i32| (y - min[1]) as usize * nx + (x - min[0]) as usize;
         // Largest free distance of each column within the band (NaN: no free voxel).
         let mut clear = vec![f32::NAN; nx * ny];
-        for y in min[1]..=max[1] {
-            for x in min[0]..=max[0] {
-                let mut best = f32::NAN;
-                for z in z_lo.max(min[2])..=z_hi.min(max[2]) {
-                    if let Some(d) = volume.free_distance_m([x, y, z])
-                        && (best.is_nan() || d > best)
-                    {
-                        best = d;
-                    }
-                }
-                if let Some(c) = clear.get_mut(idx(x, y)) {
-                    *c = best;
-                }
+        volume.free_voxels_in_band(z_lo, z_hi, &mut |v, d| {
+            if v[0] < min[0] || v[0] > max[0] || v[1] < min[1] || v[1] > max[1] {
+                return;
             }
-        }
+            if let Some(c) = clear.get_mut(idx(v[0], v[1]))
+                && (c.is_nan() || d > *c)
+            {
+                *c = d;
+            }
+        });
         let seed_d = self.cfg.room_clearance_m as f32;
         let mut label = vec![u32::MAX; nx * ny];
         let mut n_labels = 0u32;
@@ -610,7 +690,7 @@ impl Builder {
         now: Stamp,
     ) -> Result<StoryRooms, HsgError> {
         // Overlap of each new room with the earlier rooms of this story.
-        let mut prev_cell: HashMap<[i32; 2], NodeId> = HashMap::new();
+        let mut prev_cell: FastMap<[i32; 2], NodeId> = FastMap::default();
         for (&id, (st_id, cells)) in &self.room_cells {
             if *st_id == story {
                 for &c in cells {
@@ -859,7 +939,11 @@ impl Builder {
                 }
             }
         };
-        let mut groups: BTreeMap<(Role, Vec<NodeId>), Vec<Voxel>> = BTreeMap::new();
+        // Room sets interned, so that a voxel costs no allocation.
+        let mut sets: FastMap<Vec<NodeId>, usize> = FastMap::default();
+        let mut set_list: Vec<Vec<NodeId>> = Vec::new();
+        let mut rooms_buf: Vec<NodeId> = Vec::new();
+        let mut by_set: FastMap<(Role, usize), Vec<Voxel>> = FastMap::default();
         for o in occupied {
             let [x, y, z] = o.voxel;
             let mut rooms = BTreeSet::new();
@@ -888,9 +972,26 @@ impl Builder {
                 _ => continue,
             }
             let role = if o.role == Role::Floor && rooms.len() > 1 { Role::Ceiling } else { o.role };
-            groups.entry((role, rooms.into_iter().collect())).or_default().push(o.voxel);
+            rooms_buf.clear();
+            rooms_buf.extend(rooms.iter().copied());
+            let set = match sets.get(rooms_buf.as_slice()) {
+                Some(&k) => k,
+                None => {
+                    sets.insert(rooms_buf.clone(), set_list.len());
+                    set_list.push(rooms_buf.clone());
+                    set_list.len() - 1
+                }
+            };
+            by_set.entry((role, set)).or_default().push(o.voxel);
         }
-        groups.retain(|_, v| v.len() >= self.cfg.min_construction_voxels);
+        let mut groups: BTreeMap<(Role, Vec<NodeId>), Vec<Voxel>> = BTreeMap::new();
+        for ((role, set), voxels) in by_set {
+            if voxels.len() >= self.cfg.min_construction_voxels
+                && let Some(rooms) = set_list.get(set)
+            {
+                groups.insert((role, rooms.clone()), voxels);
+            }
+        }
         let keep: BTreeSet<&(Role, Vec<NodeId>)> = groups.keys().collect();
         let stale: Vec<((Role, Vec<NodeId>), NodeId)> =
             self.constructions.iter().filter(|(k, _)| !keep.contains(k)).map(|(k, v)| (k.clone(), *v)).collect();
@@ -949,7 +1050,7 @@ impl Builder {
         s: f64,
         now: Stamp,
     ) -> Result<(), HsgError> {
-        let objects: HashMap<Voxel, (Role, u16, f32)> = occupied
+        let objects: FastMap<Voxel, (Role, u16, f32)> = occupied
             .iter()
             .filter(|o| o.role.is_object())
             .map(|o| (o.voxel, (o.role, o.label, o.confidence)))
@@ -1097,7 +1198,7 @@ impl Builder {
         s: f64,
         now: Stamp,
     ) -> Result<(), HsgError> {
-        let mut dynamic: HashMap<Voxel, (Role, Stamp)> = HashMap::new();
+        let mut dynamic: FastMap<Voxel, (Role, Stamp)> = FastMap::default();
         let window_ns = (self.cfg.dynamic_window_s * 1e9) as i64;
         volume.dynamic(&mut |d| {
             if d.role.is_time_varying() && d.stamp.as_nanos() >= now.as_nanos().saturating_sub(window_ns) {
@@ -1204,51 +1305,33 @@ fn bbox_and_blocks(voxels: &[Voxel], s: f64) -> (Aabb, BTreeSet<BlockIndex>) {
     (Aabb { min: p(lo), max: p(hi.map(|x| x + 1)) }, blocks)
 }
 
-/// Components of voxels linked when within `link` voxels along every axis; each component
-/// sorted, components ordered by their smallest voxel.
+/// Components of voxels linked through cells of `link` voxels on a side (voxels in the same or
+/// 26-neighbouring cells join: up to about two cells apart); each component sorted,
+/// components ordered by their smallest voxel.
 fn cluster_within(voxels: &[Voxel], link: i32) -> Vec<Vec<Voxel>> {
-    let mut sorted = voxels.to_vec();
-    sorted.sort_unstable();
-    sorted.dedup();
-    let index: HashMap<Voxel, usize> = sorted.iter().enumerate().map(|(i, v)| (*v, i)).collect();
-    let mut seen = vec![false; sorted.len()];
-    let mut out = Vec::new();
-    for (i, &start) in sorted.iter().enumerate() {
-        if seen.get(i).copied().unwrap_or(true) {
-            continue;
-        }
-        if let Some(f) = seen.get_mut(i) {
-            *f = true;
-        }
-        let mut comp = vec![start];
-        let mut stack = vec![start];
-        while let Some(v) = stack.pop() {
-            for dz in -link..=link {
-                for dy in -link..=link {
-                    for dx in -link..=link {
-                        let w = [v[0] + dx, v[1] + dy, v[2] + dz];
-                        if let Some(&j) = index.get(&w)
-                            && let Some(f) = seen.get_mut(j)
-                            && !*f
-                        {
-                            *f = true;
-                            comp.push(w);
-                            stack.push(w);
-                        }
-                    }
-                }
-            }
-        }
-        comp.sort_unstable();
-        out.push(comp);
+    let link = link.max(1);
+    let mut cells: BTreeMap<Voxel, Vec<Voxel>> = BTreeMap::new();
+    for v in voxels {
+        cells.entry(v.map(|c| c.div_euclid(link))).or_default().push(*v);
     }
+    let keys: Vec<Voxel> = cells.keys().copied().collect();
+    let mut out: Vec<Vec<Voxel>> = cluster_26(&keys, |_, _| true)
+        .into_iter()
+        .map(|comp| {
+            let mut vs: Vec<Voxel> = comp.iter().filter_map(|k| cells.get(k)).flatten().copied().collect();
+            vs.sort_unstable();
+            vs.dedup();
+            vs
+        })
+        .collect();
+    out.sort_by_key(|c| c.first().copied());
     out
 }
 
 /// 26-connected components of sorted voxels where `same` holds between neighbours; each
 /// component sorted, components ordered by their smallest voxel.
 fn cluster_26(sorted: &[Voxel], same: impl Fn(Voxel, Voxel) -> bool) -> Vec<Vec<Voxel>> {
-    let index: HashMap<Voxel, usize> = sorted.iter().enumerate().map(|(i, v)| (*v, i)).collect();
+    let index: FastMap<Voxel, usize> = sorted.iter().enumerate().map(|(i, v)| (*v, i)).collect();
     let mut seen = vec![false; sorted.len()];
     let mut out = Vec::new();
     for (i, &start) in sorted.iter().enumerate() {

@@ -72,6 +72,48 @@ pub trait SemanticVolume {
     fn free_distance_m(&self, v: Voxel) -> Option<f32>;
     /// Inclusive voxel bounds of the observed volume; `None` when empty.
     fn bounds(&self) -> Option<(Voxel, Voxel)>;
+
+    /// Every observed free voxel with `z` in `z_lo..=z_hi` and its [`free_distance_m`](Self::free_distance_m)
+    /// (any order). The default asks `free_distance_m` voxel by voxel over [`bounds`](Self::bounds);
+    /// volumes stored in blocks visit their blocks instead (much faster).
+    fn free_voxels_in_band(&self, z_lo: i32, z_hi: i32, visit: &mut dyn FnMut(Voxel, f32)) {
+        let Some((min, max)) = self.bounds() else { return };
+        for z in z_lo.max(min[2])..=z_hi.min(max[2]) {
+            for y in min[1]..=max[1] {
+                for x in min[0]..=max[0] {
+                    if let Some(d) = self.free_distance_m([x, y, z]) {
+                        visit([x, y, z], d);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Change tracking, optional: a stamp that differs whenever the static layer or the free
+    /// distances may have changed (`None`: unknown, so the builder re-derives the static
+    /// layers every update). With it, an update over an unchanged map only tracks the
+    /// time-varying layer.
+    fn static_change_stamp(&self) -> Option<u64> {
+        None
+    }
+
+    /// Change tracking per block, optional: visits every block of the static layer with the
+    /// generation in which it last changed, and returns `true`; `false` when not tracked. With
+    /// it the builder re-reads only the blocks whose generation moved
+    /// ([`occupied_in_block`](Self::occupied_in_block)).
+    fn block_generations(&self, _visit: &mut dyn FnMut(BlockIndex, u64)) -> bool {
+        false
+    }
+
+    /// The occupied voxels of one block (what [`occupied`](Self::occupied) visits there). The
+    /// default filters `occupied`.
+    fn occupied_in_block(&self, block: BlockIndex, visit: &mut dyn FnMut(OccupiedVoxel)) {
+        self.occupied(&mut |o| {
+            if block_of(o.voxel) == block {
+                visit(o);
+            }
+        });
+    }
 }
 
 /// A dense box of voxels: occupied with a role, or observed free; an ESDF by site propagation.
@@ -84,6 +126,7 @@ pub struct DenseVolume {
     dynamic: BTreeMap<Voxel, (Role, Stamp)>,
     distance_m: Vec<f32>,
     esdf_valid: bool,
+    changes: u64,
 }
 
 impl DenseVolume {
@@ -99,6 +142,7 @@ impl DenseVolume {
             dynamic: BTreeMap::new(),
             distance_m: vec![0.0; n],
             esdf_valid: false,
+            changes: 0,
         }
     }
 
@@ -147,6 +191,7 @@ impl DenseVolume {
             }
         }
         self.esdf_valid = false;
+        self.changes += 1;
     }
 
     /// Makes the voxels of a box free again.
@@ -159,6 +204,7 @@ impl DenseVolume {
             }
         }
         self.esdf_valid = false;
+        self.changes += 1;
     }
 
     /// Marks a box of the time-varying layer as seen at `stamp`.
@@ -225,6 +271,7 @@ impl DenseVolume {
             .collect();
         self.distance_m = distances;
         self.esdf_valid = true;
+        self.changes += 1;
     }
 }
 
@@ -250,6 +297,24 @@ impl SemanticVolume for DenseVolume {
             return None;
         }
         self.distance_m.get(i).copied()
+    }
+    fn free_voxels_in_band(&self, z_lo: i32, z_hi: i32, visit: &mut dyn FnMut(Voxel, f32)) {
+        if !self.esdf_valid {
+            return;
+        }
+        let plane = self.dims[0] * self.dims[1];
+        let top = self.min[2] + self.dims[2] as i32 - 1;
+        for z in z_lo.max(self.min[2])..=z_hi.min(top) {
+            let start = (z - self.min[2]) as usize * plane;
+            for i in start..start + plane {
+                if let (Some(None), Some(&d)) = (self.occupied.get(i), self.distance_m.get(i)) {
+                    visit(self.voxel_of(i), d);
+                }
+            }
+        }
+    }
+    fn static_change_stamp(&self) -> Option<u64> {
+        Some(self.changes)
     }
     fn bounds(&self) -> Option<(Voxel, Voxel)> {
         if self.occupied.is_empty() {
@@ -330,6 +395,61 @@ impl SemanticVolume for TsdfVolume<'_> {
     fn free_distance_m(&self, v: Voxel) -> Option<f32> {
         let d = self.esdf.distance(chiro_tsdf::GlobalVoxelIndex { x: v[0], y: v[1], z: v[2] })?;
         (d > 0.0).then_some(d)
+    }
+    fn free_voxels_in_band(&self, z_lo: i32, z_hi: i32, visit: &mut dyn FnMut(Voxel, f32)) {
+        let n = VOXELS_PER_SIDE as i32;
+        for (bi, block) in self.esdf.layer().sorted_blocks() {
+            let z0 = bi.z * n;
+            if z0 + n - 1 < z_lo || z0 > z_hi {
+                continue;
+            }
+            for z in 0..VOXELS_PER_SIDE {
+                let gz = z0 + z as i32;
+                if gz < z_lo || gz > z_hi {
+                    continue;
+                }
+                for y in 0..VOXELS_PER_SIDE {
+                    for x in 0..VOXELS_PER_SIDE {
+                        if let Some(v) = block.voxel([x, y, z])
+                            && v.observed
+                            && v.distance_m > 0.0
+                        {
+                            visit(global(bi.voxel([x, y, z])), v.distance_m);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    fn static_change_stamp(&self) -> Option<u64> {
+        // Both generations only grow; pack them so that a change of either changes the stamp.
+        Some(self.map.tsdf().generation().wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ self.esdf.layer().generation())
+    }
+    fn block_generations(&self, visit: &mut dyn FnMut(BlockIndex, u64)) -> bool {
+        for (bi, block) in self.map.tsdf().sorted_blocks() {
+            visit(bi, block.generation());
+        }
+        true
+    }
+    fn occupied_in_block(&self, block: BlockIndex, visit: &mut dyn FnMut(OccupiedVoxel)) {
+        use chiro_tsdf::SdfVoxel as _;
+        let Some(b) = self.map.tsdf().block(block) else { return };
+        let half = (self.map.config().voxel_size_m / 2.0) as f32;
+        for z in 0..VOXELS_PER_SIDE {
+            for y in 0..VOXELS_PER_SIDE {
+                for x in 0..VOXELS_PER_SIDE {
+                    if let Some(v) = b.voxel([x, y, z])
+                        && v.weight() >= self.min_weight
+                        && v.sdf_m().abs() <= half
+                    {
+                        let g = block.voxel([x, y, z]);
+                        let (label, confidence) = self.map.label(g).unwrap_or((chiro_types::Label(u8::MAX), 0.0));
+                        let role = if confidence > 0.0 { self.role_of(label) } else { Role::Other };
+                        visit(OccupiedVoxel { voxel: global(g), role, label: u16::from(label.0), confidence });
+                    }
+                }
+            }
+        }
     }
     fn bounds(&self) -> Option<(Voxel, Voxel)> {
         let blocks = self.map.tsdf().sorted_indices();
