@@ -21,6 +21,7 @@ use chiro_types::geo::{EnuFrame, Geodetic, azimuth_elevation};
 use chiro_types::gnss::{EARTH_ROTATION_RATE, ObservationEpoch};
 use chiro_types::gnss::{
     FREQ_L1, KeplerEphemeris, KlobucharParams, SPEED_OF_LIGHT, SatId, SatObservation, Signal, System,
+    klobuchar_delay_m, saastamoinen_delay_m,
 };
 use chiro_types::time::days_from_civil;
 use chiro_types::{GpsTime, Stamp};
@@ -228,45 +229,6 @@ pub fn parse_rinex2_gps_nav(text: &str, source: &str) -> Result<NavData, SimErro
 /// The embedded navigation data ([`BUILTIN_NAV_TEXT`]).
 pub fn builtin_nav() -> Result<NavData, SimError> {
     parse_rinex2_gps_nav(BUILTIN_NAV_TEXT, "builtin 0759_2005-04-02_0200.05n")
-}
-
-/// Klobuchar L1 ionospheric delay (IS-GPS-200 §20.3.3.5.2.5), s.
-pub fn klobuchar_delay_s(
-    p: &KlobucharParams,
-    receiver: &Geodetic,
-    azimuth: f64,
-    elevation: f64,
-    gps_tow_s: f64,
-) -> f64 {
-    use std::f64::consts::PI;
-    let e = elevation / PI;
-    let psi = 0.0137 / (e + 0.11) - 0.022;
-    let phi_i = (receiver.lat / PI + psi * azimuth.cos()).clamp(-0.416, 0.416);
-    let lambda_i = receiver.lon / PI + psi * azimuth.sin() / (phi_i * PI).cos();
-    let phi_m = phi_i + 0.064 * ((lambda_i - 1.617) * PI).cos();
-    let t = (4.32e4 * lambda_i + gps_tow_s).rem_euclid(86_400.0);
-    let f = 1.0 + 16.0 * (0.53 - e).powi(3);
-    let poly = |c: &[f64; 4]| c[0] + phi_m * (c[1] + phi_m * (c[2] + phi_m * c[3]));
-    let amp = poly(&p.alpha).max(0.0);
-    let per = poly(&p.beta).max(72_000.0);
-    let x = 2.0 * PI * (t - 50_400.0) / per;
-    if x.abs() < 1.57 { f * (5e-9 + amp * (1.0 - x * x / 2.0 + x.powi(4) / 24.0)) } else { f * 5e-9 }
-}
-
-/// Saastamoinen tropospheric delay with the standard atmosphere (RTKLIB's `tropmodel`,
-/// relative humidity 0.7), m.
-pub fn saastamoinen_delay_m(receiver: &Geodetic, elevation: f64) -> f64 {
-    if elevation <= 0.0 || receiver.height_m < -100.0 || receiver.height_m > 1e4 {
-        return 0.0;
-    }
-    let hgt = receiver.height_m.max(0.0);
-    let pres = 1013.25 * (1.0 - 2.2557e-5 * hgt).powf(5.2568);
-    let temp = 15.0 - 6.5e-3 * hgt + 273.16;
-    let e = 6.108 * 0.7 * ((17.15 * temp - 4684.0) / (temp - 38.45)).exp();
-    let z = std::f64::consts::FRAC_PI_2 - elevation;
-    let trph = 0.0022768 * pres / (1.0 - 0.00266 * (2.0 * receiver.lat).cos() - 0.00028 * hgt / 1e3) / z.cos();
-    let trpw = 0.002277 * (1255.0 / temp + 0.05) * e / z.cos();
-    trph + trpw
 }
 
 /// GNSS receiver and signal model.
@@ -563,7 +525,7 @@ impl GnssSimulator {
             }
             let (iono_m, tropo_m) = match &rx_geo {
                 Some(g) => (
-                    self.nav.ionosphere.map_or(0.0, |p| klobuchar_delay_s(&p, g, az, el, gps.tow_s) * c),
+                    self.nav.ionosphere.map_or(0.0, |p| klobuchar_delay_m(&p, &gps, g, az, el)),
                     saastamoinen_delay_m(g, el),
                 ),
                 None => (0.0, 0.0),
@@ -746,8 +708,9 @@ mod tests {
             alpha: [1.118e-8, 1.49e-8, -5.96e-8, -5.96e-8],
             beta: [8.806e4, 1.638e4, -1.966e5, -1.311e5],
         };
-        let zen = klobuchar_delay_s(&p, &g, 0.0, std::f64::consts::FRAC_PI_2, 7200.0) * SPEED_OF_LIGHT;
-        let low = klobuchar_delay_s(&p, &g, 0.0, 0.2, 7200.0) * SPEED_OF_LIGHT;
+        let t = GpsTime { week: 1316, tow_s: 7200.0 };
+        let zen = klobuchar_delay_m(&p, &t, &g, 0.0, std::f64::consts::FRAC_PI_2);
+        let low = klobuchar_delay_m(&p, &t, &g, 0.0, 0.2);
         assert!(zen > 1.0 && zen < 20.0 && low > 2.0 * zen, "{zen} {low}");
         let tz = saastamoinen_delay_m(&g, std::f64::consts::FRAC_PI_2);
         assert!((2.2..2.6).contains(&tz), "{tz}");

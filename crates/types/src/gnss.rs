@@ -414,6 +414,69 @@ pub struct KlobucharParams {
     pub beta: [f64; 4],
 }
 
+/// Relative humidity of the standard atmosphere used with Saastamoinen (RTKLIB's value).
+pub const STANDARD_RELATIVE_HUMIDITY: f64 = 0.7;
+/// Sea-level temperature of the standard atmosphere, °C.
+pub const STANDARD_TEMPERATURE_C: f64 = 15.0;
+/// Sea-level pressure of the standard atmosphere, hPa.
+pub const STANDARD_PRESSURE_HPA: f64 = 1013.25;
+
+/// Klobuchar's minimum (night-time) vertical delay, s.
+const KLOBUCHAR_NIGHT_DELAY_S: f64 = 5e-9;
+
+/// Klobuchar ionospheric group delay on GPS L1 (IS-GPS-200 §20.3.3.5.2.5), m, for a receiver
+/// at `rx` looking at azimuth `az_rad` and elevation `el_rad` at GPS time `t` (only its
+/// seconds of week matter). Zero below the horizon. Scale by `(f_L1 / f)²` for another
+/// frequency. The one copy the simulator and the estimator share, so they cannot drift apart.
+pub fn klobuchar_delay_m(
+    params: &KlobucharParams,
+    t: &GpsTime,
+    rx: &crate::geo::Geodetic,
+    az_rad: f64,
+    el_rad: f64,
+) -> f64 {
+    use std::f64::consts::PI;
+    if rx.height_m < -1e3 || el_rad <= 0.0 {
+        return 0.0;
+    }
+    // Earth-centred angle and ionospheric pierce point, in semicircles.
+    let el_sc = el_rad / PI;
+    let psi = 0.0137 / (el_sc + 0.11) - 0.022;
+    let phi_i = (rx.lat / PI + psi * az_rad.cos()).clamp(-0.416, 0.416);
+    let lambda_i = rx.lon / PI + psi * az_rad.sin() / (phi_i * PI).cos();
+    let phi_m = phi_i + 0.064 * ((lambda_i - 1.617) * PI).cos();
+    let local_time_s = (43_200.0 * lambda_i + t.tow_s).rem_euclid(86_400.0);
+    let slant = 1.0 + 16.0 * (0.53 - el_sc).powi(3);
+    let a = &params.alpha;
+    let b = &params.beta;
+    let amp = (a[0] + phi_m * (a[1] + phi_m * (a[2] + phi_m * a[3]))).max(0.0);
+    let per = (b[0] + phi_m * (b[1] + phi_m * (b[2] + phi_m * b[3]))).max(72_000.0);
+    let x = 2.0 * PI * (local_time_s - 50_400.0) / per;
+    let delay_s = if x.abs() < 1.57 {
+        KLOBUCHAR_NIGHT_DELAY_S + amp * (1.0 + x * x * (-0.5 + x * x / 24.0))
+    } else {
+        KLOBUCHAR_NIGHT_DELAY_S
+    };
+    SPEED_OF_LIGHT * slant * delay_s
+}
+
+/// Saastamoinen slant tropospheric delay (m) with the standard atmosphere at the receiver
+/// height (RTKLIB's `tropmodel`), mapped by 1/cos(zenith). Zero below the horizon or outside
+/// −100 m … 10 km.
+pub fn saastamoinen_delay_m(rx: &crate::geo::Geodetic, el_rad: f64) -> f64 {
+    if rx.height_m < -100.0 || rx.height_m > 1e4 || el_rad <= 0.0 {
+        return 0.0;
+    }
+    let h = rx.height_m.max(0.0);
+    let pressure_hpa = STANDARD_PRESSURE_HPA * (1.0 - 2.2557e-5 * h).powf(5.2568);
+    let temp_k = STANDARD_TEMPERATURE_C - 6.5e-3 * h + 273.16;
+    let e_hpa = 6.108 * STANDARD_RELATIVE_HUMIDITY * ((17.15 * temp_k - 4684.0) / (temp_k - 38.45)).exp();
+    let cos_z = (std::f64::consts::FRAC_PI_2 - el_rad).cos();
+    let hydrostatic = 0.002_276_8 * pressure_hpa / (1.0 - 0.002_66 * (2.0 * rx.lat).cos() - 0.000_28 * h / 1e3) / cos_z;
+    let wet = 0.002_277 * (1255.0 / temp_k + 0.05) * e_hpa / cos_z;
+    hydrostatic + wet
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -544,5 +607,51 @@ mod tests {
         assert!(eph.is_valid_at(&GpsTime { week: 1316, tow_s: 518_400.0 + 7000.0 }, 7200.0));
         assert!(!eph.is_valid_at(&GpsTime { week: 1316, tow_s: 518_400.0 + 8000.0 }, 7200.0));
         assert!(eph.is_valid_at(&GpsTime { week: 1317, tow_s: 0.0 }, 90_000.0));
+    }
+}
+
+#[cfg(test)]
+mod delay_model_tests {
+    use super::*;
+    use crate::geo::Geodetic;
+    use approx::assert_relative_eq;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn troposphere_magnitudes() {
+        let sea = Geodetic::from_deg(45.0, 0.0, 0.0);
+        let zenith = saastamoinen_delay_m(&sea, PI / 2.0);
+        // Zenith total delay at sea level is about 2.3–2.5 m.
+        assert!((2.2..2.6).contains(&zenith), "{zenith}");
+        let low = saastamoinen_delay_m(&sea, 10f64.to_radians());
+        assert_relative_eq!(low, zenith / 10f64.to_radians().sin(), max_relative = 1e-9);
+        let high = saastamoinen_delay_m(&Geodetic::from_deg(45.0, 0.0, 1600.0), PI / 2.0);
+        assert!(high < zenith * 0.85, "{high}");
+        assert_eq!(saastamoinen_delay_m(&sea, -0.1), 0.0);
+        assert_eq!(saastamoinen_delay_m(&Geodetic::from_deg(45.0, 0.0, 2e4), PI / 2.0), 0.0);
+    }
+
+    #[test]
+    fn klobuchar_night_value_and_day_shape() {
+        // The gnss-rinex data set's coefficients (2005-04-02).
+        let p = KlobucharParams {
+            alpha: [1.1180e-08, 1.4900e-08, -5.9600e-08, -5.9600e-08],
+            beta: [8.8060e+04, 1.6380e+04, -1.9660e+05, -1.3110e+05],
+        };
+        let rx = Geodetic::from_deg(35.2, 139.4, 100.0);
+        // Local night: the constant night delay, scaled by the obliquity at the zenith.
+        let night_t = GpsTime { week: 1316, tow_s: 518_400.0 - 9.0 * 3600.0 };
+        let night = klobuchar_delay_m(&p, &night_t, &rx, 0.0, PI / 2.0);
+        assert_relative_eq!(night, SPEED_OF_LIGHT * 5e-9 * (1.0 + 16.0 * (0.53f64 - 0.5).powi(3)), max_relative = 1e-9);
+        let day_t = GpsTime { week: 1316, tow_s: 518_400.0 + 5.0 * 3600.0 };
+        let day = klobuchar_delay_m(&p, &day_t, &rx, 0.0, PI / 2.0);
+        assert!(day > night && day < 30.0, "{day}");
+        let low = klobuchar_delay_m(&p, &day_t, &rx, 0.0, 15f64.to_radians());
+        assert!(low > 1.5 * day, "{low} vs {day}");
+        assert_eq!(klobuchar_delay_m(&p, &day_t, &rx, 0.0, -0.01), 0.0);
+        // Zero coefficients leave only the night delay, at any hour.
+        let zero = KlobucharParams::default();
+        let flat = klobuchar_delay_m(&zero, &day_t, &rx, 1.0, PI / 2.0);
+        assert_relative_eq!(flat, night, max_relative = 1e-12);
     }
 }
