@@ -20,6 +20,7 @@
 //!   prior factors with analytic Jacobians, Huber/Cauchy kernels and outlier rejection,
 //!   Levenberg–Marquardt on faer's sparse Cholesky, and Schur-complement marginalization of
 //!   the oldest keyframe into the prior of Eq. 2.
+//! - [`kitti`]: GTSAM's `IMUKittiExampleGPS` on the window (example `kitti_imu_gps`).
 //!
 //! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, visual
 //! factors (the window's [`window::Factor`] trait is where they drop in), carrier phase.
@@ -46,6 +47,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod gnss;
+pub mod kitti;
 pub mod preintegration;
 pub mod so3;
 pub mod window;

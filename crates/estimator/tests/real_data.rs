@@ -212,3 +212,19 @@ mod ublox_walk {
         }
     }
 }
+
+/// GTSAM's IMUKittiExampleGPS on the same files: 469 states, 3-D RMS 0.77 m against the GPS
+/// fixes (`gtsam_reference_result.csv`). The fixed-lag window (50 keyframes) must stay near it.
+#[test]
+fn kitti_imu_gps_matches_gtsam_example() {
+    use chiro_estimator::kitti::{KittiConfig, run_dir};
+    let Some(dir) = data_dir("imu-gps-kitti") else { return };
+    let r = run_dir(&dir, &KittiConfig::default()).unwrap();
+    eprintln!("KITTI IMU+GPS: {} states, 3-D RMS {:.3} m, max {:.3} m", r.states.len(), r.rms_m, r.max_error_m);
+    assert_eq!(r.states.len(), 469);
+    assert_eq!(r.gps_factors, 46);
+    assert!(r.rms_m < 0.85, "3-D RMS {} m (GTSAM 0.77 m)", r.rms_m);
+    assert!(r.max_error_m < 3.5, "max {} m (GTSAM about 2.8 m)", r.max_error_m);
+    // Monotonic times, one state per GPS fix from the first used.
+    assert!(r.states.windows(2).all(|w| w[1].0 > w[0].0));
+}

@@ -104,6 +104,31 @@ pub fn whitener(cov: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     chol.l().solve_lower_triangular(&DMatrix::identity(n, n))
 }
 
+/// `a·b` by plain loops: for the small blocks of the window this beats a general GEMM call
+/// (and keeps debug builds fast, where the GEMM crate is not optimized).
+pub fn mul(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let (n, k, m) = (a.nrows(), a.ncols(), b.ncols());
+    let mut out = DMatrix::<f64>::zeros(n, m);
+    for c in 0..m {
+        for l in 0..k {
+            let blc = b[(l, c)];
+            if blc == 0.0 {
+                continue;
+            }
+            for r in 0..n {
+                out[(r, c)] += a[(r, l)] * blc;
+            }
+        }
+    }
+    out
+}
+
+/// `aᵀ·b` by plain loops.
+pub fn mul_tn(a: &DMatrix<f64>, b: &DMatrix<f64>) -> DMatrix<f64> {
+    let (k, n, m) = (a.nrows(), a.ncols(), b.ncols());
+    DMatrix::from_fn(n, m, |r, c| (0..k).map(|l| a[(l, r)] * b[(l, c)]).sum())
+}
+
 fn missing(id: VarId, what: &'static str) -> WindowError {
     WindowError::MissingVariable { id: id.0, what }
 }
@@ -141,6 +166,7 @@ pub struct ImuFactor {
     /// Re-integrate when the accel bias estimate moves more than this, m/s².
     pub max_accel_bias_change: f64,
     reintegrations: usize,
+    bias_walk_sigmas: Option<[f64; 2]>,
 }
 
 impl ImuFactor {
@@ -154,7 +180,7 @@ impl ImuFactor {
         noise: ImuNoise,
         gravity: Vector3<f64>,
     ) -> Result<Self, WindowError> {
-        let whiten = Self::whitener_for(&preintegrated, &noise)?;
+        let whiten = Self::whitener_for(&preintegrated, &noise, None)?;
         Ok(ImuFactor {
             keys: [nav_i, bias_i, nav_j, bias_j],
             preintegrated,
@@ -164,16 +190,36 @@ impl ImuFactor {
             max_gyro_bias_change: 1e-2,
             max_accel_bias_change: 0.2,
             reintegrations: 0,
+            bias_walk_sigmas: None,
         })
     }
 
-    fn whitener_for(p: &Preintegrated, noise: &ImuNoise) -> Result<DMatrix<f64>, WindowError> {
+    /// Replaces the bias random walk's `σ·√dt` by explicit standard deviations of the change
+    /// over this interval (accel m/s², gyro rad/s), as GTSAM's KITTI example sets them.
+    pub fn with_bias_walk_sigmas(mut self, accel_sigma: f64, gyro_sigma: f64) -> Result<Self, WindowError> {
+        if !(accel_sigma > 0.0 && gyro_sigma > 0.0 && accel_sigma.is_finite() && gyro_sigma.is_finite()) {
+            return Err(WindowError::BadCovariance { factor: "IMU bias walk" });
+        }
+        self.bias_walk_sigmas = Some([accel_sigma, gyro_sigma]);
+        self.whiten = Self::whitener_for(&self.preintegrated, &self.noise, self.bias_walk_sigmas)?;
+        Ok(self)
+    }
+
+    fn whitener_for(
+        p: &Preintegrated,
+        noise: &ImuNoise,
+        bias_walk_sigmas: Option<[f64; 2]>,
+    ) -> Result<DMatrix<f64>, WindowError> {
         let mut cov = DMatrix::<f64>::zeros(15, 15);
         cov.view_mut((0, 0), (9, 9)).copy_from(p.covariance());
         let dt = p.dt_s();
+        let [va, vg] = match bias_walk_sigmas {
+            Some([a, g]) => [a * a, g * g],
+            None => [noise.accel_bias_sigma.powi(2) * dt, noise.gyro_bias_sigma.powi(2) * dt],
+        };
         for k in 0..3 {
-            cov[(9 + k, 9 + k)] = noise.accel_bias_sigma.powi(2) * dt;
-            cov[(12 + k, 12 + k)] = noise.gyro_bias_sigma.powi(2) * dt;
+            cov[(9 + k, 9 + k)] = va;
+            cov[(12 + k, 12 + k)] = vg;
         }
         // A tiny floor keeps noise-free (zero-covariance) setups factorizable.
         for k in 0..15 {
@@ -207,7 +253,7 @@ impl Factor for ImuFactor {
             && self.preintegrated.needs_reintegration(b, self.max_gyro_bias_change, self.max_accel_bias_change)
         {
             self.preintegrated.reintegrate(*b);
-            if let Ok(w) = Self::whitener_for(&self.preintegrated, &self.noise) {
+            if let Ok(w) = Self::whitener_for(&self.preintegrated, &self.noise, self.bias_walk_sigmas) {
                 self.whiten = w;
             }
             self.reintegrations += 1;
@@ -237,7 +283,11 @@ impl Factor for ImuFactor {
             j_bj[(9 + k, k)] = 1.0;
         }
         let w = &self.whiten;
-        Ok(Linearization { residual: w * r, jacobians: vec![w * j_ni, w * j_bi, w * j_nj, w * j_bj] })
+        let residual = mul(w, &DMatrix::from_column_slice(15, 1, r.as_slice()));
+        Ok(Linearization {
+            residual: DVector::from_column_slice(residual.as_slice()),
+            jacobians: vec![mul(w, &j_ni), mul(w, &j_bi), mul(w, &j_nj), mul(w, &j_bj)],
+        })
     }
 }
 

@@ -278,6 +278,18 @@ impl SlidingWindow {
         preintegrated: Preintegrated,
         initial: Option<NavState>,
     ) -> Result<usize, WindowError> {
+        self.add_keyframe_with_bias_walk(stamp_s, preintegrated, initial, None)
+    }
+
+    /// [`Self::add_keyframe`] with explicit standard deviations (accel, gyro) of the bias
+    /// change over this interval instead of the configured densities.
+    pub fn add_keyframe_with_bias_walk(
+        &mut self,
+        stamp_s: f64,
+        preintegrated: Preintegrated,
+        initial: Option<NavState>,
+        bias_walk_sigmas: Option<(f64, f64)>,
+    ) -> Result<usize, WindowError> {
         let last = self.keyframes.len().saturating_sub(1);
         let prev = self.keyframe(last)?.clone();
         let (nav_i, bias_i) = (
@@ -287,7 +299,11 @@ impl SlidingWindow {
         let guess = initial.unwrap_or_else(|| preintegrated.predict(&nav_i, &bias_i, &self.gravity()));
         let nav = self.graph.values.insert(Variable::Nav(guess));
         let bias = self.graph.values.insert(Variable::Bias(bias_i));
-        let f = ImuFactor::new(prev.nav, prev.bias, nav, bias, preintegrated, self.config.imu_noise, self.gravity())?;
+        let mut f =
+            ImuFactor::new(prev.nav, prev.bias, nav, bias, preintegrated, self.config.imu_noise, self.gravity())?;
+        if let Some((a, g)) = bias_walk_sigmas {
+            f = f.with_bias_walk_sigmas(a, g)?;
+        }
         self.graph.add(Box::new(f));
         self.keyframes.push_back(Keyframe { stamp_s, nav, bias, clocks: Vec::new() });
         Ok(self.keyframes.len() - 1)

@@ -6,11 +6,12 @@ use std::collections::HashMap;
 
 use faer::Side;
 use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
 use nalgebra::{DMatrix, DVector};
 
 use super::WindowError;
-use super::factors::{Factor, FactorKind, Linearization};
+use super::factors::{Factor, FactorKind, Linearization, mul_tn};
 use super::values::{Values, VarId, Variable};
 
 /// The window's factor graph: variables and factors (removed factors leave holes).
@@ -194,19 +195,23 @@ fn accumulate(
         let blocks: Vec<Option<(usize, usize)>> = f.keys().iter().map(|k| ordering.block(*k)).collect();
         for (a, ja) in l.jacobians.iter().enumerate() {
             let Some(Some((oa, _))) = blocks.get(a) else { continue };
-            let jta_r = ja.transpose() * &l.residual;
-            let mut seg = g.rows_mut(*oa, jta_r.len());
-            seg += &jta_r;
+            let jta_r = mul_tn(ja, &DMatrix::from_column_slice(l.residual.len(), 1, l.residual.as_slice()));
+            for (i, v) in jta_r.iter().enumerate() {
+                g[*oa + i] += v;
+            }
             for (b, jb) in l.jacobians.iter().enumerate() {
                 let Some(Some((ob, _))) = blocks.get(b) else { continue };
                 if ob > oa {
                     continue;
                 }
-                let h = ja.transpose() * jb;
+                let h = mul_tn(ja, jb);
                 for c in 0..h.ncols() {
                     for r in 0..h.nrows() {
                         let (row, col) = (oa + r, ob + c);
-                        if row >= col && h[(r, c)] != 0.0 {
+                        // Every entry of the block, zero or not: the sparsity pattern must
+                        // depend on the graph only, so that its symbolic factorization can be
+                        // reused across iterations.
+                        if row >= col {
                             put(row, col, h[(r, c)]);
                         }
                     }
@@ -236,6 +241,7 @@ fn damped_step(
     ordering: &Ordering,
     lambda: f64,
     solver: LinearSolver,
+    symbolic: &mut Option<SymbolicLlt<usize>>,
 ) -> Result<(DVector<f64>, f64), WindowError> {
     let n = ordering.dim;
     // Predicted decrease of the quadratic model: ½(−gᵀδ + λ δᵀDδ).
@@ -270,7 +276,15 @@ fn damped_step(
             }
             let h = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &triplets)
                 .map_err(|_| WindowError::Singular)?;
-            let llt = h.sp_cholesky(Side::Lower).map_err(|_| WindowError::Singular)?;
+            let sym = match symbolic {
+                Some(s) => s.clone(),
+                None => {
+                    let s = SymbolicLlt::try_new(h.symbolic(), Side::Lower).map_err(|_| WindowError::Singular)?;
+                    *symbolic = Some(s.clone());
+                    s
+                }
+            };
+            let llt = Llt::try_new_with_symbolic(sym, h.as_ref(), Side::Lower).map_err(|_| WindowError::Singular)?;
             let mut rhs = faer::Mat::<f64>::from_fn(n, 1, |r, _| -g[r]);
             llt.solve_in_place(rhs.as_mut());
             let delta = DVector::from_fn(n, |r, _| rhs[(r, 0)]);
@@ -299,10 +313,12 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
     let mut cost = initial_cost;
     let mut lambda = config.initial_lambda;
     let mut nu = 2.0;
+    // The pattern is fixed during a solve: factor it symbolically once.
+    let mut symbolic: Option<SymbolicLlt<usize>> = None;
     let mut iterations = 0;
     while iterations < config.max_iterations {
         iterations += 1;
-        let (delta, predicted) = match damped_step(graph, &ordering, lambda, config.linear_solver) {
+        let (delta, predicted) = match damped_step(graph, &ordering, lambda, config.linear_solver, &mut symbolic) {
             Ok(s) => s,
             Err(WindowError::Singular) if lambda < 1e8 => {
                 lambda = (lambda * 10.0).max(1e-6);

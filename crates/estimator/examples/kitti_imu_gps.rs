@@ -1,0 +1,75 @@
+//! GTSAM's `IMUKittiExampleGPS` on chiro's sliding window.
+//!
+//! ```text
+//! cargo run -p chiro-estimator --release --example kitti_imu_gps -- [DIR] [--window N]
+//! ```
+//!
+//! `DIR` holds `KittiEquivBiasedImu.txt`, `KittiEquivBiasedImu_metadata.txt` and
+//! `KittiGps_converted.txt` (default `../shared/data/imu-gps-kitti`, or
+//! `$CHIRO_DATA_DIR/imu-gps-kitti`). Prints the 3-D RMS against every GPS fix and the run time.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use chiro_estimator::kitti::{KittiConfig, run_dir};
+
+fn main() -> ExitCode {
+    let mut dir: Option<PathBuf> = None;
+    let mut config = KittiConfig::default();
+    let mut print_errors = false;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--gravity" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(g) => config.gravity_mps2 = g,
+                None => {
+                    eprintln!("--gravity needs a number (m/s²)");
+                    return ExitCode::FAILURE;
+                }
+            },
+            "--errors" => print_errors = true,
+            "--per-interval-bias-sigma" => config.cumulative_bias_sigma = false,
+            "--window" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(n) if n >= 2 => config.window = n,
+                _ => {
+                    eprintln!("--window needs an integer of at least 2");
+                    return ExitCode::FAILURE;
+                }
+            },
+            _ => dir = Some(PathBuf::from(a)),
+        }
+    }
+    let dir = dir.unwrap_or_else(|| {
+        std::env::var_os("CHIRO_DATA_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"))
+            .join("imu-gps-kitti")
+    });
+    let t0 = Instant::now();
+    match run_dir(&dir, &config) {
+        Ok(r) => {
+            let secs = t0.elapsed().as_secs_f64();
+            if print_errors {
+                for ((t, s), e) in r.states.iter().zip(&r.errors_m) {
+                    println!("{t:.3},{:.3},{:.3},{:.3},{e:.3}", s.position.x, s.position.y, s.position.z);
+                }
+            }
+            println!(
+                "{} states, {} GPS factors, window {} keyframes: 3-D RMS {:.3} m, max {:.3} m, run time {:.3} s",
+                r.states.len(),
+                r.gps_factors,
+                config.window,
+                r.rms_m,
+                r.max_error_m,
+                secs
+            );
+            println!("GTSAM 4.3.0 IMUKittiExampleGPS.py on the same files: 469 states, 3-D RMS 0.77 m, 1.65 s");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("kitti_imu_gps: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! GTSAM's `IMUKittiExampleGPS` on the sliding window: KITTI IMU (100 Hz) and GPS (1 Hz) in a
+//! local metric frame, a keyframe at every GPS time, an IMU factor between keyframes, a GPS
+//! position factor every `gps_skip`-th fix, priors as GTSAM's example sets them, and a
+//! fixed-lag window instead of iSAM2's full smoother.
+//!
+//! The files: `KittiEquivBiasedImu.txt` (`Time dt accelX accelY accelZ omegaX omegaY omegaZ`),
+//! `KittiEquivBiasedImu_metadata.txt` (noise sigmas) and `KittiGps_converted.txt`
+//! (`Time,X,Y,Z`).
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Rotation3, Vector3};
+
+use crate::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+use crate::window::{InitialPrior, PositionFactor, RobustKernel, SlidingWindow, WindowConfig, WindowError};
+
+/// One IMU row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuRow {
+    /// Time, s.
+    pub time_s: f64,
+    /// Integration interval of this sample, s.
+    pub dt_s: f64,
+    /// Specific force, m/s².
+    pub accel: Vector3<f64>,
+    /// Angular rate, rad/s.
+    pub gyro: Vector3<f64>,
+}
+
+/// One GPS fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GpsRow {
+    /// Time, s.
+    pub time_s: f64,
+    /// Position in the local frame, m.
+    pub position: Vector3<f64>,
+}
+
+/// What can go wrong reading or running.
+#[derive(Debug, thiserror::Error)]
+pub enum KittiError {
+    /// A file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A line could not be parsed.
+    #[error("{path}:{line}: {what}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line.
+        line: usize,
+        /// What was wrong.
+        what: String,
+    },
+    /// The window failed.
+    #[error("window: {0}")]
+    Window(#[from] WindowError),
+    /// Too little data.
+    #[error("{0}")]
+    TooLittle(String),
+}
+
+fn read_rows(path: &Path, sep: &[char], width: usize) -> Result<Vec<Vec<f64>>, KittiError> {
+    let text = std::fs::read_to_string(path).map_err(|source| KittiError::Io { path: path.to_path_buf(), source })?;
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let v: Result<Vec<f64>, _> =
+            line.split(sep).filter(|s| !s.is_empty()).map(|s| s.trim().parse::<f64>()).collect();
+        let parse = |what: String| KittiError::Parse { path: path.to_path_buf(), line: i + 1, what };
+        let v = v.map_err(|e| parse(format!("{e}")))?;
+        if v.len() < width || v.iter().any(|x| !x.is_finite()) {
+            return Err(parse(format!("expected {width} finite numbers, got {}", v.len())));
+        }
+        rows.push(v);
+    }
+    Ok(rows)
+}
+
+/// Reads `KittiEquivBiasedImu.txt`.
+pub fn read_imu(path: &Path) -> Result<Vec<ImuRow>, KittiError> {
+    Ok(read_rows(path, &[' ', '\t'], 8)?
+        .into_iter()
+        .map(|v| ImuRow {
+            time_s: v[0],
+            dt_s: v[1],
+            accel: Vector3::new(v[2], v[3], v[4]),
+            gyro: Vector3::new(v[5], v[6], v[7]),
+        })
+        .collect())
+}
+
+/// Reads `KittiGps_converted.txt`.
+pub fn read_gps(path: &Path) -> Result<Vec<GpsRow>, KittiError> {
+    Ok(read_rows(path, &[','], 4)?
+        .into_iter()
+        .map(|v| GpsRow { time_s: v[0], position: Vector3::new(v[1], v[2], v[3]) })
+        .collect())
+}
+
+/// Reads the noise sigmas of `KittiEquivBiasedImu_metadata.txt`: (accel, gyro, integration,
+/// accel bias, gyro bias, average dt).
+pub fn read_metadata(path: &Path) -> Result<[f64; 6], KittiError> {
+    let rows = read_rows(path, &[' ', '\t'], 12)?;
+    let v = rows.first().ok_or_else(|| KittiError::TooLittle(format!("{}: no values", path.display())))?;
+    Ok([v[6], v[7], v[8], v[9], v[10], v[11]])
+}
+
+/// The example's settings (GTSAM's values as defaults).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KittiConfig {
+    /// The first GPS fix used (GTSAM: 1).
+    pub first_gps: usize,
+    /// A GPS factor every this many fixes (GTSAM: 10).
+    pub gps_skip: usize,
+    /// GPS standard deviation per axis, m (GTSAM: precision 1/0.07 → 0.265 m).
+    pub gps_sigma_m: f64,
+    /// Keyframes in the window.
+    pub window: usize,
+    /// Gravity, m/s² (GTSAM's example: 9.8).
+    pub gravity_mps2: f64,
+    /// GTSAM's Python example never resets its IMU sample counter, so the bias between-factor
+    /// σ grows with √(all samples so far) instead of √(samples in the interval); `true` does
+    /// the same (and reproduces its result), `false` uses the per-interval count (its C++
+    /// version's intent).
+    pub cumulative_bias_sigma: bool,
+}
+
+impl Default for KittiConfig {
+    fn default() -> Self {
+        KittiConfig {
+            first_gps: 1,
+            gps_skip: 10,
+            gps_sigma_m: 0.07f64.sqrt(),
+            window: 50,
+            gravity_mps2: 9.8,
+            cumulative_bias_sigma: true,
+        }
+    }
+}
+
+/// The result: one estimate per keyframe (at each GPS time from `first_gps`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiResult {
+    /// (time, state) per keyframe: its estimate when it left the window (or at the end).
+    pub states: Vec<(f64, NavState)>,
+    /// 3-D RMS against every GPS fix at those times, m.
+    pub rms_m: f64,
+    /// Largest error, m.
+    pub max_error_m: f64,
+    /// Error of each state against its GPS fix, m.
+    pub errors_m: Vec<f64>,
+    /// GPS factors used.
+    pub gps_factors: usize,
+}
+
+/// Runs the example on rows already read. `noise` as from the metadata (bias sigmas per
+/// sample, as GTSAM's example uses them) and `average_dt_s` the IMU period.
+pub fn run(
+    imu: &[ImuRow],
+    gps: &[GpsRow],
+    noise: &ImuNoise,
+    average_dt_s: f64,
+    config: &KittiConfig,
+) -> Result<KittiResult, KittiError> {
+    let n_gps = gps.len();
+    let first = config.first_gps;
+    let warmup = first + 2 * config.gps_skip;
+    if n_gps <= warmup || imu.is_empty() {
+        return Err(KittiError::TooLittle(format!("{n_gps} GPS fixes and {} IMU rows", imu.len())));
+    }
+    // GTSAM's bias between-factor has σ·√(samples) (set per factor below); as a density
+    // that is σ/√dt.
+    let window_noise = ImuNoise {
+        accel_bias_sigma: noise.accel_bias_sigma / average_dt_s.sqrt(),
+        gyro_bias_sigma: noise.gyro_bias_sigma / average_dt_s.sqrt(),
+        ..*noise
+    };
+    let wc = WindowConfig {
+        max_keyframes: config.window,
+        imu_noise: window_noise,
+        gravity_mps2: config.gravity_mps2,
+        max_iterations: 20,
+        ..WindowConfig::default()
+    };
+    let g0 = gps[first];
+    let start = NavState { rotation: Rotation3::identity(), velocity: Vector3::zeros(), position: g0.position };
+    let inf = f64::INFINITY;
+    let prior = InitialPrior {
+        stamp_s: g0.time_s,
+        nav: start,
+        // GTSAM: rotation precision 0, position precision 1, velocity σ 1000.
+        nav_sigmas: [inf, inf, inf, 1000.0, 1000.0, 1000.0, 1.0, 1.0, 1.0],
+        bias: ImuBias::default(),
+        bias_sigmas: [0.1, 0.1, 0.1, 5e-5, 5e-5, 5e-5],
+        yaw_rad: 0.0,
+        yaw_sigma: 1.0,
+    };
+    let mut w = SlidingWindow::new(wc, &prior)?;
+    let sigma = Vector3::repeat(config.gps_sigma_m);
+    let mut states: Vec<(f64, NavState)> = Vec::with_capacity(n_gps);
+    let mut j = 0;
+    let mut gps_factors = 0;
+    let mut samples_so_far = 0usize;
+    let mut solving = false;
+    for i in (first + 1)..n_gps {
+        let (t_prev, t) = (gps[i - 1].time_s, gps[i].time_s);
+        let (_, _, bias) = w.latest().ok_or_else(|| KittiError::TooLittle("empty window".into()))?;
+        let mut pim = Preintegrated::new(*noise, bias);
+        let before = pim.num_samples();
+        while let Some(row) = imu.get(j) {
+            if row.time_s > t {
+                break;
+            }
+            if row.time_s >= t_prev && row.dt_s > 0.0 {
+                // Bad samples are refused by the preintegration; the row is then skipped.
+                let _ = pim.integrate(&row.accel, &row.gyro, row.dt_s);
+            }
+            j += 1;
+        }
+        let in_interval = pim.num_samples() - before;
+        samples_so_far += in_interval;
+        let count = if config.cumulative_bias_sigma { samples_so_far } else { in_interval } as f64;
+        let walk = (count.max(1.0).sqrt() * noise.accel_bias_sigma, count.max(1.0).sqrt() * noise.gyro_bias_sigma);
+        let idx = w.add_keyframe_with_bias_walk(t, pim, None, Some(walk))?;
+        if i % config.gps_skip == 0 {
+            let nav = w.keyframes()[idx].nav;
+            w.add_factor(Box::new(PositionFactor::new(
+                nav,
+                gps[i].position,
+                sigma,
+                Vector3::zeros(),
+                RobustKernel::None,
+            )?));
+            gps_factors += 1;
+        }
+        if !solving && i > warmup {
+            coarse_initialization(&mut w, gps, first, config.gps_skip);
+            solving = true;
+        }
+        if solving {
+            w.solve()?;
+            while let Some((kf, nav, _)) = w.marginalize_if_full()? {
+                states.push((kf.stamp_s, nav));
+            }
+        }
+    }
+    for i in 0..w.keyframes().len() {
+        if let (Some(kf), Some((nav, _))) = (w.keyframes().get(i), w.nav(i)) {
+            states.push((kf.stamp_s, nav));
+        }
+    }
+    let mut sum = 0.0;
+    let mut max_error_m = 0.0f64;
+    let mut errors_m = Vec::with_capacity(states.len());
+    for ((_, s), g) in states.iter().zip(&gps[first..]) {
+        let e = (s.position - g.position).norm();
+        errors_m.push(e);
+        sum += e * e;
+        max_error_m = max_error_m.max(e);
+    }
+    let rms_m = (sum / states.len().max(1) as f64).sqrt();
+    Ok(KittiResult { states, rms_m, max_error_m, errors_m, gps_factors })
+}
+
+/// SPP-free coarse start (GVINS-style, from the fixes the factors use): heading and speed from
+/// the GPS fixes `first + skip` and `first + 2·skip`, positions and velocities along them, then
+/// every keyframe re-predicted with its IMU factor from there.
+fn coarse_initialization(w: &mut SlidingWindow, gps: &[GpsRow], first: usize, skip: usize) {
+    let (Some(a), Some(b), Some(g0)) = (gps.get(first + skip), gps.get(first + 2 * skip), gps.get(first)) else {
+        return;
+    };
+    let d = b.position - a.position;
+    let dt = b.time_s - a.time_s;
+    if dt <= 0.0 || d.norm() < 1e-3 {
+        return;
+    }
+    let heading = d.y.atan2(d.x);
+    let rotation = Rotation3::from_axis_angle(&Vector3::z_axis(), heading);
+    let velocity = d / dt;
+    for i in 0..w.keyframes().len() {
+        let Some(kf) = w.keyframes().get(i).cloned() else { continue };
+        let along = kf.stamp_s - g0.time_s;
+        let position = g0.position + velocity * along;
+        let nav = NavState { rotation, velocity, position };
+        w.graph.values.set(kf.nav, crate::window::Variable::Nav(nav));
+    }
+}
+
+/// Reads the three files from `dir` and runs.
+pub fn run_dir(dir: &Path, config: &KittiConfig) -> Result<KittiResult, KittiError> {
+    let imu = read_imu(&dir.join("KittiEquivBiasedImu.txt"))?;
+    let gps = read_gps(&dir.join("KittiGps_converted.txt"))?;
+    let [accel, gyro, integration, accel_bias, gyro_bias, avg_dt] =
+        read_metadata(&dir.join("KittiEquivBiasedImu_metadata.txt"))?;
+    let noise = ImuNoise {
+        accel_sigma: accel,
+        gyro_sigma: gyro,
+        integration_sigma: integration,
+        accel_bias_sigma: accel_bias,
+        gyro_bias_sigma: gyro_bias,
+    };
+    noise.validate().map_err(|what| KittiError::Parse {
+        path: dir.join("KittiEquivBiasedImu_metadata.txt"),
+        line: 2,
+        what,
+    })?;
+    if avg_dt.is_nan() || avg_dt <= 0.0 {
+        return Err(KittiError::TooLittle(format!("average dt {avg_dt}")));
+    }
+    run(&imu, &gps, &noise, avg_dt, config)
+}
