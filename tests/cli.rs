@@ -46,3 +46,23 @@ fn usage_errors_exit_non_zero() {
     let out = chiro(&["-vvv", "info"]);
     assert!(!out.status.success(), "missing FILE must fail");
 }
+
+#[test]
+fn run_print_config_shows_the_effective_toml() {
+    let dir = std::env::temp_dir().join(format!("chiro-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, "[runtime]\nqueue_capacity = 3\n").unwrap();
+    let out = chiro(&["run", "--print-config", "-c", cfg.to_str().unwrap()]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    // The file's value, and the defaults of everything it left out.
+    assert!(text.contains("queue_capacity = 3") && text.contains("voxel_size_m"), "{text}");
+    std::fs::write(&cfg, "[runtime]\nqueue_capasity = 3\n").unwrap();
+    let out = chiro(&["run", "--print-config", "-c", cfg.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("queue_capasity"));
+    let out = chiro(&["run", "x.mcap", "-o", "y.mcap", "--loop", "0"]);
+    assert_eq!(out.status.code(), Some(2), "--loop 0 is a usage error");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -56,7 +56,7 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         }
         Stage::Recorder => {
             let out = args.output.context("the recorder stage needs -o OUT.mcap")?;
-            let n = chiro_runtime::ipc::record(&out, &args.prefix, &stop).map_err(e)?;
+            let n = chiro_runtime::ipc::record(&out, &args.prefix, cfg.runtime.chunk_bytes, &stop).map_err(e)?;
             println!("recorded {n} messages to {}", out.display());
         }
         Stage::Pose => {

@@ -26,7 +26,13 @@ pub struct RunArgs {
     /// Pacing of the log.
     #[arg(long, value_enum, default_value_t = Pace::Fast)]
     pub pace: Pace,
-    /// Print the effective configuration and exit.
+    /// Start this many seconds after the log's first message.
+    #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+    pub seek: f64,
+    /// Play the log N times (each pass shifted in log time after the previous one).
+    #[arg(long = "loop", default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    pub loops: u32,
+    /// Print the effective configuration (file values over defaults) as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
 }
@@ -53,7 +59,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(cfg.tsdf.clone(), &cfg.runtime.pose_source)
         .map_err(|e| anyhow::anyhow!("tsdf stage: {e}"))?;
     let stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source)), Box::new(tsdf)];
-    let report = pipeline::run(&log, &output, stages, pace, &cfg.runtime)?;
+    anyhow::ensure!(args.seek.is_finite() && args.seek >= 0.0, "--seek must be a finite number of seconds >= 0");
+    // Ctrl-C / SIGTERM stop the input; what is in flight is processed and the log finished.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    chiro_runtime::ipc::stop_on_termination(stop.clone()).map_err(|e| anyhow::anyhow!(e))?;
+    let opts = pipeline::RunOptions { pace, seek_s: args.seek, loops: args.loops, stop: Some(&stop) };
+    let report = pipeline::run_with(&log, &output, stages, &opts, &cfg.runtime)?;
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        println!("stopped by a signal; the output is finished");
+    }
     println!("{} input messages -> {}", report.input_messages, output.display());
     for s in &report.stages {
         println!("  stage {}: {} processed, {} dropped, {} emitted", s.stage, s.processed, s.dropped, s.emitted);

@@ -434,6 +434,7 @@ pub fn replay(
 pub fn record(
     output: &std::path::Path,
     prefix: &str,
+    chunk_bytes: u64,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
     let node = ChiroNode::new("chiro-record")?;
@@ -441,7 +442,7 @@ pub fn record(
     for (topic, type_name, schema, initial) in SERVICE_TOPICS {
         subs.push((*topic, *type_name, *schema, node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?));
     }
-    let mut w = crate::log::LogWriter::create(output)?;
+    let mut w = crate::log::LogWriter::create_with(output, crate::log::Compression::Zstd, chunk_bytes)?;
     let mut written = 0;
     let mut run = true;
     while run {
@@ -468,6 +469,26 @@ pub fn record(
     }
     w.finish()?;
     Ok(written)
+}
+
+/// Sets `stop` once Ctrl-C or SIGTERM arrives, from a thread that waits on an iceoryx2 node
+/// (whose signal handler catches both): how `chiro run` finishes its output log on a signal.
+pub fn stop_on_termination(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), IpcError> {
+    let name = format!("chiro-run-{}", std::process::id());
+    let node = ChiroNode::new(&name)?;
+    std::thread::Builder::new()
+        .name("chiro-signals".to_owned())
+        .spawn(move || {
+            while node.wait(Duration::from_millis(20)) {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    return;
+                }
+            }
+            tracing::info!("termination requested: finishing the output");
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        })
+        .map_err(|e| setup("signal thread", &name, e))?;
+    Ok(())
 }
 
 /// Runs one pipeline stage as its own process (`chiro node`): it subscribes to the
@@ -636,7 +657,7 @@ mod tests {
         let out = tmp.path().join("out.mcap");
         let stop = std::sync::atomic::AtomicBool::new(false);
         let (sent, written) = std::thread::scope(|s| {
-            let rec = s.spawn(|| record(&out, &prefix, &stop).unwrap());
+            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &stop).unwrap());
             // Let the recorder's subscribers connect before the source publishes.
             std::thread::sleep(Duration::from_millis(300));
             let sent = replay(&input, &prefix, false, 0.0, false, &std::sync::atomic::AtomicBool::new(false)).unwrap();

@@ -561,6 +561,10 @@ pub struct LogWriter {
     writer: mcap::Writer<BufWriter<File>>,
     channels: BTreeMap<String, u16>,
     sequence: BTreeMap<u16, u32>,
+    /// Uncompressed bytes after which a chunk is finished and pushed to the file.
+    chunk_bytes: u64,
+    /// Message record bytes in the open chunk.
+    chunk_used: u64,
 }
 
 impl std::fmt::Debug for LogWriter {
@@ -587,12 +591,21 @@ impl LogWriter {
             .profile("ros2")
             .library(concat!("chiro-", env!("CARGO_PKG_VERSION")))
             .compression(compression)
-            .chunk_size(Some(chunk_bytes))
+            // Chunks are cut here (see `write`), not by mcap: its writer leaves a finished chunk
+            // in the BufWriter, where a crash would lose it.
+            .chunk_size(None)
             // One compression thread: identical bytes on every machine (lock-step replay).
             .compression_threads(0);
         let writer =
             options.create(BufWriter::new(file)).map_err(|cause| LogError::Write { path: path.to_owned(), cause })?;
-        Ok(LogWriter { path: path.to_owned(), writer, channels: BTreeMap::new(), sequence: BTreeMap::new() })
+        Ok(LogWriter {
+            path: path.to_owned(),
+            writer,
+            channels: BTreeMap::new(),
+            sequence: BTreeMap::new(),
+            chunk_bytes: chunk_bytes.max(1),
+            chunk_used: 0,
+        })
     }
 
     fn err(&self, cause: mcap::McapError) -> LogError {
@@ -624,8 +637,16 @@ impl LogWriter {
         self.channel(topic, CDR_ENCODING, Some((M::TYPE_NAME, ROS2MSG_SCHEMA_ENCODING, M::SCHEMA.as_bytes())))
     }
 
-    /// Writes one message. `log_time_ns` is also the publish time.
+    /// Writes one message. `log_time_ns` is also the publish time. When the message would take
+    /// the open chunk past the chunk size, that chunk is finished and written to the file first
+    /// (so a crash loses at most the chunk being filled).
     pub fn write(&mut self, channel_id: u16, log_time_ns: u64, data: &[u8]) -> Result<(), LogError> {
+        // Opcode and length, then channel id, sequence and the two times.
+        let record_bytes = 9 + 22 + data.len() as u64;
+        if self.chunk_used > 0 && self.chunk_used + record_bytes > self.chunk_bytes {
+            self.flush()?;
+        }
+        self.chunk_used += record_bytes;
         let seq = self.sequence.entry(channel_id).or_insert(0);
         let header = mcap::records::MessageHeader {
             channel_id,
@@ -659,6 +680,7 @@ impl LogWriter {
 
     /// Finishes the open chunk and pushes it to the file (what a crash after this keeps).
     pub fn flush(&mut self) -> Result<(), LogError> {
+        self.chunk_used = 0;
         self.writer.flush().map_err(|e| self.err(e))
     }
 

@@ -8,6 +8,7 @@
 
 use std::collections::VecDeque;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -281,6 +282,9 @@ pub struct RuntimeConfig {
     pub pose_source: String,
     /// Output chunk size, bytes (the most a crash loses).
     pub chunk_bytes: u64,
+    /// Log time between the per-stage diagnostics messages (processed, dropped, emitted; and
+    /// latency except in lockstep), s; 0 writes only the final one.
+    pub diagnostics_period_s: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -289,6 +293,7 @@ impl Default for RuntimeConfig {
             queue_capacity: 8,
             pose_source: topics::GROUND_TRUTH_POSE.to_owned(),
             chunk_bytes: crate::log::DEFAULT_CHUNK_BYTES,
+            diagnostics_period_s: 1.0,
         }
     }
 }
@@ -301,6 +306,12 @@ impl RuntimeConfig {
         }
         if !self.pose_source.starts_with('/') {
             return Err(format!("runtime.pose_source must be a topic starting with '/', is {:?}", self.pose_source));
+        }
+        if !(self.diagnostics_period_s.is_finite() && self.diagnostics_period_s >= 0.0) {
+            return Err(format!(
+                "runtime.diagnostics_period_s must be finite and >= 0, is {}",
+                self.diagnostics_period_s
+            ));
         }
         if !(4096..=1 << 30).contains(&self.chunk_bytes) {
             return Err(format!("runtime.chunk_bytes must be in 4096..=2^30, is {}", self.chunk_bytes));
@@ -315,6 +326,30 @@ fn write_envelope(w: &mut LogWriter, e: &Envelope) -> Result<(), LogError> {
     w.write(id, e.log_time_ns, &e.data)
 }
 
+/// How `chiro run` plays its input.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions<'a> {
+    /// Pacing.
+    pub pace: Pace,
+    /// Start this many seconds after the log's first message (earlier messages are skipped).
+    pub seek_s: f64,
+    /// Play the (sought) log this many times (≥ 1); pass k's log times are shifted by k ×
+    /// (its span + [`LOOP_GAP_NS`]) so the output stays in time order.
+    pub loops: u32,
+    /// Set from outside (Ctrl-C / SIGTERM) to stop reading input; what is in flight is
+    /// processed and the output log is finished.
+    pub stop: Option<&'a AtomicBool>,
+}
+
+impl Default for RunOptions<'_> {
+    fn default() -> Self {
+        RunOptions { pace: Pace::Fast, seek_s: 0.0, loops: 1, stop: None }
+    }
+}
+
+/// Log time between the end of one loop pass and the start of the next, ns.
+pub const LOOP_GAP_NS: u64 = 1_000_000;
+
 /// Runs `stages` over the log at `input`, writing inputs and outputs to `output`.
 pub fn run(
     input: &Path,
@@ -323,21 +358,70 @@ pub fn run(
     pace: Pace,
     cfg: &RuntimeConfig,
 ) -> Result<RunReport, PipelineError> {
+    run_with(input, output, stages, &RunOptions { pace, ..Default::default() }, cfg)
+}
+
+/// The input messages of a run: sorted by log time, sought, looped.
+fn prepare_inputs(input: &Path, opts: &RunOptions<'_>) -> Result<Vec<Envelope>, PipelineError> {
     let mut schemas = Vec::new();
     let mut messages = crate::log::read_messages(input)?;
     // Log order (stable): the order stages see and the recorder writes.
     messages.sort_by_key(|m| m.log_time_ns);
-    let inputs: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
+    let first = messages.first().map_or(0, |m| m.log_time_ns);
+    let seek_ns = if opts.seek_s.is_finite() && opts.seek_s > 0.0 { (opts.seek_s * 1e9) as u64 } else { 0 };
+    messages.retain(|m| m.log_time_ns >= first.saturating_add(seek_ns));
+    let once: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
+    let (start, end) = (once.first().map_or(0, |e| e.log_time_ns), once.last().map_or(0, |e| e.log_time_ns));
+    let period = end - start + LOOP_GAP_NS;
+    let mut inputs = Vec::with_capacity(once.len() * opts.loops.max(1) as usize);
+    for pass in 0..u64::from(opts.loops.max(1)) {
+        inputs.extend(once.iter().map(|e| Envelope { log_time_ns: e.log_time_ns + pass * period, ..e.clone() }));
+    }
+    Ok(inputs)
+}
+
+/// [`run`] with seek, loop and an external stop.
+pub fn run_with(
+    input: &Path,
+    output: &Path,
+    stages: Vec<Box<dyn Stage>>,
+    opts: &RunOptions<'_>,
+    cfg: &RuntimeConfig,
+) -> Result<RunReport, PipelineError> {
+    let inputs = prepare_inputs(input, opts)?;
     let mut w = LogWriter::create_with(output, crate::log::Compression::Zstd, cfg.chunk_bytes)?;
-    let last_time = inputs.last().map_or(0, |m| m.log_time_ns);
-    let stats = match pace {
-        Pace::Lockstep => run_lockstep(&inputs, stages, &mut w)?,
-        Pace::Fast | Pace::Realtime => run_threaded(&inputs, stages, &mut w, pace, cfg)?,
+    let stopped = |i: usize| i.is_multiple_of(16) && opts.stop.is_some_and(|s| s.load(Ordering::Relaxed));
+    let (stats, read) = match opts.pace {
+        Pace::Lockstep => run_lockstep(&inputs, stages, &mut w, cfg, &stopped)?,
+        Pace::Fast | Pace::Realtime => run_threaded(&inputs, stages, &mut w, opts.pace, cfg, &stopped)?,
     };
-    let diag = serde_json::json!({ "pace": pace, "input_messages": inputs.len(), "stages": stats });
+    let last_time = inputs.get(..read).and_then(<[Envelope]>::last).map_or(0, |m| m.log_time_ns);
+    let stopped_early = read < inputs.len();
+    let diag = serde_json::json!({
+        "pace": opts.pace, "input_messages": read, "stopped_early": stopped_early, "final": true, "stages": stats
+    });
     write_envelope(&mut w, &Envelope::json(topics::DIAGNOSTICS, last_time, &diag))?;
     w.finish()?;
-    Ok(RunReport { input_messages: inputs.len() as u64, stages: stats })
+    Ok(RunReport { input_messages: read as u64, stages: stats })
+}
+
+/// Whether a diagnostics message is due at `t` (period boundary of log time crossed).
+fn diagnostics_due(next_ns: &mut Option<u64>, t: u64, period_s: f64) -> bool {
+    if period_s.is_nan() || period_s <= 0.0 {
+        return false;
+    }
+    let period = (period_s * 1e9) as u64;
+    match next_ns {
+        None => {
+            *next_ns = Some(t.saturating_add(period));
+            false
+        }
+        Some(n) if t >= *n => {
+            *next_ns = Some(t.saturating_add(period));
+            true
+        }
+        Some(_) => false,
+    }
 }
 
 fn stage_err(stage: &dyn Stage, e: Option<&Envelope>, cause: String) -> PipelineError {
@@ -353,14 +437,22 @@ fn run_lockstep(
     inputs: &[Envelope],
     mut stages: Vec<Box<dyn Stage>>,
     w: &mut LogWriter,
-) -> Result<Vec<StageStats>, PipelineError> {
+    cfg: &RuntimeConfig,
+    stopped: &dyn Fn(usize) -> bool,
+) -> Result<(Vec<StageStats>, usize), PipelineError> {
     let mut stats: Vec<StageStats> =
         stages.iter().map(|s| StageStats { stage: s.name().to_owned(), ..Default::default() }).collect();
     for s in stages.iter_mut() {
         s.start().map_err(|c| stage_err(s.as_ref(), None, c))?;
     }
     let mut out = Vec::new();
-    for e in inputs {
+    let mut next_diag = None;
+    let mut read = 0;
+    for (i, e) in inputs.iter().enumerate() {
+        if stopped(i) {
+            break;
+        }
+        read += 1;
         write_envelope(w, e)?;
         for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
             if !s.accepts(&e.topic) {
@@ -374,6 +466,11 @@ fn run_lockstep(
                 write_envelope(w, o)?;
             }
         }
+        // Counters only (no timings): the output stays byte-identical.
+        if diagnostics_due(&mut next_diag, e.log_time_ns, cfg.diagnostics_period_s) {
+            let diag = serde_json::json!({ "pace": Pace::Lockstep, "input_messages": read, "stages": stats });
+            write_envelope(w, &Envelope::json(topics::DIAGNOSTICS, e.log_time_ns, &diag))?;
+        }
     }
     for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
         out.clear();
@@ -383,7 +480,16 @@ fn run_lockstep(
             write_envelope(w, o)?;
         }
     }
-    Ok(stats)
+    Ok((stats, read))
+}
+
+/// A stage thread's counters, read by the source for the periodic diagnostics.
+#[derive(Debug, Default)]
+struct LiveCounters {
+    processed: AtomicU64,
+    emitted: AtomicU64,
+    total_ns: AtomicU64,
+    max_ns: AtomicU64,
 }
 
 fn run_threaded(
@@ -392,19 +498,22 @@ fn run_threaded(
     w: &mut LogWriter,
     pace: Pace,
     cfg: &RuntimeConfig,
-) -> Result<Vec<StageStats>, PipelineError> {
+    stopped: &(dyn Fn(usize) -> bool + Sync),
+) -> Result<(Vec<StageStats>, usize), PipelineError> {
     // The recorder's queue blocks instead of dropping: results are never lost, a slow disk
     // slows the stages, whose own queues then drop.
     let (to_recorder, recorder_rx) = std::sync::mpsc::sync_channel::<Envelope>(cfg.queue_capacity * 4);
     let queues: Vec<Arc<BoundedQueue<Envelope>>> =
         stages.iter().map(|_| Arc::new(BoundedQueue::new(cfg.queue_capacity))).collect();
+    let counters: Vec<Arc<LiveCounters>> = stages.iter().map(|_| Arc::new(LiveCounters::default())).collect();
+    let names: Vec<String> = stages.iter().map(|s| s.name().to_owned()).collect();
     let accepts: Vec<Vec<bool>> = {
         let topics: Vec<&str> = inputs.iter().map(|e| &*e.topic).collect();
         stages.iter().map(|s| topics.iter().map(|t| s.accepts(t)).collect()).collect()
     };
-    std::thread::scope(|scope| -> Result<Vec<StageStats>, PipelineError> {
+    std::thread::scope(|scope| -> Result<(Vec<StageStats>, usize), PipelineError> {
         let mut handles = Vec::new();
-        for (mut stage, q) in stages.into_iter().zip(queues.iter().cloned()) {
+        for ((mut stage, q), live) in stages.into_iter().zip(queues.iter().cloned()).zip(counters.iter().cloned()) {
             let tx = to_recorder.clone();
             handles.push(scope.spawn(move || -> Result<StageStats, PipelineError> {
                 let mut st = StageStats { stage: stage.name().to_owned(), ..Default::default() };
@@ -415,11 +524,17 @@ fn run_threaded(
                     out.clear();
                     let t0 = Instant::now();
                     stage.process(&e, &mut out).map_err(|c| stage_err(stage.as_ref(), Some(&e), c))?;
-                    let us = t0.elapsed().as_secs_f64() * 1e6;
+                    let elapsed = t0.elapsed();
+                    let us = elapsed.as_secs_f64() * 1e6;
                     total_us += us;
                     max_us = max_us.max(us);
                     st.processed += 1;
                     st.emitted += out.len() as u64;
+                    let ns = u64::try_from(elapsed.as_nanos()).unwrap_or(u64::MAX);
+                    live.processed.fetch_add(1, Ordering::Relaxed);
+                    live.emitted.fetch_add(out.len() as u64, Ordering::Relaxed);
+                    live.total_ns.fetch_add(ns, Ordering::Relaxed);
+                    live.max_ns.fetch_max(ns, Ordering::Relaxed);
                     for o in out.drain(..) {
                         // The recorder only goes away on error, which the caller reports.
                         let _ = tx.send(o);
@@ -439,30 +554,58 @@ fn run_threaded(
                 Ok(st)
             }));
         }
-        // The source.
+        // The source, which also publishes the live per-stage counters as diagnostics.
         let source_tx = to_recorder.clone();
         drop(to_recorder);
         let queues_src = queues.clone();
-        let source = scope.spawn(move || {
+        let source = scope.spawn(move || -> usize {
             let t0 = Instant::now();
             let first = inputs.first().map_or(0, |e| e.log_time_ns);
+            let mut next_diag = None;
+            let mut read = 0;
             for (i, e) in inputs.iter().enumerate() {
+                if stopped(i) {
+                    break;
+                }
                 if pace == Pace::Realtime {
                     let due = Duration::from_nanos(e.log_time_ns.saturating_sub(first));
                     if let Some(wait) = due.checked_sub(t0.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
+                read += 1;
                 let _ = source_tx.send(e.clone());
                 for (q, acc) in queues_src.iter().zip(&accepts) {
                     if acc.get(i).copied().unwrap_or(false) {
                         q.push(e.clone());
                     }
                 }
+                if diagnostics_due(&mut next_diag, e.log_time_ns, cfg.diagnostics_period_s) {
+                    let stages: Vec<StageStats> = names
+                        .iter()
+                        .zip(&counters)
+                        .zip(&queues_src)
+                        .map(|((name, c), q)| {
+                            let processed = c.processed.load(Ordering::Relaxed);
+                            let total_ns = c.total_ns.load(Ordering::Relaxed);
+                            StageStats {
+                                stage: name.clone(),
+                                processed,
+                                dropped: q.dropped(),
+                                emitted: c.emitted.load(Ordering::Relaxed),
+                                mean_latency_us: (processed > 0).then(|| total_ns as f64 * 1e-3 / processed as f64),
+                                max_latency_us: (processed > 0).then(|| c.max_ns.load(Ordering::Relaxed) as f64 * 1e-3),
+                            }
+                        })
+                        .collect();
+                    let diag = serde_json::json!({ "pace": pace, "input_messages": read, "stages": stages });
+                    let _ = source_tx.send(Envelope::json(topics::DIAGNOSTICS, e.log_time_ns, &diag));
+                }
             }
             for q in &queues_src {
                 q.close();
             }
+            read
         });
         let mut write_result = Ok(());
         for e in recorder_rx.iter() {
@@ -474,14 +617,14 @@ fn run_threaded(
                 break;
             }
         }
-        let _ = source.join();
+        let read = source.join().map_err(|_| PipelineError::Panicked("source".to_owned()))?;
         let mut stats = Vec::new();
         for h in handles {
             let name = format!("#{}", stats.len());
             stats.push(h.join().map_err(|_| PipelineError::Panicked(name))??);
         }
         write_result?;
-        Ok(stats)
+        Ok((stats, read))
     })
 }
 

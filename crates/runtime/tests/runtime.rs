@@ -556,3 +556,50 @@ fn chunk_claiming_an_impossible_size_is_damage_not_an_abort() {
     let e = s.damage.expect("damage reported").to_string();
     assert!(e.contains("huge.mcap") && e.contains(&format!("byte {chunk}")) && e.contains("claims"), "{e}");
 }
+
+/// `--seek` skips the first seconds, `--loop` plays the rest again shifted in time, and the
+/// periodic diagnostics carry per-stage counters (no timings in lockstep, so runs stay
+/// byte-identical).
+#[test]
+fn seek_loop_and_periodic_diagnostics() {
+    use chiro_runtime::import::topics;
+    use chiro_runtime::pipeline::{self, Pace, PoseStage, RunOptions, RuntimeConfig, Stage};
+    use chiro_runtime::wire::{Header, PoseStampedMsg, Quaternion};
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("in.mcap");
+    let mut w = LogWriter::create(&input).unwrap();
+    for i in 0..300u64 {
+        let msg = PoseStampedMsg {
+            header: Header { sec: 0, nanosec: 0, frame_id: "w".into() },
+            orientation: Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 },
+            ..Default::default()
+        };
+        w.write_ros(topics::GROUND_TRUTH_POSE, i * 10_000_000, &msg).unwrap();
+    }
+    w.finish().unwrap();
+    let cfg = RuntimeConfig::default();
+    let stages = || -> Vec<Box<dyn Stage>> { vec![Box::new(PoseStage::new(&cfg.pose_source))] };
+    let opts = RunOptions { pace: Pace::Lockstep, seek_s: 1.0, loops: 2, stop: None };
+    let (a, b) = (tmp.path().join("a.mcap"), tmp.path().join("b.mcap"));
+    let report = pipeline::run_with(&input, &a, stages(), &opts, &cfg).unwrap();
+    pipeline::run_with(&input, &b, stages(), &opts, &cfg).unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    // 1 s of 3 skipped: 200 messages per pass.
+    assert_eq!(report.input_messages, 400);
+    let msgs = log::read_messages(&a).unwrap();
+    let poses: Vec<u64> = msgs.iter().filter(|m| m.topic == topics::POSE).map(|m| m.log_time_ns).collect();
+    assert_eq!(poses.len(), 400);
+    assert_eq!(poses[0], 1_000_000_000);
+    assert!(poses.windows(2).all(|w| w[0] < w[1]), "log time goes back between passes");
+    // Pass 2 starts one span (1.99 s) plus the 1 ms gap after pass 1.
+    assert_eq!(poses[200], 1_000_000_000 + 1_990_000_000 + pipeline::LOOP_GAP_NS);
+    let diags: Vec<String> = msgs
+        .iter()
+        .filter(|m| m.topic == topics::DIAGNOSTICS)
+        .map(|m| String::from_utf8(m.data.clone()).unwrap())
+        .collect();
+    // Every 1 s of log time over ~4 s, plus the final one.
+    assert!(diags.len() >= 4, "{diags:?}");
+    assert!(diags[0].contains("\"processed\":") && !diags[0].contains("latency"), "{}", diags[0]);
+    assert!(diags.last().unwrap().contains("\"final\":true"));
+}

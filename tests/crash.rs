@@ -1,0 +1,235 @@
+//! Crashes and signals around the `chiro` binary: kill -9 during `chiro run -o` and `chiro
+//! record` keeps every finished chunk readable; SIGTERM finishes the log; a killed `chiro
+//! replay` leaves nothing that blocks the next one. Counts are checked against the Python
+//! `mcap` stream reader where the project venv has it.
+#![allow(clippy::expect_used, clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use chiro_runtime::import::topics;
+use chiro_runtime::log::LogWriter;
+use chiro_runtime::wire::{Header, PoseStampedMsg, Quaternion, Vector3};
+
+const CHUNK_BYTES: u64 = 4096;
+
+fn chiro() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_chiro"))
+}
+
+/// A log of `n` ground-truth poses at 100 Hz.
+fn pose_log(path: &Path, n: u32) {
+    let mut w = LogWriter::create(path).unwrap();
+    for i in 0..n {
+        let t_ns = u64::from(i) * 10_000_000;
+        let msg = PoseStampedMsg {
+            header: Header {
+                sec: (t_ns / 1_000_000_000) as i32,
+                nanosec: (t_ns % 1_000_000_000) as u32,
+                frame_id: "world".into(),
+            },
+            position: Vector3 { x: f64::from(i) * 0.01, y: 0.0, z: 1.0 },
+            orientation: Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 },
+        };
+        w.write_ros(topics::GROUND_TRUTH_POSE, t_ns, &msg).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn wait_for_bytes(path: &Path, bytes: u64, child: &mut Child) {
+    let t0 = Instant::now();
+    while std::fs::metadata(path).map_or(0, |m| m.len()) < bytes {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the process ended before writing {bytes} B to {}",
+            path.display()
+        );
+        assert!(t0.elapsed() < Duration::from_secs(60), "{} did not reach {bytes} B", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+struct Info {
+    ok: bool,
+    messages: u64,
+    stdout: String,
+    stderr: String,
+}
+
+fn info(path: &Path) -> Info {
+    let out = chiro().arg("info").arg(path).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let messages = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("messages:"))
+        .map(|n| n.trim().parse().unwrap())
+        .expect("chiro info prints a message count");
+    Info { ok: out.status.success(), messages, stdout, stderr: String::from_utf8_lossy(&out.stderr).into_owned() }
+}
+
+/// Messages the Python `mcap` stream reader yields before the file's damage, if the venv has it.
+fn python_count(path: &Path) -> Option<u64> {
+    let py = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    let script = r#"
+import sys
+from mcap.stream_reader import StreamReader
+from mcap.records import Message
+n = 0
+try:
+    with open(sys.argv[1], 'rb') as f:
+        for r in StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True).records:
+            if isinstance(r, Message):
+                n += 1
+except Exception:
+    pass
+print(n)
+"#;
+    let out = Command::new(&py).arg("-c").arg(script).arg(path).output().ok()?;
+    if !out.status.success() {
+        eprintln!("SKIP python oracle: {}", String::from_utf8_lossy(&out.stderr));
+        return None;
+    }
+    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+}
+
+/// After a kill -9: `chiro info` fails naming the unfinished record, has read everything up
+/// to it (what is lost is less than one chunk) and agrees with the Python reader.
+fn check_killed_log(path: &Path) -> u64 {
+    let i = info(path);
+    assert!(!i.ok, "an unfinished log must not pass:\n{}", i.stdout);
+    assert!(i.stderr.contains("not a finished MCAP file"), "{}", i.stderr);
+    assert!(i.messages > 0, "{}\n{}", i.stdout, i.stderr);
+    // "... it ends inside or before the record at byte N ...": the bytes after N are the
+    // chunk being written, compressed: less than one chunk.
+    let at: u64 = i.stderr.split("record at byte ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap();
+    let len = std::fs::metadata(path).unwrap().len();
+    assert!(len - at < CHUNK_BYTES + 512, "{} B after the last whole record at {at} of {len}", len - at);
+    match python_count(path) {
+        Some(n) => assert_eq!(i.messages, n, "python's stream reader reads {n} messages"),
+        None => eprintln!("SKIP: no Python mcap reader for the cross-check"),
+    }
+    i.messages
+}
+
+fn tmp() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+fn config(dir: &Path) -> PathBuf {
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, format!("[runtime]\nchunk_bytes = {CHUNK_BYTES}\n")).unwrap();
+    cfg
+}
+
+#[test]
+fn kill_9_during_run_keeps_every_finished_chunk() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("out.mcap"));
+    pose_log(&input, 3000);
+    let mut child = chiro()
+        .args(["run", "--pace", "realtime", "-c"])
+        .arg(config(d.path()))
+        .arg(&input)
+        .arg("-o")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_bytes(&out, 6 * CHUNK_BYTES, &mut child);
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let n = check_killed_log(&out);
+    assert!(n < 3 * 3000, "{n}");
+}
+
+#[test]
+fn kill_9_during_record_keeps_every_finished_chunk() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("rec.mcap"));
+    pose_log(&input, 3000);
+    let prefix = format!("chiro-crash-{}", std::process::id());
+    let mut rec = chiro()
+        .args(["record", "--chunk-bytes", &CHUNK_BYTES.to_string(), "--prefix", &prefix, "-o"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut replay = chiro().args(["replay", "--prefix", &prefix]).arg(&input).stdout(Stdio::null()).spawn().unwrap();
+    wait_for_bytes(&out, 4 * CHUNK_BYTES, &mut rec);
+    rec.kill().unwrap();
+    rec.wait().unwrap();
+    replay.kill().unwrap();
+    replay.wait().unwrap();
+    check_killed_log(&out);
+}
+
+fn sigterm(child: &Child) {
+    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(st.success());
+}
+
+fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "no exit 30 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn sigterm_during_run_finishes_a_readable_log() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("out.mcap"));
+    pose_log(&input, 3000);
+    let mut child = chiro()
+        .args(["run", "--pace", "realtime", "-c"])
+        .arg(config(d.path()))
+        .arg(&input)
+        .arg("-o")
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_bytes(&out, 3 * CHUNK_BYTES, &mut child);
+    sigterm(&child);
+    assert!(wait_exit(&mut child).success());
+    let i = info(&out);
+    assert!(i.ok, "{}\n{}", i.stdout, i.stderr);
+    assert!(i.messages > 0 && i.messages < 3 * 3000 + 30, "{}", i.stdout);
+    // The final diagnostics record that the input was cut short.
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let last = msgs.iter().rev().find(|m| m.topic == topics::DIAGNOSTICS).unwrap();
+    let text = String::from_utf8_lossy(&last.data);
+    assert!(text.contains("\"stopped_early\":true") && text.contains("\"final\":true"), "{text}");
+}
+
+/// A `chiro replay` killed with -9 leaves its publisher behind in shared memory; the next replay
+/// on the same services must start (dead-node cleanup), and a recorder stopped with SIGTERM
+/// must finish a readable log with what it received.
+#[test]
+fn killed_replay_does_not_block_the_next_and_sigterm_finishes_the_recording() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("rec.mcap"));
+    pose_log(&input, 200); // 2 s in real time
+    let prefix = format!("chiro-stale-{}", std::process::id());
+    let mut first = chiro().args(["replay", "--prefix", &prefix]).arg(&input).stdout(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(700));
+    assert!(first.try_wait().unwrap().is_none(), "the first replay ended early");
+    first.kill().unwrap();
+    first.wait().unwrap();
+
+    let mut rec = chiro().args(["record", "--prefix", &prefix, "-o"]).arg(&out).stdout(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let second = chiro().args(["replay", "--prefix", &prefix]).arg(&input).output().unwrap();
+    assert!(second.status.success(), "second replay: {}", String::from_utf8_lossy(&second.stderr));
+    assert!(String::from_utf8_lossy(&second.stdout).contains("published 200 messages"));
+    sigterm(&rec);
+    assert!(wait_exit(&mut rec).success());
+    let i = info(&out);
+    assert!(i.ok, "{}\n{}", i.stdout, i.stderr);
+    assert!(i.messages > 100, "the recorder kept only {} of 200", i.messages);
+}
