@@ -228,3 +228,79 @@ fn kitti_imu_gps_matches_gtsam_example() {
     // Monotonic times, one state per GPS fix from the first used.
     assert!(r.states.windows(2).all(|w| w[1].0 > w[0].0));
 }
+
+/// The tightly coupled window on GEONET 0759's real pseudoranges and broadcast ephemerides: a
+/// static receiver (a stationary, noise-free IMU between the 30-s epochs), ENU anchored at the
+/// first SPP fix. Against the surveyed position, next to SPP on the same epochs.
+#[test]
+fn window_on_geonet_pseudoranges_beats_spp() {
+    use chiro_estimator::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+    use chiro_estimator::window::gnss_input::{GnssInputConfig, measurements_from_epoch};
+    use chiro_estimator::window::{GnssGeometry, InitialPrior, SlidingWindow, WindowConfig};
+    use chiro_types::geo::{EnuFrame, Geodetic};
+    let Some(dir) = data_dir("gnss-rinex") else { return };
+    let obs = rinex::read_observation_file(&dir.join("07590920.05o")).unwrap();
+    let nav = rinex::read_navigation_file(&dir.join("07590920.05n")).unwrap();
+    let mut store = EphemerisStore::new();
+    for e in nav.kepler {
+        store.insert(e);
+    }
+    store.klobuchar = nav.klobuchar;
+    let truth = Vector3::from(STATION_0759);
+    let first = solve_epoch(&obs.epochs[0], &store, &SppConfig::default(), None).unwrap();
+    let anchor = EnuFrame::new(Geodetic::from_ecef(&first.position_ecef).unwrap());
+    let geometry = GnssGeometry { anchor, lever_arm_body_m: Vector3::zeros() };
+    // Geodetic receivers steer their clocks in jumps: let the clock walk freely between epochs.
+    let config = WindowConfig { clock_bias_q: 1e8, clock_drift_q: 1e2, ..WindowConfig::default() };
+    let rot = chiro_estimator::so3::exp(&Vector3::zeros());
+    let start = NavState { rotation: rot, velocity: Vector3::zeros(), position: Vector3::zeros() };
+    let prior = InitialPrior {
+        stamp_s: 0.0,
+        nav: start,
+        nav_sigmas: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 100.0, 100.0, 100.0],
+        bias: ImuBias::default(),
+        bias_sigmas: [0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4],
+        yaw_rad: 0.0,
+        yaw_sigma: 1e-3,
+    };
+    let mut w = SlidingWindow::new(config, &prior).unwrap();
+    w.set_geometry(geometry);
+    let input = GnssInputConfig::default();
+    let t0 = obs.epochs[0].time.unwrap().secs_since_epoch();
+    let (mut window_sq, mut spp_sq, mut n) = (0.0, 0.0, 0usize);
+    let record = |w: &SlidingWindow, p: &NavState, t: f64, window_sq: &mut f64, spp_sq: &mut f64, n: &mut usize| {
+        let ecef = w.geometry().unwrap().antenna_ecef(p, w.yaw());
+        let epoch = obs.epochs.iter().find(|e| (e.time.unwrap().secs_since_epoch() - t0 - t).abs() < 1e-3).unwrap();
+        if let Ok(s) = solve_epoch(epoch, &store, &SppConfig::default(), Some(truth)) {
+            *spp_sq += (s.position_ecef - truth).norm_squared();
+            *window_sq += (ecef - truth).norm_squared();
+            *n += 1;
+        }
+    };
+    for (k, epoch) in obs.epochs.iter().enumerate() {
+        let t = epoch.time.unwrap().secs_since_epoch() - t0;
+        let idx = if k == 0 {
+            0
+        } else {
+            let (t_prev, _, bias) = w.latest().unwrap();
+            let mut pim = Preintegrated::new(ImuNoise::default(), bias);
+            let steps = ((t - t_prev) / 0.1).round() as usize;
+            for _ in 0..steps {
+                pim.integrate(&Vector3::new(0.0, 0.0, 9.81), &Vector3::zeros(), (t - t_prev) / steps as f64).unwrap();
+            }
+            w.add_keyframe(t, pim, None).unwrap()
+        };
+        let (_, p, _) = w.latest().unwrap();
+        let approx = w.geometry().unwrap().antenna_ecef(&p, w.yaw());
+        let (m, _) = measurements_from_epoch(epoch, &store, &approx, &input);
+        w.add_gnss(idx, &m).unwrap();
+        w.solve().unwrap();
+        while let Some((kf, p, _)) = w.marginalize_if_full().unwrap() {
+            record(&w, &p, kf.stamp_s, &mut window_sq, &mut spp_sq, &mut n);
+        }
+    }
+    let (window_rms, spp_rms) = ((window_sq / n as f64).sqrt(), (spp_sq / n as f64).sqrt());
+    eprintln!("GEONET 0759, {n} epochs: window 3-D RMS {window_rms:.3} m, SPP {spp_rms:.3} m");
+    assert!(n > 100);
+    assert!(window_rms < spp_rms, "window {window_rms} m vs SPP {spp_rms} m");
+}

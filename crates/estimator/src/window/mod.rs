@@ -17,6 +17,7 @@
 //! `(0, 0, −g)`); a point `p` of it is `anchor ⊕ Rz(ψ)·p` in ECEF.
 
 pub mod factors;
+pub mod gnss_input;
 pub mod marginal;
 pub mod solver;
 pub mod values;
