@@ -180,12 +180,13 @@ fn reweighted(f: &dyn Factor, values: &Values) -> Result<(Linearization, f64), W
     Ok((l, rho))
 }
 
-/// Accumulates `JᵀJ` and `Jᵀr` of every factor; calls `put(row, col, value)` for the lower
-/// triangle (row ≥ col) and returns (g, cost).
+/// Accumulates `JᵀJ` and `Jᵀr` of every factor; calls `put(row_offset, col_offset, block)`
+/// for each block of the lower block triangle (row offset ≥ column offset) and returns
+/// (g, cost).
 fn accumulate(
     graph: &Graph,
     ordering: &Ordering,
-    mut put: impl FnMut(usize, usize, f64),
+    mut put: impl FnMut(usize, usize, &DMatrix<f64>),
 ) -> Result<(DVector<f64>, f64), WindowError> {
     let mut g = DVector::<f64>::zeros(ordering.dim);
     let mut cost = 0.0;
@@ -204,18 +205,7 @@ fn accumulate(
                 if ob > oa {
                     continue;
                 }
-                let h = mul_tn(ja, jb);
-                for c in 0..h.ncols() {
-                    for r in 0..h.nrows() {
-                        let (row, col) = (oa + r, ob + c);
-                        // Every entry of the block, zero or not: the sparsity pattern must
-                        // depend on the graph only, so that its symbolic factorization can be
-                        // reused across iterations.
-                        if row >= col {
-                            put(row, col, h[(r, c)]);
-                        }
-                    }
-                }
+                put(*oa, *ob, &mul_tn(ja, jb));
             }
         }
     }
@@ -226,7 +216,11 @@ fn accumulate(
 pub fn normal_equations(graph: &Graph, ordering: &Ordering) -> Result<(DMatrix<f64>, DVector<f64>, f64), WindowError> {
     let n = ordering.dim;
     let mut h = DMatrix::<f64>::zeros(n, n);
-    let (g, cost) = accumulate(graph, ordering, |r, c, v| h[(r, c)] += v)?;
+    let (g, cost) = accumulate(graph, ordering, |r, c, b| {
+        let mut v = h.view_mut((r, c), b.shape());
+        v += b;
+    })?;
+    // Lower block triangle → full: blocks on the diagonal arrive whole.
     for c in 0..n {
         for r in (c + 1)..n {
             h[(c, r)] = h[(r, c)];
@@ -262,15 +256,30 @@ fn damped_step(
             Ok((delta, p))
         }
         LinearSolver::SparseCholesky => {
+            // Sum the blocks first (hundreds of GNSS factors share a few blocks), then emit
+            // every entry of the lower triangle, zero or not: the pattern must depend on the
+            // graph only so that the symbolic factorization can be reused across iterations.
+            let mut blocks: HashMap<(usize, usize), DMatrix<f64>> = HashMap::new();
+            let (g, _) = accumulate(graph, ordering, |r, c, b| {
+                blocks.entry((r, c)).and_modify(|m| *m += b).or_insert_with(|| b.clone());
+            })?;
+            let mut keys: Vec<(usize, usize)> = blocks.keys().copied().collect();
+            keys.sort_unstable();
             let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::with_capacity(64 * n);
             let mut diag = vec![0.0; n];
-            let (g, _) = accumulate(graph, ordering, |r, c, v| {
-                if r == c {
-                    diag[r] += v;
-                } else {
-                    triplets.push(Triplet::new(r, c, v));
+            for (r0, c0) in keys {
+                let Some(b) = blocks.get(&(r0, c0)) else { continue };
+                for c in 0..b.ncols() {
+                    for r in 0..b.nrows() {
+                        let (row, col) = (r0 + r, c0 + c);
+                        if row == col {
+                            diag[row] += b[(r, c)];
+                        } else if row > col {
+                            triplets.push(Triplet::new(row, col, b[(r, c)]));
+                        }
+                    }
                 }
-            })?;
+            }
             for (k, d) in diag.iter().enumerate() {
                 triplets.push(Triplet::new(k, k, d + lambda * d.clamp(1e-6, 1e32) + 1e-12));
             }
