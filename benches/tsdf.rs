@@ -1,6 +1,6 @@
 //! chiro-tsdf benches: per-frame integration of 640×480 RGB-D frames (7-Scenes, or a synthetic
-//! room when the data is absent) by the merged (packaged raycasting) integrator against the simple
-//! per-pixel reference, at 2 and 5 cm, on 1 and 2 threads; meshing of the changed blocks per frame;
+//! room when the data is absent) by the projective per-block integrator and the merged (packaged
+//! raycasting) integrator against the simple per-pixel reference, at 2 and 5 cm, on 1 and 2 threads; meshing of the changed blocks per frame;
 //! the ESDF update per frame. Memory per block is printed.
 //!
 //! `cargo bench --bench tsdf -- --warm-up-time 1 --measurement-time 3`
@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use chiro_tsdf::{
-    Depth, DepthFrame, Esdf, EsdfConfig, FreeSpace, MergedIntegrator, Mesher, ReferenceIntegrator, TsdfConfig,
-    VolumetricMap,
+    Depth, DepthFrame, Esdf, EsdfConfig, FreeSpace, MergedIntegrator, Mesher, ProjectiveIntegrator,
+    ReferenceIntegrator, TsdfConfig, VolumetricMap,
 };
 use chiro_types::{Camera, DepthMm, ImageView, PinholeCamera, Rgb8, Stamp, Transform, World};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
@@ -105,55 +105,67 @@ fn pool(threads: usize) -> rayon::ThreadPool {
     rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap()
 }
 
+/// Which integrator a bench runs.
+#[derive(Clone, Copy)]
+enum Which {
+    Projective,
+    Merged,
+    Reference,
+}
+
+fn bench_integrator(
+    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    frames: &[Frame],
+    which: Which,
+    cfg: &TsdfConfig,
+    threads: usize,
+    name: &str,
+) {
+    let p = pool(threads);
+    group.bench_function(BenchmarkId::new(name, format!("{threads}t")), |b| {
+        let mut map = VolumetricMap::new(cfg.clone()).unwrap();
+        let mut pi = ProjectiveIntegrator::new(cfg.clone());
+        let mut mi = MergedIntegrator::new(cfg.clone());
+        let mut ri = ReferenceIntegrator::new(cfg.clone());
+        let mut i = 0;
+        b.iter(|| {
+            let f = &frames[i % frames.len()];
+            let v = view(f, i);
+            p.install(|| match which {
+                Which::Projective => pi.integrate(&mut map, &v, None).unwrap(),
+                Which::Merged => mi.integrate(&mut map, &v, None).unwrap(),
+                Which::Reference => ri.integrate(&mut map, &v, None).unwrap(),
+            });
+            i += 1;
+        });
+    });
+}
+
 fn integration(c: &mut Criterion) {
     let (frames, source) = load_frames();
-    let mut group = c.benchmark_group(format!("tsdf_integrate_640x480_{source}"));
-    group.sample_size(10);
     for voxel_m in [0.02f64, 0.05] {
         let cm = (voxel_m * 100.0).round() as u32;
-        for threads in [1usize, 2] {
-            let p = pool(threads);
-            group.bench_function(BenchmarkId::new(format!("merged_{cm}cm"), format!("{threads}t")), |b| {
-                let mut map = VolumetricMap::new(cfg(voxel_m)).unwrap();
-                let mut integ = MergedIntegrator::new(cfg(voxel_m));
-                let mut i = 0;
-                b.iter(|| {
-                    let f = &frames[i % frames.len()];
-                    p.install(|| integ.integrate(&mut map, &view(f, i), None).unwrap());
-                    i += 1;
-                });
-            });
-        }
-        // Band only (no free-space marking): the cheapest setting.
+        let mut group = c.benchmark_group(format!("tsdf_integrate_640x480_{cm}cm_{source}"));
+        group.sample_size(10);
+        // Band only: the per-pixel reference (the baseline; sequential) against the two fast ones.
         let band = TsdfConfig { free_space: FreeSpace::Band, ..cfg(voxel_m) };
-        let p = pool(2);
-        group.bench_function(BenchmarkId::new(format!("merged_band_{cm}cm"), "2t"), |b| {
-            let mut map = VolumetricMap::new(band.clone()).unwrap();
-            let mut integ = MergedIntegrator::new(band.clone());
-            let mut i = 0;
-            b.iter(|| {
-                let f = &frames[i % frames.len()];
-                p.install(|| integ.integrate(&mut map, &view(f, i), None).unwrap());
-                i += 1;
-            });
-        });
-        // The reference is sequential: one thread.
-        group.bench_function(BenchmarkId::new(format!("reference_{cm}cm"), "1t"), |b| {
-            let mut map = VolumetricMap::new(cfg(voxel_m)).unwrap();
-            let mut integ = ReferenceIntegrator::new(cfg(voxel_m));
-            let mut i = 0;
-            b.iter(|| {
-                let f = &frames[i % frames.len()];
-                integ.integrate(&mut map, &view(f, i), None).unwrap();
-                i += 1;
-            });
-        });
+        bench_integrator(&mut group, &frames, Which::Reference, &band, 1, "reference_band");
+        bench_integrator(&mut group, &frames, Which::Merged, &band, 2, "merged_band");
+        for threads in [1usize, 2] {
+            bench_integrator(&mut group, &frames, Which::Projective, &band, threads, "projective_band");
+        }
+        // Free space inside existing blocks (Open3D's semantics; what `chiro fuse` uses).
+        let allocated = cfg(voxel_m);
+        for threads in [1usize, 2] {
+            bench_integrator(&mut group, &frames, Which::Merged, &allocated, threads, "merged_allocated");
+            bench_integrator(&mut group, &frames, Which::Projective, &allocated, threads, "projective_allocated");
+        }
+        group.finish();
     }
-    group.finish();
 
     // Memory per block (printed, not timed): the map after all frames at 2 cm.
     let mut map = VolumetricMap::new(cfg(0.02)).unwrap();
-    let mut integ = MergedIntegrator::new(cfg(0.02));
+    let mut integ = ProjectiveIntegrator::new(cfg(0.02));
     for (i, f) in frames.iter().enumerate() {
         integ.integrate(&mut map, &view(f, i), None).unwrap();
     }
@@ -174,7 +186,7 @@ fn meshing_and_esdf(c: &mut Criterion) {
     let p = pool(2);
     group.bench_function("mesh_changed_blocks_2cm_2t", |b| {
         let mut map = VolumetricMap::new(cfg(0.02)).unwrap();
-        let mut integ = MergedIntegrator::new(cfg(0.02));
+        let mut integ = ProjectiveIntegrator::new(cfg(0.02));
         let mut mesher = Mesher::default();
         let mut i = 0;
         b.iter_custom(|iters| {
@@ -192,25 +204,34 @@ fn meshing_and_esdf(c: &mut Criterion) {
     });
     // The ESDF needs carved free space; 5 cm, within 3 m of the camera.
     let esdf_cfg = TsdfConfig { free_space: FreeSpace::Carve, ..cfg(0.05) };
-    group.bench_function("esdf_update_5cm_3m", |b| {
-        let mut map = VolumetricMap::new(esdf_cfg.clone()).unwrap();
-        let mut integ = MergedIntegrator::new(esdf_cfg.clone());
-        let mut esdf = Esdf::new(EsdfConfig::default(), 0.05);
-        let mut i = 0;
-        b.iter_custom(|iters| {
-            let mut t = Duration::ZERO;
-            for _ in 0..iters {
-                let f = &frames[i % frames.len()];
-                p.install(|| integ.integrate(&mut map, &view(f, i), None).unwrap());
-                let center = nalgebra::Point3::from(f.pose.translation());
-                let t0 = Instant::now();
-                esdf.update(map.tsdf(), &center, 3.0);
-                t += t0.elapsed();
-                i += 1;
-            }
-            t
+    // Full recomputation of the region (the baseline) against the incremental update.
+    for (incremental, max_m) in [(false, 2.0f32), (true, 2.0), (false, 0.5), (true, 0.5)] {
+        let kind = if incremental { "incremental" } else { "full" };
+        let name = format!("esdf_{kind}_5cm_3m_max{max_m}m");
+        group.bench_function(name, |b| {
+            let mut map = VolumetricMap::new(esdf_cfg.clone()).unwrap();
+            let mut integ = ProjectiveIntegrator::new(esdf_cfg.clone());
+            let mut esdf = Esdf::new(EsdfConfig { max_distance_m: max_m, ..EsdfConfig::default() }, 0.05);
+            let mut i = 0;
+            b.iter_custom(|iters| {
+                let mut t = Duration::ZERO;
+                for _ in 0..iters {
+                    let f = &frames[i % frames.len()];
+                    p.install(|| integ.integrate(&mut map, &view(f, i), None).unwrap());
+                    let center = nalgebra::Point3::from(f.pose.translation());
+                    let t0 = Instant::now();
+                    if incremental {
+                        esdf.update_incremental(map.tsdf(), &center, 3.0);
+                    } else {
+                        esdf.update(map.tsdf(), &center, 3.0);
+                    }
+                    t += t0.elapsed();
+                    i += 1;
+                }
+                t
+            });
         });
-    });
+    }
     group.finish();
 }
 

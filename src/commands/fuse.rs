@@ -5,7 +5,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use chiro_tsdf::{
-    Depth, DepthFrame, FreeSpace, MergedIntegrator, Mesher, PlyFormat, TsdfConfig, VolumetricMap, write_ply,
+    DEFAULT_ALLOCATION_STRIDE, Depth, DepthFrame, FreeSpace, IntegrationStats, MergedIntegrator, Mesher, PlyFormat,
+    ProjectiveIntegrator, PruneStats, TsdfConfig, TsdfError, VolumetricMap, write_ply,
 };
 use chiro_types::{Camera, DepthMm, ImageView, PinholeCamera, Rgb8, Stamp, Transform, World};
 use clap::Args;
@@ -37,6 +38,51 @@ pub struct FuseArgs {
     /// Fuse at most this many frames (0: all).
     #[arg(long, default_value_t = 0)]
     pub max_frames: usize,
+    /// Integrator: `projective` (per block, voxels projected into the depth image: fast) or
+    /// `merged` (the paper's packaged raycasting).
+    #[arg(long, default_value = "projective", value_parser = ["projective", "merged"])]
+    pub integrator: String,
+    /// Projective integrator: allocate blocks from every N-th pixel in x and y (1: all pixels).
+    #[arg(long = "allocation-stride", default_value_t = DEFAULT_ALLOCATION_STRIDE)]
+    pub allocation_stride: usize,
+    /// Memory bound: after each frame drop blocks whose centre is farther than this from the
+    /// camera, metres (0: no radius bound).
+    #[arg(long = "keep-radius", default_value_t = 0.0)]
+    pub keep_radius_m: f64,
+    /// Memory bound: after each frame drop the farthest blocks beyond this many (0: no budget).
+    #[arg(long = "max-blocks", default_value_t = 0)]
+    pub max_blocks: usize,
+}
+
+/// One of the two integrators `chiro fuse` can use.
+enum Integrator {
+    Projective(ProjectiveIntegrator),
+    Merged(MergedIntegrator),
+}
+
+impl Integrator {
+    fn integrate(&mut self, map: &mut VolumetricMap, frame: &DepthFrame) -> Result<IntegrationStats, TsdfError> {
+        match self {
+            Integrator::Projective(i) => i.integrate(map, frame, None),
+            Integrator::Merged(i) => i.integrate(map, frame, None),
+        }
+    }
+}
+
+/// A frame read and decoded (by the reader thread, ahead of the integration).
+struct Decoded {
+    pose: Transform<World, Camera>,
+    width: u32,
+    height: u32,
+    depth: Vec<u8>,
+    color: Option<image::RgbImage>,
+}
+
+fn decode(dir: &Path, stem: &str) -> anyhow::Result<Decoded> {
+    let pose = read_pose(&dir.join(format!("frame-{stem}.pose.txt")))?;
+    let (width, height, depth) = read_depth(&dir.join(format!("frame-{stem}.depth.png")))?;
+    let color = read_color(dir, stem).filter(|c| c.dimensions() == (width, height));
+    Ok(Decoded { pose, width, height, depth, color })
 }
 
 /// Frame ids found in the folder (from `frame-N.depth.png`), sorted.
@@ -130,7 +176,10 @@ pub fn run(args: FuseArgs) -> anyhow::Result<()> {
     }
     let intrinsics_path = args.frames.join("camera-intrinsics.txt");
     let mut map = VolumetricMap::new(cfg.clone())?;
-    let mut integrator = MergedIntegrator::new(cfg);
+    let mut integrator = match args.integrator.as_str() {
+        "merged" => Integrator::Merged(MergedIntegrator::new(cfg)),
+        _ => Integrator::Projective(ProjectiveIntegrator::new(cfg).with_allocation_stride(args.allocation_stride)),
+    };
     let mut camera: Option<PinholeCamera> = None;
 
     let bar = indicatif::ProgressBar::new(ids.len() as u64);
@@ -140,38 +189,66 @@ pub fn run(args: FuseArgs) -> anyhow::Result<()> {
     );
     let (mut integrated, mut skipped) = (0usize, 0usize);
     let mut in_integration = Duration::ZERO;
-    for (n, stem) in &ids {
-        bar.inc(1);
-        let outcome = (|| -> anyhow::Result<()> {
-            let pose = read_pose(&args.frames.join(format!("frame-{stem}.pose.txt")))?;
-            let (w, h, depth) = read_depth(&args.frames.join(format!("frame-{stem}.depth.png")))?;
-            let cam = match camera {
-                Some(c) => c,
-                None => *camera.insert(read_intrinsics(&intrinsics_path, w, h)?),
-            };
-            let color = read_color(&args.frames, stem).filter(|c| c.dimensions() == (w, h));
-            let frame = DepthFrame {
-                depth: Depth::Mm(ImageView::<DepthMm>::tight(w, h, &depth)?),
-                color: color.as_ref().map(|c| ImageView::<Rgb8>::tight(w, h, c.as_raw())).transpose()?,
-                camera: cam,
-                world_from_camera: pose,
-                // 7-Scenes has no stamps: 30 Hz from the frame number.
-                stamp: Stamp::from_nanos((*n as i64).saturating_mul(33_333_333)),
-            };
-            let t0 = Instant::now();
-            integrator.integrate(&mut map, &frame, None).with_context(|| format!("frame {stem}"))?;
-            in_integration += t0.elapsed();
-            Ok(())
-        })();
-        match outcome {
-            Ok(()) => integrated += 1,
-            Err(e) => {
-                skipped += 1;
-                bar.println(format!("skipped frame {stem}: {e:#}"));
-            }
-        }
-        bar.set_message(format!("{} blocks", map.tsdf().block_count()));
+    let mut dropped = PruneStats::default();
+    let mut peak_blocks = 0usize;
+    if !(args.keep_radius_m.is_finite() && args.keep_radius_m >= 0.0) {
+        bail!("--keep-radius {} must be a finite number of metres >= 0 (0: no radius bound)", args.keep_radius_m);
     }
+    let bounded = args.keep_radius_m > 0.0 || args.max_blocks > 0;
+    let radius_m = if args.keep_radius_m > 0.0 { args.keep_radius_m } else { f64::INFINITY };
+    let budget = if args.max_blocks > 0 { args.max_blocks } else { usize::MAX };
+    // PNG/JPEG decoding runs on a reader thread, a few frames ahead of the integration.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, String, anyhow::Result<Decoded>)>(4);
+    let dir = args.frames.clone();
+    let to_read = ids.clone();
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        scope.spawn(move || {
+            for (n, stem) in to_read {
+                let d = decode(&dir, &stem);
+                if tx.send((n, stem, d)).is_err() {
+                    break;
+                }
+            }
+        });
+        for (n, stem, decoded) in rx {
+            bar.inc(1);
+            let outcome = (|| -> anyhow::Result<()> {
+                let d = decoded?;
+                let cam = match camera {
+                    Some(c) => c,
+                    None => *camera.insert(read_intrinsics(&intrinsics_path, d.width, d.height)?),
+                };
+                let (w, h) = (d.width, d.height);
+                let frame = DepthFrame {
+                    depth: Depth::Mm(ImageView::<DepthMm>::tight(w, h, &d.depth)?),
+                    color: d.color.as_ref().map(|c| ImageView::<Rgb8>::tight(w, h, c.as_raw())).transpose()?,
+                    camera: cam,
+                    world_from_camera: d.pose,
+                    // 7-Scenes has no stamps: 30 Hz from the frame number.
+                    stamp: Stamp::from_nanos((n as i64).saturating_mul(33_333_333)),
+                };
+                let t0 = Instant::now();
+                integrator.integrate(&mut map, &frame).with_context(|| format!("frame {stem}"))?;
+                in_integration += t0.elapsed();
+                peak_blocks = peak_blocks.max(map.tsdf().block_count());
+                if bounded {
+                    let st = map.prune(&nalgebra::Point3::from(d.pose.translation()), radius_m, budget);
+                    dropped.beyond_radius += st.beyond_radius;
+                    dropped.over_budget += st.over_budget;
+                }
+                Ok(())
+            })();
+            match outcome {
+                Ok(()) => integrated += 1,
+                Err(e) => {
+                    skipped += 1;
+                    bar.println(format!("skipped frame {stem}: {e:#}"));
+                }
+            }
+            bar.set_message(format!("{} blocks", map.tsdf().block_count()));
+        }
+        Ok(())
+    })?;
     bar.finish_and_clear();
     if integrated == 0 {
         bail!("{}: none of the {} frames could be fused", args.frames.display(), ids.len());
@@ -184,9 +261,21 @@ pub fn run(args: FuseArgs) -> anyhow::Result<()> {
     let file = std::fs::File::create(&args.output).with_context(|| format!("creating {}", args.output.display()))?;
     let format = if args.ascii { PlyFormat::Ascii } else { PlyFormat::BinaryLittleEndian };
     write_ply(file, &mesh, format, false).with_context(|| format!("writing {}", args.output.display()))?;
+    if bounded {
+        println!(
+            "memory bound (keep radius {} m, budget {} blocks): {} blocks dropped ({} beyond the radius, {} over \
+             the budget), peak {peak_blocks} blocks before pruning",
+            args.keep_radius_m,
+            args.max_blocks,
+            map.dropped_blocks(),
+            dropped.beyond_radius,
+            dropped.over_budget
+        );
+    }
     println!(
-        "fused {integrated} frames ({skipped} skipped): {:.2} ms/frame integration (mean), meshing {:.0} ms, \
-         {} blocks, {:.1} MiB voxels, {} vertices, {} triangles -> {} ({:.2} s end to end)",
+        "fused {integrated} frames ({skipped} skipped, {} integrator): {:.2} ms/frame integration (mean), meshing \
+         {:.0} ms, {} blocks, {:.1} MiB voxels, {} vertices, {} triangles -> {} ({:.2} s end to end)",
+        args.integrator,
         in_integration.as_secs_f64() * 1e3 / integrated as f64,
         mesh_s * 1e3,
         map.tsdf().block_count(),

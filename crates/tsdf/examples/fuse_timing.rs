@@ -23,6 +23,9 @@ fn main() {
     let mut args = std::env::args().skip(1);
     let dir = std::path::PathBuf::from(args.next().unwrap_or_else(|| "../shared/data/rgbd-7scenes".into()));
     let n: usize = args.next().map_or(10, |s| s.parse().unwrap());
+    // VOXEL (m, default 0.02; truncation 4 voxels), ONLY (projective|merged|reference),
+    // FREE (band|allocated|carve), SKIP_REFERENCE select what runs.
+    let voxel_m: f64 = std::env::var("VOXEL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.02);
     let cam = PinholeCamera::new(640, 480, 585.0, 585.0, 320.0, 240.0).unwrap();
     let frames: Vec<(Vec<u8>, Transform<_, _>)> = (0..n)
         .map(|i| {
@@ -38,8 +41,8 @@ fn main() {
         [("band", FreeSpace::Band), ("allocated", FreeSpace::AllocatedBlocks), ("carve", FreeSpace::Carve)]
     {
         let cfg = TsdfConfig {
-            voxel_size_m: 0.02,
-            truncation_m: 0.08,
+            voxel_size_m: voxel_m,
+            truncation_m: 4.0 * voxel_m,
             max_ray_length_m: 4.0,
             free_space,
             ..TsdfConfig::default()
