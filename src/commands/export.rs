@@ -13,7 +13,8 @@ pub struct ExportArgs {
 pub enum TrajectoryFormat {
     /// TUM: `time tx ty tz qx qy qz qw` (what evo reads).
     Tum,
-    /// CSV `time,lat_deg,lon_deg,height_m` for GNSS-anchored runs.
+    /// CSV `time,lat_deg,lon_deg,height_m` for GNSS-anchored runs: `/chiro/pose` in the ENU frame
+    /// of `/chiro/enu_origin`, or else the `/fix` NavSatFix fixes.
     Llh,
 }
 
@@ -38,7 +39,7 @@ pub enum ExportWhat {
         #[arg(short, long)]
         output: PathBuf,
     },
-    /// The last scene graph as chiro HSG JSON.
+    /// The last scene graph (`/chiro/hsg`) as chiro HSG JSON.
     Hsg {
         /// Output log of `chiro run`.
         log: PathBuf,
@@ -46,7 +47,7 @@ pub enum ExportWhat {
         #[arg(short, long)]
         output: PathBuf,
     },
-    /// Label images as 8-bit PNGs.
+    /// Label images (`/chiro/labels`, mono8) as 8-bit PNGs `labels-NNNNNN.png`.
     Labels {
         /// Output log of `chiro run`.
         log: PathBuf,
@@ -80,8 +81,19 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             println!("wrote {n} poses to {}", output.display());
             Ok(())
         }
-        ExportWhat::Trajectory { format: TrajectoryFormat::Llh, .. } => {
-            Err(super::not_built("export trajectory --format llh", "GNSS-anchored poses, issue 8"))
+        ExportWhat::Trajectory { log, format: TrajectoryFormat::Llh, output } => {
+            let (source, rows) = chiro_runtime::export::trajectory_llh(&log)?;
+            let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
+            chiro_runtime::export::write_llh_csv(&rows, &mut out)?;
+            out.flush()?;
+            let from = match source {
+                chiro_runtime::export::LlhSource::PosesAtEnuOrigin => {
+                    format!("{} at {}", topics::POSE, topics::ENU_ORIGIN)
+                }
+                chiro_runtime::export::LlhSource::Fixes => format!("the {} fixes", topics::FIX),
+            };
+            println!("wrote {} rows from {from} to {}", rows.len(), output.display());
+            Ok(())
         }
         ExportWhat::Mesh { log, output } => {
             let mesh = chiro_runtime::tsdf_stage::mesh_from_log(&log)?;
@@ -103,7 +115,16 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        ExportWhat::Hsg { .. } => Err(super::not_built("export hsg", "the HSG stage in chiro run, issue 8")),
-        ExportWhat::Labels { .. } => Err(super::not_built("export labels", "the segnet stage in chiro run, issue 8")),
+        ExportWhat::Hsg { log, output } => {
+            let (graph, n) = chiro_runtime::export::last_scene_graph(&log)?;
+            std::fs::write(&output, &graph)?;
+            println!("wrote the last of {n} scene graphs ({} B) to {}", graph.len(), output.display());
+            Ok(())
+        }
+        ExportWhat::Labels { log, output } => {
+            let n = chiro_runtime::export::label_images(&log, &output)?;
+            println!("wrote {n} label images to {}", output.display());
+            Ok(())
+        }
     }
 }

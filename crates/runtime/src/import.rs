@@ -44,6 +44,16 @@ pub mod topics {
     pub const TF: &str = "/tf";
     /// Per-stage diagnostics (JSON).
     pub const DIAGNOSTICS: &str = "/chiro/diagnostics";
+    /// `sensor_msgs/NavSatFix` GNSS fixes (what `chiro replay` publishes on its `/fix` service).
+    pub const FIX: &str = "/fix";
+    /// `sensor_msgs/NavSatFix`: the geodetic origin of the `world` frame, which is then east-
+    /// north-up there (a GNSS-anchored run writes it once); `export trajectory --format llh`
+    /// turns `/chiro/pose` into latitude, longitude and height with it.
+    pub const ENU_ORIGIN: &str = "/chiro/enu_origin";
+    /// The scene graph as chiro HSG JSON (`json` encoding), one whole graph per message.
+    pub const HSG: &str = "/chiro/hsg";
+    /// Label images (`sensor_msgs/Image`, `mono8`: one class id per pixel).
+    pub const LABELS: &str = "/chiro/labels";
 }
 
 /// The message encoding of raw UBX frames.

@@ -344,7 +344,7 @@ pub const SERVICE_TOPICS: &[(&str, &str, &str, usize)] = {
         (t::DEPTH, <I<'static> as RosMessage<'static>>::TYPE_NAME, <I<'static> as RosMessage<'static>>::SCHEMA, IMG),
         (t::COLOR_INFO, <C as RosMessage<'static>>::TYPE_NAME, <C as RosMessage<'static>>::SCHEMA, SMALL),
         (t::IMU, <U as RosMessage<'static>>::TYPE_NAME, <U as RosMessage<'static>>::SCHEMA, SMALL),
-        ("/fix", <N as RosMessage<'static>>::TYPE_NAME, <N as RosMessage<'static>>::SCHEMA, SMALL),
+        (t::FIX, <N as RosMessage<'static>>::TYPE_NAME, <N as RosMessage<'static>>::SCHEMA, SMALL),
         (t::GROUND_TRUTH_POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
         (t::POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
         (t::TF, <F as RosMessage<'static>>::TYPE_NAME, <F as RosMessage<'static>>::SCHEMA, SMALL),

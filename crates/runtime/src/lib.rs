@@ -7,21 +7,29 @@
 //! - [`wire`]: the one wire module (version [`wire::WIRE_VERSION`]): ROS 2 CDR codecs for
 //!   `sensor_msgs/Image`, `CameraInfo`, `Imu`, `NavSatFix`, `geometry_msgs/PoseStamped`,
 //!   `PointStamped`, `TransformStamped`, `tf2_msgs/TFMessage`, with their `ros2msg` schemas.
-//! - [`log`]: MCAP summaries that degrade gracefully on damaged files, and the chunked,
-//!   zstd-compressed, indexed log writer.
-//! - [`import`]: RGB-D folders, KITTI/GTSAM IMU+GPS, u-blox UBX+IMU and RINEX into logs.
+//! - [`log`]: MCAP reading of our own (top-level records bounds-checked, chunks through mcap's
+//!   sans-io reader with a record length limit, data-section and summary CRCs checked) that
+//!   stops at the first damage with its byte offset and keeps what came before; the chunked,
+//!   zstd-compressed, indexed log writer, which pushes every finished chunk to the file (a
+//!   kill -9 loses at most the open chunk).
+//! - [`import`]: RGB-D folders, KITTI/GTSAM IMU+GPS, u-blox UBX+IMU and RINEX into logs; the
+//!   channel names of everything chiro reads and writes are [`import::topics`].
 //! - [`pipeline`]: the stage lifecycle, drop-oldest bounded queues, `realtime`/`fast`/`lockstep`
-//!   pacing, and the pose stage (trajectory and `/tf` from a log's pose channel).
+//!   pacing, seek and loop, an external stop (Ctrl-C / SIGTERM finish the output log), per-stage
+//!   diagnostics every `diagnostics_period_s` of log time, and the pose stage (trajectory and
+//!   `/tf` from a log's pose channel).
 //! - [`ipc`]: iceoryx2 services with `#[repr(C)]` [`ipc::FrameHeader`]s in front of `[u8]`
 //!   slices written in place, sized deliberately (the shared memory is logged); `replay`,
 //!   `record` and `run_node` for running stages as separate processes; dead nodes' resources
 //!   are cleaned at start and Ctrl-C / SIGTERM end them cleanly.
 //! - [`tsdf_stage`]: depth + color + poses into chiro-tsdf, each changed mesh block out as a
 //!   Foxglove `SceneUpdate` entity; [`tsdf_stage::mesh_from_log`] rebuilds the mesh for PLY.
+//! - [`export`]: the trajectory as latitude/longitude/height, the last scene graph, label
+//!   images as PNGs.
 //!
-//! Not built yet: the estimator, segnet and HSG stages in the pipeline (and so label and
-//! scene-graph outputs and their exports), seek/loop in `chiro run`, per-stage process
-//! supervision/restart.
+//! Not built yet: the estimator, segnet and HSG stages in the pipeline (so nothing writes the
+//! label, scene-graph or ENU-origin channels that [`export`] reads yet), per-stage process
+//! supervision/restart, the soak test.
 //!
 //! ```
 //! use chiro_runtime::config::Config;
@@ -38,6 +46,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod export;
 pub mod import;
 pub mod ipc;
 pub mod log;
