@@ -310,16 +310,14 @@ impl ProjectiveIntegrator {
         frame.validate()?;
         let sem = check_semantics(map, frame, probabilities)?;
         self.rays.update(&frame.camera);
-        self.samples(frame, sem.as_ref());
-        let mut stats = IntegrationStats::default();
-        for s in &self.samples {
-            match s.kind {
-                KIND_STATIC => stats.pixels_integrated += 1,
-                KIND_DYNAMIC => stats.pixels_time_varying += 1,
-                KIND_SKY => stats.pixels_sky += 1,
-                _ => stats.pixels_invalid += 1,
-            }
-        }
+        let counts = self.samples(frame, sem.as_ref());
+        let mut stats = IntegrationStats {
+            pixels_integrated: counts[usize::from(KIND_STATIC)],
+            pixels_time_varying: counts[usize::from(KIND_DYNAMIC)],
+            pixels_sky: counts[usize::from(KIND_SKY)],
+            pixels_invalid: counts[usize::from(KIND_INVALID)],
+            ..IntegrationStats::default()
+        };
         let classes = sem.as_ref().map_or(0, |s| s.probs.classes());
         self.ll.clear();
         if let Some(s) = sem.as_ref() {
@@ -339,8 +337,6 @@ impl ProjectiveIntegrator {
         let rm = iso.rotation.to_rotation_matrix();
         let m = rm.matrix();
         let t = iso.translation.vector;
-        self.zbuf.clear();
-        self.zbuf.extend(self.samples.iter().map(|s| if s.kind == KIND_STATIC { s.z_m } else { 0.0 }));
         let mut ctx = Ctx {
             samples: &self.samples,
             zbuf: &self.zbuf,
@@ -388,41 +384,62 @@ impl ProjectiveIntegrator {
         Ok(stats)
     }
 
-    /// Depth, weight, color and class of every pixel (rows in parallel).
-    fn samples(&mut self, frame: &DepthFrame, sem: Option<&Semantics>) {
+    /// Depth, weight, color and class of every pixel, and the static pixels' depths in
+    /// [`Ctx::zbuf`] (rows in parallel, one pass); returns the pixel count per kind.
+    fn samples(&mut self, frame: &DepthFrame, sem: Option<&Semantics>) -> [usize; 4] {
         let (w, h) = (frame.camera.width, frame.camera.height);
         let (min_z, max_z) = (self.cfg.min_ray_length_m as f32, self.cfg.max_ray_length_m as f32);
         let inverse_square = self.cfg.weight_mode == WeightMode::InverseSquareDepth;
         let rays = &self.rays.rays;
-        self.samples.clear();
-        self.samples.resize(w as usize * h as usize, Sample::default());
-        self.samples.par_chunks_mut(w.max(1) as usize).enumerate().for_each_init(Vec::new, |depth_row, (y, row)| {
-            let y = y as u32;
-            frame.depth.row_metres(y, depth_row);
-            let color_row = frame.color.as_ref().and_then(|c| c.row_bytes(y));
-            let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
-            for (x, ((s, &z), r)) in row.iter_mut().zip(depth_row.iter()).zip(ray_row).enumerate() {
-                if !(z >= min_z && z <= max_z && r[3].is_finite()) {
-                    continue;
-                }
-                let color = color_row.and_then(|c| c.get(3 * x..3 * x + 3)).map_or(GRAY, |c| [c[0], c[1], c[2]]);
-                let (mut kind, mut label) = (KIND_STATIC, 0u8);
-                if let Some(s) = sem {
-                    let (px, py) = s.pixel(x as u32, y, w, h);
-                    if let Some((l, _)) = s.probs.argmax(px, py) {
-                        label = l.0;
-                        match s.roles.get(usize::from(l.0)).copied().flatten() {
-                            Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
-                            Some(chiro_types::Role::Sky) => kind = KIND_SKY,
-                            _ => {}
+        let n = w as usize * h as usize;
+        // Every element is written below: resizing keeps last frame's buffers without clearing.
+        self.samples.resize(n, Sample::default());
+        self.zbuf.resize(n, 0.0);
+        let row_len = w.max(1) as usize;
+        self.samples
+            .par_chunks_mut(row_len)
+            .zip(self.zbuf.par_chunks_mut(row_len))
+            .enumerate()
+            .map_init(Vec::new, |depth_row, (y, (row, zrow))| {
+                let mut counts = [0usize; 4];
+                let y = y as u32;
+                frame.depth.row_metres(y, depth_row);
+                let color_row = frame.color.as_ref().and_then(|c| c.row_bytes(y));
+                let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
+                for (x, (((s, zb), &z), r)) in
+                    row.iter_mut().zip(zrow.iter_mut()).zip(depth_row.iter()).zip(ray_row).enumerate()
+                {
+                    *s = Sample::default();
+                    *zb = 0.0;
+                    if !(z >= min_z && z <= max_z && r[3].is_finite()) {
+                        counts[usize::from(KIND_INVALID)] += 1;
+                        continue;
+                    }
+                    let color = color_row.and_then(|c| c.get(3 * x..3 * x + 3)).map_or(GRAY, |c| [c[0], c[1], c[2]]);
+                    let (mut kind, mut label) = (KIND_STATIC, 0u8);
+                    if let Some(s) = sem {
+                        let (px, py) = s.pixel(x as u32, y, w, h);
+                        if let Some((l, _)) = s.probs.argmax(px, py) {
+                            label = l.0;
+                            match s.roles.get(usize::from(l.0)).copied().flatten() {
+                                Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
+                                Some(chiro_types::Role::Sky) => kind = KIND_SKY,
+                                _ => {}
+                            }
                         }
                     }
+                    if let Some(c) = counts.get_mut(usize::from(kind)) {
+                        *c += 1;
+                    }
+                    if kind == KIND_STATIC {
+                        *zb = z;
+                    }
+                    let wgt = if inverse_square { 1.0 / (z * z) } else { 1.0 };
+                    *s = Sample { z_m: z, w: wgt, color, kind, label };
                 }
-                let wgt = if inverse_square { 1.0 / (z * z) } else { 1.0 };
-                *s = Sample { z_m: z, w: wgt, color, kind, label };
-            }
-        });
-        debug_assert!(self.samples.iter().all(|s| s.kind != KIND_INVALID || s.z_m == 0.0));
+                counts
+            })
+            .reduce(|| [0usize; 4], |a, b| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]])
     }
 }
 
