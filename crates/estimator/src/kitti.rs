@@ -132,6 +132,8 @@ pub struct KittiConfig {
     /// the same (and reproduces its result), `false` uses the per-interval count (its C++
     /// version's intent).
     pub cumulative_bias_sigma: bool,
+    /// The window's Levenberg–Marquardt relative tolerance.
+    pub relative_tolerance: f64,
 }
 
 impl Default for KittiConfig {
@@ -143,6 +145,7 @@ impl Default for KittiConfig {
             window: 50,
             gravity_mps2: 9.8,
             cumulative_bias_sigma: true,
+            relative_tolerance: 1e-6,
         }
     }
 }
@@ -189,6 +192,7 @@ pub fn run(
         imu_noise: window_noise,
         gravity_mps2: config.gravity_mps2,
         max_iterations: 20,
+        relative_tolerance: config.relative_tolerance,
         ..WindowConfig::default()
     };
     let g0 = gps[first];

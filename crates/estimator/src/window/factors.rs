@@ -93,8 +93,10 @@ pub trait Factor: std::fmt::Debug + Send + Sync {
         RobustKernel::None
     }
     /// Called before each solver iteration with the current estimate (IMU factors re-integrate
-    /// here when the bias estimate has moved too far).
-    fn update(&mut self, _values: &Values) {}
+    /// here when the bias estimate has moved too far). Returns `true` when the factor changed.
+    fn update(&mut self, _values: &Values) -> bool {
+        false
+    }
 }
 
 /// `L⁻¹` for `Σ = L Lᵀ`: multiplying a residual by it whitens it.
@@ -248,7 +250,7 @@ impl Factor for ImuFactor {
     fn kind(&self) -> FactorKind {
         FactorKind::Imu
     }
-    fn update(&mut self, values: &Values) {
+    fn update(&mut self, values: &Values) -> bool {
         if let Some(b) = values.bias(self.keys[1])
             && self.preintegrated.needs_reintegration(b, self.max_gyro_bias_change, self.max_accel_bias_change)
         {
@@ -257,7 +259,9 @@ impl Factor for ImuFactor {
                 self.whiten = w;
             }
             self.reintegrations += 1;
+            return true;
         }
+        false
     }
     fn linearize(&self, values: &Values) -> Result<Linearization, WindowError> {
         let [ni, bi, nj, bj] = self.keys;

@@ -95,6 +95,8 @@ pub struct WindowConfig {
     pub max_outliers_per_solve: usize,
     /// Levenberg–Marquardt iterations.
     pub max_iterations: usize,
+    /// Levenberg–Marquardt stops when the cost decreases by less than this fraction.
+    pub relative_tolerance: f64,
 }
 
 impl Default for WindowConfig {
@@ -109,6 +111,7 @@ impl Default for WindowConfig {
             outlier_sigma: 6.0,
             max_outliers_per_solve: 4,
             max_iterations: 30,
+            relative_tolerance: 1e-9,
         }
     }
 }
@@ -123,6 +126,9 @@ impl WindowConfig {
         let pos = [self.gravity_mps2, self.gnss_huber_k, self.outlier_sigma];
         if pos.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
             return Err("gravity_mps2, gnss_huber_k and outlier_sigma must be positive".into());
+        }
+        if !(self.relative_tolerance > 0.0 && self.relative_tolerance < 1.0) {
+            return Err(format!("relative_tolerance {} must be in (0, 1)", self.relative_tolerance));
         }
         if !(self.clock_bias_q >= 0.0 && self.clock_drift_q >= 0.0) {
             return Err("clock noise must be non-negative".into());
@@ -429,7 +435,11 @@ impl SlidingWindow {
     /// Solves the window; then drops GNSS factors beyond `outlier_sigma` (worst first, at most
     /// `max_outliers_per_solve`) and solves again after each.
     pub fn solve(&mut self) -> Result<SolveReport, WindowError> {
-        let cfg = SolverConfig { max_iterations: self.config.max_iterations, ..SolverConfig::default() };
+        let cfg = SolverConfig {
+            max_iterations: self.config.max_iterations,
+            relative_tolerance: self.config.relative_tolerance,
+            ..SolverConfig::default()
+        };
         let mut report = solver::solve(&mut self.graph, &cfg)?;
         for _ in 0..self.config.max_outliers_per_solve {
             let mut worst: Option<(FactorId, f64)> = None;

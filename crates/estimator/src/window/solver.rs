@@ -73,11 +73,13 @@ impl Graph {
         }
         Ok(v)
     }
-    fn update_factors(&mut self) {
+    fn update_factors(&mut self) -> bool {
         let values = &self.values;
+        let mut changed = false;
         for f in self.factors.iter_mut().flatten() {
-            f.update(values);
+            changed |= f.update(values);
         }
+        changed
     }
 }
 
@@ -352,8 +354,7 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
             lambda *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
             lambda = lambda.max(1e-15);
             nu = 2.0;
-            graph.update_factors();
-            cost = graph.cost()?;
+            cost = if graph.update_factors() { graph.cost()? } else { new_cost };
             if actual <= config.relative_tolerance * cost || actual <= config.absolute_tolerance {
                 break;
             }
