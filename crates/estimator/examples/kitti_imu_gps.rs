@@ -8,6 +8,7 @@
 //! `KittiGps_converted.txt` (default `../shared/data/imu-gps-kitti`, or
 //! `$CHIRO_DATA_DIR/imu-gps-kitti`). Prints the 3-D RMS against every GPS fix and the run time.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -50,12 +51,19 @@ fn main() -> ExitCode {
     match run_dir(&dir, &config) {
         Ok(r) => {
             let secs = t0.elapsed().as_secs_f64();
+            // A closed pipe (`| head`) ends the output quietly.
+            let mut out = std::io::stdout().lock();
             if print_errors {
                 for ((t, s), e) in r.states.iter().zip(&r.errors_m) {
-                    println!("{t:.3},{:.3},{:.3},{:.3},{e:.3}", s.position.x, s.position.y, s.position.z);
+                    if writeln!(out, "{t:.3},{:.3},{:.3},{:.3},{e:.3}", s.position.x, s.position.y, s.position.z)
+                        .is_err()
+                    {
+                        return ExitCode::SUCCESS;
+                    }
                 }
             }
-            println!(
+            let _ = writeln!(
+                out,
                 "{} states, {} GPS factors, window {} keyframes: 3-D RMS {:.3} m, max {:.3} m, run time {:.3} s",
                 r.states.len(),
                 r.gps_factors,
@@ -64,7 +72,10 @@ fn main() -> ExitCode {
                 r.max_error_m,
                 secs
             );
-            println!("GTSAM 4.3.0 IMUKittiExampleGPS.py on the same files: 469 states, 3-D RMS 0.77 m, 1.65 s");
+            let _ = writeln!(
+                out,
+                "GTSAM 4.3.0 IMUKittiExampleGPS.py on the same files: 469 states, 3-D RMS 0.77 m, 1.65 s"
+            );
             ExitCode::SUCCESS
         }
         Err(e) => {
