@@ -20,7 +20,7 @@
 //! Deterministic: the block list is sorted, each block is written by one task from read-only
 //! frame data, so the volume is byte-identical for any thread count.
 
-use chiro_types::{PinholeCamera, ProbabilityView};
+use chiro_types::{ImageView, PinholeCamera, ProbabilityView, Rgb8};
 use rayon::prelude::*;
 
 use crate::frame::DepthFrame;
@@ -45,19 +45,6 @@ pub const CARVE_STRIDE: usize = 4;
 /// where the bands of the sampled pixels all pass beside it while an unsampled pixel's band grazes
 /// its corner; the tests bound what this loses against the every-pixel reference.
 pub const DEFAULT_ALLOCATION_STRIDE: usize = 4;
-
-/// One pixel of the frame as the voxels see it.
-#[derive(Debug, Clone, Copy, Default)]
-struct Sample {
-    /// Depth z, m (0 when unusable).
-    z_m: f32,
-    /// w_i.
-    w: f32,
-    color: [u8; 3],
-    /// [`KIND_STATIC`] … (`KIND_INVALID` when unusable).
-    kind: u8,
-    label: u8,
-}
 
 /// Cached per-pixel rays of one camera: unit direction (camera frame) and |r| for r = (x, y, 1).
 #[derive(Debug, Default)]
@@ -90,10 +77,13 @@ impl Rays {
 
 /// Per-frame constants every block task reads.
 struct Ctx<'a> {
-    samples: &'a [Sample],
-    /// Depth of the pixels of the kind being integrated, 0 elsewhere: the one array every voxel
-    /// reads (1.2 MB at 640×480, so it stays in cache better than the samples).
+    /// Depth of the usable pixels of the kind being integrated, 0 elsewhere: the one per-pixel
+    /// array every voxel reads (1.2 MB at 640×480).
     zbuf: &'a [f32],
+    /// Class per pixel (with semantics only; empty otherwise).
+    labels: &'a [u8],
+    color: Option<ImageView<'a, Rgb8>>,
+    inverse_square: bool,
     rays: &'a [[f32; 4]],
     camera: &'a PinholeCamera,
     width: usize,
@@ -220,21 +210,32 @@ impl Ctx<'_> {
                     if sdf.is_nan() || sdf < -tau || (sdf >= tau && !free_here) {
                         continue;
                     }
-                    let (Some(s), Some(vox)) = (self.samples.get(pix), voxels.get_mut(here)) else { continue };
-                    let mut weight = s.w;
+                    let Some(vox) = voxels.get_mut(here) else { continue };
+                    let mut weight = if self.inverse_square { 1.0 / (z_m * z_m) } else { 1.0 };
                     if self.dropoff && sdf < -self.vs {
                         weight *= (tau + sdf) / (tau - self.vs);
                     }
                     if weight.is_nan() || weight <= 0.0 {
                         continue;
                     }
+                    let near_surface = sdf < tau;
+                    // Colors are fused only near the surface: read the image only there.
+                    let color = if near_surface {
+                        self.color
+                            .as_ref()
+                            .and_then(|c| c.row_bytes(v as u32))
+                            .and_then(|row| row.get(3 * u..3 * u + 3))
+                            .map_or(GRAY, |c| [c[0], c[1], c[2]])
+                    } else {
+                        GRAY
+                    };
                     let m = Measurement {
                         sdf_m: sdf.min(tau),
                         weight,
-                        color: s.color,
-                        near_surface: sdf < tau,
+                        color,
+                        near_surface,
                         free_limit_m,
-                        label: s.label,
+                        label: self.labels.get(pix).copied().unwrap_or(0),
                         stamp_ns: self.stamp_ns,
                     };
                     vox.fuse(&m, self.max_weight);
@@ -272,7 +273,10 @@ struct Task<V> {
 pub struct ProjectiveIntegrator {
     cfg: TsdfConfig,
     rays: Rays,
-    samples: Vec<Sample>,
+    /// Class per pixel (with semantics).
+    labels: Vec<u8>,
+    /// Depth of the time-varying pixels (with semantics).
+    zdyn: Vec<f32>,
     keys: Vec<u64>,
     ll: Vec<i16>,
     zbuf: Vec<f32>,
@@ -285,7 +289,8 @@ impl ProjectiveIntegrator {
         ProjectiveIntegrator {
             cfg,
             rays: Rays::default(),
-            samples: Vec::new(),
+            labels: Vec::new(),
+            zdyn: Vec::new(),
             keys: Vec::new(),
             ll: Vec::new(),
             zbuf: Vec::new(),
@@ -338,8 +343,10 @@ impl ProjectiveIntegrator {
         let m = rm.matrix();
         let t = iso.translation.vector;
         let mut ctx = Ctx {
-            samples: &self.samples,
             zbuf: &self.zbuf,
+            labels: &self.labels,
+            color: frame.color,
+            inverse_square: self.cfg.weight_mode == WeightMode::InverseSquareDepth,
             rays: &self.rays.rays,
             camera: &frame.camera,
             width: frame.camera.width as usize,
@@ -366,15 +373,13 @@ impl ProjectiveIntegrator {
         let (tsdf, semantic, dynamic) = map.layers_mut();
         let semantic = if sem.is_some() { semantic } else { None };
         let free = self.cfg.free_space;
-        band_blocks(&ctx, KIND_STATIC, free == FreeSpace::Carve, self.allocation_stride, &self.cfg, &mut self.keys);
+        band_blocks(&ctx, free == FreeSpace::Carve, self.allocation_stride, &self.cfg, &mut self.keys);
         let (written, voxels) = fuse_blocks(tsdf, semantic, &ctx, KIND_STATIC, free, &self.cfg, &self.keys);
         stats.blocks_touched = written;
         stats.voxels_updated = voxels;
         if stats.pixels_time_varying > 0 {
-            let zdyn: Vec<f32> =
-                self.samples.iter().map(|s| if s.kind == KIND_DYNAMIC { s.z_m } else { 0.0 }).collect();
-            ctx.zbuf = &zdyn;
-            band_blocks(&ctx, KIND_DYNAMIC, false, self.allocation_stride, &self.cfg, &mut self.keys);
+            ctx.zbuf = &self.zdyn;
+            band_blocks(&ctx, false, self.allocation_stride, &self.cfg, &mut self.keys);
             let (_, v) = fuse_blocks(dynamic, None, &ctx, KIND_DYNAMIC, FreeSpace::Band, &self.cfg, &self.keys);
             stats.voxels_updated += v;
         } else {
@@ -384,82 +389,102 @@ impl ProjectiveIntegrator {
         Ok(stats)
     }
 
-    /// Depth, weight, color and class of every pixel, and the static pixels' depths in
-    /// [`Ctx::zbuf`] (rows in parallel, one pass); returns the pixel count per kind.
+    /// The static pixels' depths ([`Ctx::zbuf`]) and, with semantics, each pixel's class and
+    /// the time-varying pixels' depths (rows in parallel, one pass); returns the pixel count per
+    /// kind.
     fn samples(&mut self, frame: &DepthFrame, sem: Option<&Semantics>) -> [usize; 4] {
         let (w, h) = (frame.camera.width, frame.camera.height);
         let (min_z, max_z) = (self.cfg.min_ray_length_m as f32, self.cfg.max_ray_length_m as f32);
-        let inverse_square = self.cfg.weight_mode == WeightMode::InverseSquareDepth;
         let rays = &self.rays.rays;
         let n = w as usize * h as usize;
-        // Every element is written below: resizing keeps last frame's buffers without clearing.
-        self.samples.resize(n, Sample::default());
-        self.zbuf.resize(n, 0.0);
         let row_len = w.max(1) as usize;
-        self.samples
-            .par_chunks_mut(row_len)
-            .zip(self.zbuf.par_chunks_mut(row_len))
-            .enumerate()
-            .map_init(Vec::new, |depth_row, (y, (row, zrow))| {
-                let mut counts = [0usize; 4];
-                let y = y as u32;
-                frame.depth.row_metres(y, depth_row);
-                let color_row = frame.color.as_ref().and_then(|c| c.row_bytes(y));
-                let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
-                for (x, (((s, zb), &z), r)) in
-                    row.iter_mut().zip(zrow.iter_mut()).zip(depth_row.iter()).zip(ray_row).enumerate()
-                {
-                    *s = Sample::default();
-                    *zb = 0.0;
-                    if !(z >= min_z && z <= max_z && r[3].is_finite()) {
-                        counts[usize::from(KIND_INVALID)] += 1;
-                        continue;
-                    }
-                    let color = color_row.and_then(|c| c.get(3 * x..3 * x + 3)).map_or(GRAY, |c| [c[0], c[1], c[2]]);
-                    let (mut kind, mut label) = (KIND_STATIC, 0u8);
-                    if let Some(s) = sem {
-                        let (px, py) = s.pixel(x as u32, y, w, h);
-                        if let Some((l, _)) = s.probs.argmax(px, py) {
-                            label = l.0;
-                            match s.roles.get(usize::from(l.0)).copied().flatten() {
-                                Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
-                                Some(chiro_types::Role::Sky) => kind = KIND_SKY,
-                                _ => {}
-                            }
+        // Every element is written below: resizing keeps last frame's buffers without clearing.
+        self.zbuf.resize(n, 0.0);
+        let m = if sem.is_some() { n } else { 0 };
+        self.labels.resize(m, 0);
+        self.zdyn.resize(m, 0.0);
+        let per_row = |labels: &mut [u8], zdyn: &mut [f32], zrow: &mut [f32], y: usize, depth_row: &mut Vec<f32>| {
+            let mut counts = [0usize; 4];
+            let y = y as u32;
+            frame.depth.row_metres(y, depth_row);
+            let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
+            for (x, ((zb, &z), r)) in zrow.iter_mut().zip(depth_row.iter()).zip(ray_row).enumerate() {
+                *zb = 0.0;
+                if let Some(d) = zdyn.get_mut(x) {
+                    *d = 0.0;
+                }
+                if !(z >= min_z && z <= max_z && r[3].is_finite()) {
+                    counts[usize::from(KIND_INVALID)] += 1;
+                    continue;
+                }
+                let mut kind = KIND_STATIC;
+                if let Some(s) = sem {
+                    let (px, py) = s.pixel(x as u32, y, w, h);
+                    if let Some((l, _)) = s.probs.argmax(px, py) {
+                        if let Some(dst) = labels.get_mut(x) {
+                            *dst = l.0;
+                        }
+                        match s.roles.get(usize::from(l.0)).copied().flatten() {
+                            Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
+                            Some(chiro_types::Role::Sky) => kind = KIND_SKY,
+                            _ => {}
                         }
                     }
-                    if let Some(c) = counts.get_mut(usize::from(kind)) {
-                        *c += 1;
-                    }
-                    if kind == KIND_STATIC {
-                        *zb = z;
-                    }
-                    let wgt = if inverse_square { 1.0 / (z * z) } else { 1.0 };
-                    *s = Sample { z_m: z, w: wgt, color, kind, label };
                 }
-                counts
-            })
-            .reduce(|| [0usize; 4], |a, b| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]])
+                if let Some(c) = counts.get_mut(usize::from(kind)) {
+                    *c += 1;
+                }
+                match kind {
+                    KIND_STATIC => *zb = z,
+                    KIND_DYNAMIC => {
+                        if let Some(d) = zdyn.get_mut(x) {
+                            *d = z;
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            counts
+        };
+        let sum = |a: [usize; 4], b: [usize; 4]| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]];
+        if sem.is_some() {
+            self.zbuf
+                .par_chunks_mut(row_len)
+                .zip(self.labels.par_chunks_mut(row_len))
+                .zip(self.zdyn.par_chunks_mut(row_len))
+                .enumerate()
+                .map_init(Vec::new, |depth_row, (y, ((zrow, labels), zdyn))| {
+                    labels.fill(0);
+                    per_row(labels, zdyn, zrow, y, depth_row)
+                })
+                .reduce(|| [0usize; 4], sum)
+        } else {
+            self.zbuf
+                .par_chunks_mut(row_len)
+                .enumerate()
+                .map_init(Vec::new, |depth_row, (y, zrow)| per_row(&mut [], &mut [], zrow, y, depth_row))
+                .reduce(|| [0usize; 4], sum)
+        }
     }
 }
 
 /// The blocks crossed by the truncation bands `[p − τd, p + τd]` of every `stride`-th pixel (in x
-/// and y) of `kind` (and,
+/// and y) with a depth in [`Ctx::zbuf`] (and,
 /// with `carve`, by the rays from the camera at every [`CARVE_STRIDE`]-th pixel), as sorted,
 /// deduplicated block keys. Rows in parallel; the result does not depend on the thread count.
-fn band_blocks(ctx: &Ctx, kind: u8, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mut Vec<u64>) {
+fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mut Vec<u64>) {
     let inv_block = (1.0 / cfg.block_size_m()) as f32;
     let o = [ctx.origin_w[0] as f32, ctx.origin_w[1] as f32, ctx.origin_w[2] as f32];
     let r = &ctx.rot_cw;
     let tau = ctx.tau;
     let w = ctx.width.max(1);
     let rows: Vec<Vec<u64>> = ctx
-        .samples
+        .zbuf
         .par_chunks(w)
         .zip(ctx.rays.par_chunks(w))
         .enumerate()
         .filter(|(y, _)| y % stride == 0)
-        .map(|(y, (samples, rays))| {
+        .map(|(y, (depths, rays))| {
             let mut keys = Vec::new();
             // The last few keys pushed: neighbouring pixels cross the same one to three blocks.
             let mut recent = [u64::MAX; 4];
@@ -472,8 +497,8 @@ fn band_blocks(ctx: &Ctx, kind: u8, carve: bool, stride: usize, cfg: &TsdfConfig
                     keys.push(k);
                 }
             };
-            for (x, (s, ray)) in samples.iter().zip(rays).enumerate().step_by(stride) {
-                if s.kind != kind {
+            for (x, (&z_m, ray)) in depths.iter().zip(rays).enumerate().step_by(stride) {
+                if z_m.is_nan() || z_m <= 0.0 {
                     continue;
                 }
                 // World direction: camera_from_world transposed.
@@ -482,7 +507,7 @@ fn band_blocks(ctx: &Ctx, kind: u8, carve: bool, stride: usize, cfg: &TsdfConfig
                     r[0][1] * ray[0] + r[1][1] * ray[1] + r[2][1] * ray[2],
                     r[0][2] * ray[0] + r[1][2] * ray[1] + r[2][2] * ray[2],
                 ];
-                let len = s.z_m * ray[3];
+                let len = z_m * ray[3];
                 let back = if carve && x % CARVE_STRIDE == 0 && y % CARVE_STRIDE == 0 { len } else { tau.min(len) };
                 let a = [
                     (o[0] + d[0] * (len - back)) * inv_block,
