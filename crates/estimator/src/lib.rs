@@ -42,6 +42,27 @@
 //! let start = NavState { rotation: so3::exp(&Vector3::zeros()), velocity: Vector3::zeros(), position: Vector3::zeros() };
 //! let end = pim.predict(&start, &ImuBias::default(), &Vector3::new(0.0, 0.0, -9.81));
 //! assert!(end.position.norm() < 1e-12 && (pim.dt_s() - 1.0).abs() < 1e-12);
+//!
+//! // A two-keyframe window: the IMU says "stood still for 1 s", a fix says "1 m east"; the
+//! // solve splits the difference by the sigmas.
+//! use chiro_estimator::window::{InitialPrior, PositionFactor, RobustKernel, SlidingWindow, WindowConfig};
+//! let prior = InitialPrior {
+//!     stamp_s: 0.0,
+//!     nav: start,
+//!     nav_sigmas: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01],
+//!     bias: ImuBias::default(),
+//!     bias_sigmas: [0.1, 0.1, 0.1, 0.01, 0.01, 0.01],
+//!     yaw_rad: 0.0,
+//!     yaw_sigma: 1.0,
+//! };
+//! let mut window = SlidingWindow::new(WindowConfig::default(), &prior).unwrap();
+//! let k = window.add_keyframe(1.0, pim, None).unwrap();
+//! let nav = window.keyframes()[k].nav;
+//! let fix = PositionFactor::new(nav, Vector3::new(1.0, 0.0, 0.0), Vector3::repeat(1.0), Vector3::zeros(), RobustKernel::None);
+//! window.add_factor(Box::new(fix.unwrap()));
+//! window.solve().unwrap();
+//! let (_, est, _) = window.latest().unwrap();
+//! assert!(est.position.x > 0.0 && est.position.x < 0.1, "{}", est.position.x);
 //! ```
 #![warn(missing_docs)]
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
