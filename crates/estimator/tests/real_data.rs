@@ -211,6 +211,166 @@ mod ublox_walk {
             assert!(h < h_bound && d < d_bound, "{h} {d}");
         }
     }
+
+    /// Tightly coupled IMU + GNSS on the walk: pseudorange and Doppler factors per satellite
+    /// (1 Hz keyframes, GPS + Galileo clocks), the IMU between them; against the RTK track, next
+    /// to SPP on the same epochs. ψ (IMU heading against ENU) is found by trying 8 starts.
+    #[test]
+    fn imu_gnss_window_on_the_walk_against_rtk() {
+        use chiro_estimator::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+        use chiro_estimator::window::gnss_input::{GnssInputConfig, measurements_from_epoch};
+        use chiro_estimator::window::{GnssGeometry, InitialPrior, SlidingWindow, WindowConfig};
+        use chiro_types::geo::EnuFrame;
+        let Some(dir) = data_dir("gnss-imu-ublox-walk") else { return };
+        let log = ubx::read_file(&dir.join("gnss_1730.ubx")).unwrap();
+        let mut store = EphemerisStore::new();
+        for e in &log.ephemerides {
+            store.insert(*e);
+        }
+        store.klobuchar = log.klobuchar.or(Some(chiro_estimator::gnss::models::FALLBACK_KLOBUCHAR));
+        let undulation_m = log.pvt[0].height_msl_m - log.pvt[0].height_m;
+        let rtk = rtk_track(&dir, undulation_m);
+        // IMU: GPST since 1970 without leap seconds; accel in g, gyro in rad/s.
+        let text = std::fs::read_to_string(dir.join("imu_1730_sf.csv")).unwrap();
+        let imu: Vec<(f64, Vector3<f64>, Vector3<f64>)> = text
+            .lines()
+            .filter_map(|l| {
+                let v: Vec<f64> = l.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                (v.len() >= 7).then(|| {
+                    (v[0] - 315_964_800.0, Vector3::new(v[1], v[2], v[3]) * 9.80665, Vector3::new(v[4], v[5], v[6]))
+                })
+            })
+            .collect();
+        let spp_config = SppConfig { cn0_mask_dbhz: 25.0, ..SppConfig::default() };
+        let epochs: Vec<_> = log.epochs.iter().step_by(4).filter(|e| e.time.is_some()).cloned().collect();
+        let spp = chiro_estimator::gnss::solve_all(&epochs, &store, &spp_config);
+        let Some(first_fix) = spp.iter().find_map(|s| s.as_ref().ok()) else { panic!("no SPP fix") };
+        let anchor = EnuFrame::new(Geodetic::from_ecef(&first_fix.position_ecef).unwrap());
+        let geometry = GnssGeometry { anchor, lever_arm_body_m: Vector3::zeros() };
+        let input = GnssInputConfig {
+            cn0_mask_dbhz: 25.0,
+            pseudorange_sigma_m: 3.0,
+            range_rate_sigma_mps: 0.2,
+            ..GnssInputConfig::default()
+        };
+        let t_start = epochs[0].time.unwrap().secs_since_epoch();
+        // Roll and pitch from the first 0.5 s of specific force; the odometry yaw is the IMU's.
+        let f0: Vector3<f64> =
+            imu.iter().filter(|(t, ..)| *t < t_start + 0.5).map(|(_, a, _)| *a).sum::<Vector3<f64>>()
+                / imu.iter().filter(|(t, ..)| *t < t_start + 0.5).count().max(1) as f64;
+        let tilt =
+            nalgebra::Rotation3::rotation_between(&f0, &Vector3::z()).unwrap_or_else(nalgebra::Rotation3::identity);
+        let noise = ImuNoise {
+            accel_sigma: 0.05,
+            gyro_sigma: 2e-3,
+            integration_sigma: 0.0,
+            accel_bias_sigma: 2e-3,
+            gyro_bias_sigma: 2e-4,
+        };
+        let run = |psi0: f64, n: usize| -> (Vec<(f64, Vector3<f64>)>, f64) {
+            let config = WindowConfig {
+                imu_noise: noise,
+                clock_bias_q: 10.0,
+                clock_drift_q: 1.0,
+                max_iterations: 15,
+                relative_tolerance: 1e-6,
+                ..WindowConfig::default()
+            };
+            let prior = InitialPrior {
+                stamp_s: t_start,
+                nav: NavState { rotation: tilt, velocity: Vector3::zeros(), position: Vector3::zeros() },
+                nav_sigmas: [0.05, 0.05, 0.01, 1.0, 1.0, 1.0, 20.0, 20.0, 20.0],
+                bias: ImuBias::default(),
+                bias_sigmas: [0.2, 0.2, 0.2, 0.01, 0.01, 0.01],
+                yaw_rad: psi0,
+                yaw_sigma: 3.0,
+            };
+            let mut w = SlidingWindow::new(config, &prior).unwrap();
+            w.set_geometry(geometry);
+            let mut out = Vec::new();
+            let mut j = imu.partition_point(|(t, ..)| *t < t_start);
+            for (k, epoch) in epochs.iter().take(n).enumerate() {
+                let t = epoch.time.unwrap().secs_since_epoch();
+                let idx = if k == 0 {
+                    0
+                } else {
+                    let (t_prev, _, bias) = w.latest().unwrap();
+                    let mut pim = Preintegrated::new(noise, bias);
+                    let mut last = t_prev;
+                    while let Some((ti, a, g)) = imu.get(j) {
+                        if *ti > t {
+                            break;
+                        }
+                        if *ti > last {
+                            let _ = pim.integrate(a, g, ti - last);
+                            last = *ti;
+                        }
+                        j += 1;
+                    }
+                    if t > last
+                        && let Some((_, a, g)) = imu.get(j.saturating_sub(1))
+                    {
+                        let _ = pim.integrate(a, g, t - last);
+                    }
+                    w.add_keyframe(t, pim, None).unwrap()
+                };
+                let (_, p, _) = w.latest().unwrap();
+                let approx = geometry.antenna_ecef(&p, w.yaw());
+                let (m, _) = measurements_from_epoch(epoch, &store, &approx, &input);
+                w.add_gnss(idx, &m).unwrap();
+                w.solve().unwrap();
+                while let Some((kf, p, _)) = w.marginalize_if_full().unwrap() {
+                    out.push((kf.stamp_s, geometry.antenna_ecef(&p, w.yaw())));
+                }
+            }
+            let cost = w.graph.cost().unwrap();
+            for i in 0..w.keyframes().len() {
+                let (p, _) = w.nav(i).unwrap();
+                out.push((w.keyframes()[i].stamp_s, geometry.antenna_ecef(&p, w.yaw())));
+            }
+            (out, cost)
+        };
+        let starts: Vec<f64> = (0..8).map(|k| k as f64 * std::f64::consts::FRAC_PI_4 - std::f64::consts::PI).collect();
+        let best = starts.iter().map(|psi| (*psi, run(*psi, 40).1)).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+        let (track, _) = run(best.0, epochs.len());
+        let stats = |fixes: &[(f64, Vector3<f64>)]| {
+            let mut errors = Vec::new();
+            for (t, x) in fixes {
+                let Some((_, truth, _)) = rtk.iter().find(|(tr, ..)| (tr - t).abs() < 0.02) else { continue };
+                let frame = EnuFrame::new(Geodetic::from_ecef(truth).unwrap());
+                errors.push((*t, frame.to_enu(x)));
+            }
+            let n = errors.len() as f64;
+            let mean = errors.iter().map(|(_, e)| *e).sum::<Vector3<f64>>() / n;
+            let h = (errors.iter().map(|(_, e)| e.xy().norm_squared()).sum::<f64>() / n).sqrt();
+            let d = (errors.iter().map(|(_, e)| e.norm_squared()).sum::<f64>() / n).sqrt();
+            let hd = (errors.iter().map(|(_, e)| (e - mean).xy().norm_squared()).sum::<f64>() / n).sqrt();
+            (errors.len(), h, d, hd, mean)
+        };
+        let spp_fixes: Vec<(f64, Vector3<f64>)> =
+            spp.iter().filter_map(|s| s.as_ref().ok()).map(|s| (s.time.secs_since_epoch(), s.position_ecef)).collect();
+        // The same epochs for both: those the window estimated and SPP solved.
+        let common: Vec<(f64, Vector3<f64>)> =
+            track.iter().filter(|(t, _)| spp_fixes.iter().any(|(ts, _)| (ts - t).abs() < 1e-3)).copied().collect();
+        let spp_common: Vec<(f64, Vector3<f64>)> =
+            spp_fixes.iter().filter(|(t, _)| common.iter().any(|(tc, _)| (tc - t).abs() < 1e-3)).copied().collect();
+        let (nw, hw, dw, hdw, mw) = stats(&common);
+        let (ns, hs, ds, hds, ms) = stats(&spp_common);
+        eprintln!(
+            "walk, psi start {:.2} rad: window {nw} epochs: horizontal RMS {hw:.2} m, 3-D {dw:.2} m, horizontal about the mean {hdw:.2} m, mean ENU {:.2?}",
+            best.0,
+            mw.as_slice()
+        );
+        eprintln!(
+            "walk SPP same epochs {ns}: horizontal RMS {hs:.2} m, 3-D {ds:.2} m, horizontal about the mean {hds:.2} m, mean ENU {:.2?}",
+            ms.as_slice()
+        );
+        assert!(nw > 100 && nw == ns);
+        // The reference's constant offset (see the SPP test) dominates both absolute RMS; about
+        // the mean the window halves SPP's error.
+        assert!(hdw < 0.7 * hds, "window {hdw} m vs SPP {hds} m about the mean");
+        assert!(dw < ds && hw < hs + 0.1, "window {hw} / {dw} m vs SPP {hs} / {ds} m");
+    }
 }
 
 /// GTSAM's IMUKittiExampleGPS on the same files: 469 states, 3-D RMS 0.77 m against the GPS
