@@ -1,6 +1,8 @@
-//! chiro-hsg hot paths: the builder on the synthetic two-story building (full rebuild,
-//! incremental update), graph build / query / discard at realistic sizes against a simple
-//! baseline (vertices and edges in flat vectors, every lookup a scan).
+//! chiro-hsg hot paths: the builder on chiro-sim's two-story office fused from a flight (one map
+//! update = one integrated frame: incremental update against a full rebuild of the same map) and
+//! on the synthetic two-story building, graph build / query / discard at realistic sizes against
+//! a simple baseline (vertices and edges in flat vectors, every lookup a scan), and the memory
+//! per vertex (printed).
 // A bench is a test harness: a failed setup should stop it loudly.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
@@ -92,6 +94,138 @@ fn scene(n: u32) -> (SceneGraph, FlatGraph) {
     (g, f)
 }
 
+/// The office flight of `crates/hsg/tests/sim_building.rs` (96 × 72 px at 2 Hz, 0.1 m voxels,
+/// true poses and labels): the map after `frames - STEPS` frames with the builder run on it every
+/// 10 frames, then `STEPS` more single-frame map updates, each with its ESDF near the camera.
+struct OfficeFlight {
+    builder: Builder,
+    graph: SceneGraph,
+    maps: Vec<(chiro_tsdf::VolumetricMap, chiro_tsdf::Esdf, Stamp)>,
+}
+
+const STEPS: usize = 4;
+
+fn office_flight() -> OfficeFlight {
+    use chiro_hsg::volume::TsdfVolume;
+    use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, TsdfConfig, VolumetricMap};
+    let cfg = chiro_sim::SimConfig {
+        scenario: chiro_sim::Scenario::TwoStoryOffice,
+        width: 96,
+        height: 72,
+        camera_rate_hz: 2.0,
+        noise_free: true,
+        duration_s: 120.0,
+        ..chiro_sim::SimConfig::default()
+    };
+    let sim = chiro_sim::Simulation::new(cfg).expect("sim");
+    let label_map = sim.label_map();
+    let classes = label_map.len();
+    let tsdf_cfg = TsdfConfig { voxel_size_m: 0.1, truncation_m: 0.3, ..TsdfConfig::default() };
+    let mut map = VolumetricMap::with_semantics(tsdf_cfg.clone(), label_map).expect("map");
+    let mut integrator = MergedIntegrator::new(tsdf_cfg);
+    let mut esdf = Esdf::new(EsdfConfig::default(), 0.1);
+    let mut graph = SceneGraph::new();
+    let mut builder = Builder::new(BuilderConfig::default()).expect("config");
+    let n = sim.counts().1 as usize;
+    let mut maps = Vec::new();
+    let mut probs = Vec::new();
+    for i in 0..n {
+        let frame = sim.render_frame(i as u64);
+        let plane = frame.labels.len();
+        probs.clear();
+        probs.resize(classes * plane, 0.01 / classes as f32);
+        for (px, &label) in frame.labels.iter().enumerate() {
+            if let Some(p) = probs.get_mut(usize::from(label) * plane + px) {
+                *p = 0.99;
+            }
+        }
+        let depth_bytes = frame.depth_mm_bytes();
+        let df = DepthFrame {
+            depth: Depth::Mm(frame.depth_view(&depth_bytes).expect("depth")),
+            color: None,
+            camera: *sim.camera(),
+            world_from_camera: chiro_types::Transform::new(frame.world_from_camera),
+            stamp: frame.stamp,
+        };
+        let pv = chiro_types::ProbabilityView::new(classes, frame.width, frame.height, &probs).expect("probs");
+        integrator.integrate(&mut map, &df, Some(&pv)).expect("integrate");
+        esdf.update(map.tsdf(), &Point3::from(frame.world_from_camera.translation.vector), 6.0);
+        if i + STEPS < n {
+            if (i + 1) % 10 == 0 || i + STEPS + 1 == n {
+                builder.update(&mut graph, &TsdfVolume::new(&map, &esdf), frame.stamp).expect("update");
+                graph.drain_changes();
+            }
+        } else {
+            maps.push((map.clone(), esdf.clone(), frame.stamp));
+        }
+    }
+    OfficeFlight { builder, graph, maps }
+}
+
+fn builder_office(c: &mut Criterion) {
+    use chiro_hsg::volume::TsdfVolume;
+    let flight = office_flight();
+    let mut group = c.benchmark_group("hsg_builder_office_flight");
+    group.sample_size(20);
+    let mut k = 0usize;
+    group.bench_function("incremental_update_one_frame", |b| {
+        b.iter_batched(
+            || {
+                k = (k + 1) % STEPS;
+                (flight.builder.clone(), flight.graph.clone(), k)
+            },
+            |(mut bl, mut g, k)| {
+                let (map, esdf, t) = &flight.maps[k];
+                black_box(bl.update(&mut g, &TsdfVolume::new(map, esdf), *t).expect("update"))
+            },
+            criterion::BatchSize::LargeInput,
+        )
+    });
+    let (map, esdf, t) = flight.maps.last().expect("maps");
+    group.bench_function("full_rebuild", |b| {
+        b.iter(|| {
+            let mut g = SceneGraph::new();
+            let mut bl = Builder::new(BuilderConfig::default()).expect("config");
+            black_box(bl.update(&mut g, &TsdfVolume::new(map, esdf), *t).expect("update"))
+        })
+    });
+    let mut g = flight.graph.clone();
+    let mut bl = flight.builder.clone();
+    bl.update(&mut g, &TsdfVolume::new(map, esdf), *t).expect("update");
+    let vol = TsdfVolume::new(map, esdf);
+    group
+        .bench_function("update_unchanged_map", |b| b.iter(|| black_box(bl.update(&mut g, &vol, *t).expect("update"))));
+    group.finish();
+    let n = g.num_vertices().max(1);
+    let heap: usize = g
+        .vertices()
+        .map(|v| {
+            let c = v.attributes.common();
+            c.name.capacity()
+                + c.class.capacity()
+                + c.mesh_blocks.len() * std::mem::size_of::<chiro_tsdf::BlockIndex>()
+                + (v.parents().len() + v.children().len() + v.siblings().len()) * std::mem::size_of::<NodeId>()
+                + v.attributes.track().map_or(0, |t| std::mem::size_of_val(t.samples()))
+        })
+        .sum();
+    println!(
+        "office graph: {} vertices, {} edges; size_of Vertex {} B, Edge {} B; heap per vertex ~{} B \
+         (names, classes, mesh-block sets, adjacency, tracks; B-tree node overhead not counted)",
+        g.num_vertices(),
+        g.num_edges(),
+        std::mem::size_of::<chiro_hsg::Vertex>(),
+        std::mem::size_of::<Edge>(),
+        heap / n
+    );
+    let pts: Vec<Point3<f64>> = g.vertices().map(|v| v.attributes.common().position).take(200).collect();
+    let mut q = c.benchmark_group("hsg_query_office");
+    q.bench_function("room_of_point_x200_bbox", |b| b.iter(|| pts.iter().filter_map(|p| g.room_of_point(p)).count()));
+    q.bench_function("room_containing_x200_cells", |b| {
+        b.iter(|| pts.iter().filter_map(|p| bl.room_containing(p)).count())
+    });
+    q.finish();
+}
+
 fn builder(c: &mut Criterion) {
     let mut group = c.benchmark_group("hsg_builder_two_story");
     let vol = synthetic::two_story_building();
@@ -171,5 +305,5 @@ fn graph(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, builder, graph);
+criterion_group!(benches, builder_office, builder, graph);
 criterion_main!(benches);

@@ -17,7 +17,7 @@ pub enum FormatArg {
     Chiro,
     /// Spark-DSG JSON (Hydra).
     SparkDsg,
-    /// Matterport3D `.house` (input only).
+    /// Matterport3D `.house` (import only: chiro does not write `.house`).
     Mp3dHouse,
 }
 
@@ -33,8 +33,8 @@ impl From<FormatArg> for Format {
 
 #[derive(Debug, Subcommand)]
 pub enum HsgTool {
-    /// Convert a scene graph: chiro JSON, Spark-DSG JSON, Matterport3D .house (by extension
-    /// and content).
+    /// Convert a scene graph: reads chiro JSON, Spark-DSG JSON or Matterport3D .house (by
+    /// content, then extension); writes chiro JSON or Spark-DSG JSON (.house is import only).
     Convert {
         /// Input file.
         input: PathBuf,
@@ -44,7 +44,8 @@ pub enum HsgTool {
         /// Input format (default: from the content, then the extension).
         #[arg(long, value_enum)]
         from: Option<FormatArg>,
-        /// Output format (default: from the extension).
+        /// Output format (default: from the extension): chiro or spark-dsg; mp3d-house is refused
+        /// (import only).
         #[arg(long, value_enum)]
         to: Option<FormatArg>,
     },

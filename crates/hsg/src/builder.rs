@@ -5,15 +5,22 @@
 //! One [`Builder::update`] re-derives the layers from the volume and reconciles them with what
 //! it built before, so ids persist and the graph's change set holds only what really changed:
 //!
-//! 1. **Stories** from the heights of floor surfaces: a histogram of floor-voxel heights, peaks
-//!    of at least `min_floor_area_m2`, neighbouring peaks merged; a story spans from its floor
-//!    to the next story's floor. Matched to earlier stories by floor height.
+//! 1. **Stories** from the heights of floor surfaces: a histogram of floor-voxel heights,
+//!    neighbouring levels merged, surfaces of at least `min_floor_area_m2` (or of at least
+//!    `min_slab_floor_area_m2` when a ceiling of `min_floor_area_m2` lies under them within
+//!    `max_slab_m`: a camera looking ahead sees the ceiling below an upper story far better
+//!    than its floor); a story spans from its floor to the next story's floor. Matched to
+//!    earlier stories by floor height.
 //! 2. **Rooms** per story from free space (as Hydra does from its places): over the height band
 //!    `band_*_m` above the floor each (x, y) cell takes the largest ESDF value of its column;
 //!    cells of at least `room_clearance_m` are seeds, and 4-connected seed components (a door
 //!    narrower than twice the clearance separates them) are grown over the remaining free cells
-//!    breadth-first. Rooms whose grown cells touch are `connected`. Elongated rooms are
-//!    corridors. Matched to earlier rooms by cell overlap.
+//!    breadth-first; grown regions sharing a boundary of at least `room_merge_contact_m` (no
+//!    wall between them: seeds split by furniture) merge. Rooms whose grown cells touch are
+//!    `connected`. Elongated rooms are corridors. Matched to earlier rooms by cell overlap.
+//!    **Staircases**: stair voxels clustered across step gaps; a cluster climbing from one
+//!    story's floor to the next is a [`RoomKind::Stairs`] room (child of the lower story)
+//!    `connected` to the rooms of both stories around its footprint.
 //! 3. **Constructions**: each wall / door / window voxel takes the rooms found within
 //!    `wall_reach_m` along ±x and ±y in its story; voxels with the same role and room set form
 //!    one construction, whose parents are those rooms (a wall connects to the rooms it
@@ -25,8 +32,16 @@
 //!    earlier entities by voxel overlap (the largest overlap keeps the id: a split gives the
 //!    smaller part a new id, a merge keeps one id and removes the other), else by centroid
 //!    distance; parent = the room under the centroid. "on" edges where one rests on another.
-//! 5. **Persons, animals, agents** from the time-varying layer: clusters tracked by nearest
-//!    centroid; each match appends a track sample; parent = the room they are in now.
+//! 5. **Persons, animals, agents** from the time-varying layer (voxels seen within
+//!    `dynamic_window_s` of the update): clusters tracked by nearest centroid within
+//!    `track_match_m` + `max_speed_mps` × the time since the track's last sample; each match
+//!    appends a track sample; parent = the room they are in now.
+//!
+//! Incremental in part: occupied voxels are cached per TSDF block and re-read only where the
+//! block's generation moved ([`SemanticVolume::block_generations`]); free space is read per ESDF
+//! block ([`SemanticVolume::free_voxels_in_band`]); when the volume's
+//! [`SemanticVolume::static_change_stamp`] has not moved, steps 1–4 are skipped. Steps 1–4
+//! still run over the whole map whenever anything static changed.
 //!
 //! Every vertex owns the mesh blocks of its voxels, so that discarding the persons discards
 //! their meshes. The building vertex `B0` is the root.

@@ -20,15 +20,22 @@
 //!   vertices ([`SceneGraph::room_path`]), "what is on" a vertex, vertices in a radius, and
 //!   discarding time-varying vertices with the mesh blocks they own
 //!   ([`SceneGraph::discard_time_varying`], paper Figs. 14–15).
-//! - The builder ([`Builder`]): stories from floor heights, rooms from ESDF free space per
-//!   story (doors separate them), constructions keyed by the rooms they bound (slabs joining the
-//!   rooms of two stories, walls the rooms they separate), entities as tracked clusters of
-//!   object voxels, persons/animals/agents with tracks from the time-varying layer; ids stable
-//!   across updates, only real changes in the change set. It reads the small
-//!   [`volume::SemanticVolume`] trait, implemented here by [`volume::DenseVolume`] (synthetic
-//!   worlds: [`synthetic`]) and by [`volume::TsdfVolume`] over chiro-tsdf's `VolumetricMap`
-//!   and `Esdf` (tested on an integrated frame; the full builder is tested on the synthetic
-//!   two-story world, not yet on a fused simulator flight).
+//! - The builder ([`Builder`]): stories from floor heights (a thin upper floor counts when the
+//!   ceiling under its slab is seen), rooms from ESDF free space per story (doors separate
+//!   them; regions sharing more than two door widths merge), staircases from stair voxels as
+//!   [`RoomKind::Stairs`] rooms connected to the rooms of both stories, constructions keyed by
+//!   the rooms they bound (slabs joining the rooms of two stories, walls the rooms they
+//!   separate), entities as tracked clusters of object voxels, persons/animals/agents with
+//!   tracks from the time-varying layer; ids stable across updates, only real changes in the
+//!   change set. It reads the small [`volume::SemanticVolume`] trait, implemented here by
+//!   [`volume::DenseVolume`] (synthetic worlds: [`synthetic`]) and by [`volume::TsdfVolume`]
+//!   over chiro-tsdf's `VolumetricMap` and `Esdf`. Incremental in part: occupied voxels are
+//!   re-read only from TSDF blocks whose generation moved, and an unchanged static map only
+//!   re-tracks the time-varying layer; rooms, constructions and entities are still re-derived
+//!   from the whole map on every change. Tested on the synthetic two-story world and on a
+//!   fused chiro-sim flight through the two-story office (`tests/sim_building.rs`).
+//! - Not built: `.house` export (import only); splitting a corridor from a hall it opens into
+//!   over its full width (free space alone makes them one room).
 //!
 //! ```
 //! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};
