@@ -51,6 +51,12 @@ fn main() -> ExitCode {
     match run_dir(&dir, &config) {
         Ok(r) => {
             let secs = t0.elapsed().as_secs_f64();
+            for w in r.skipped_lines.iter().take(10) {
+                eprintln!("warning: {w}");
+            }
+            if r.skipped_lines.len() > 10 {
+                eprintln!("warning: {} lines skipped in all", r.skipped_lines.len());
+            }
             // A closed pipe (`| head`) ends the output quietly.
             let mut out = std::io::stdout().lock();
             if print_errors {

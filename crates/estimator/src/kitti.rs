@@ -65,9 +65,12 @@ pub enum KittiError {
     TooLittle(String),
 }
 
-fn read_rows(path: &Path, sep: &[char], width: usize) -> Result<Vec<Vec<f64>>, KittiError> {
+/// Rows of numbers; a line that does not parse, is short or holds a non-finite number is
+/// skipped with a warning naming the file and line.
+fn read_rows(path: &Path, sep: &[char], width: usize) -> Result<(Vec<Vec<f64>>, Vec<String>), KittiError> {
     let text = std::fs::read_to_string(path).map_err(|source| KittiError::Io { path: path.to_path_buf(), source })?;
     let mut rows = Vec::new();
+    let mut skipped = Vec::new();
     for (i, line) in text.lines().enumerate().skip(1) {
         let line = line.trim();
         if line.is_empty() {
@@ -75,19 +78,24 @@ fn read_rows(path: &Path, sep: &[char], width: usize) -> Result<Vec<Vec<f64>>, K
         }
         let v: Result<Vec<f64>, _> =
             line.split(sep).filter(|s| !s.is_empty()).map(|s| s.trim().parse::<f64>()).collect();
-        let parse = |what: String| KittiError::Parse { path: path.to_path_buf(), line: i + 1, what };
-        let v = v.map_err(|e| parse(format!("{e}")))?;
-        if v.len() < width || v.iter().any(|x| !x.is_finite()) {
-            return Err(parse(format!("expected {width} finite numbers, got {}", v.len())));
+        match v {
+            Ok(v) if v.len() >= width && v.iter().all(|x| x.is_finite()) => rows.push(v),
+            Ok(v) => skipped.push(format!(
+                "{}:{}: expected {width} finite numbers, got {} (skipped)",
+                path.display(),
+                i + 1,
+                v.len()
+            )),
+            Err(e) => skipped.push(format!("{}:{}: {e} (skipped)", path.display(), i + 1)),
         }
-        rows.push(v);
     }
-    Ok(rows)
+    Ok((rows, skipped))
 }
 
-/// Reads `KittiEquivBiasedImu.txt`.
-pub fn read_imu(path: &Path) -> Result<Vec<ImuRow>, KittiError> {
-    Ok(read_rows(path, &[' ', '\t'], 8)?
+/// Reads `KittiEquivBiasedImu.txt`: the rows, and a warning per skipped line.
+pub fn read_imu(path: &Path) -> Result<(Vec<ImuRow>, Vec<String>), KittiError> {
+    let (rows, skipped) = read_rows(path, &[' ', '\t'], 8)?;
+    let rows = rows
         .into_iter()
         .map(|v| ImuRow {
             time_s: v[0],
@@ -95,21 +103,34 @@ pub fn read_imu(path: &Path) -> Result<Vec<ImuRow>, KittiError> {
             accel: Vector3::new(v[2], v[3], v[4]),
             gyro: Vector3::new(v[5], v[6], v[7]),
         })
-        .collect())
+        .collect();
+    Ok((rows, skipped))
 }
 
-/// Reads `KittiGps_converted.txt`.
-pub fn read_gps(path: &Path) -> Result<Vec<GpsRow>, KittiError> {
-    Ok(read_rows(path, &[','], 4)?
-        .into_iter()
-        .map(|v| GpsRow { time_s: v[0], position: Vector3::new(v[1], v[2], v[3]) })
-        .collect())
+/// Reads `KittiGps_converted.txt`: the fixes in increasing time (a fix not after the one before
+/// is skipped), and a warning per skipped line.
+pub fn read_gps(path: &Path) -> Result<(Vec<GpsRow>, Vec<String>), KittiError> {
+    let (rows, mut skipped) = read_rows(path, &[','], 4)?;
+    let mut out: Vec<GpsRow> = Vec::with_capacity(rows.len());
+    for v in rows {
+        let row = GpsRow { time_s: v[0], position: Vector3::new(v[1], v[2], v[3]) };
+        match out.last() {
+            Some(prev) if row.time_s <= prev.time_s => skipped.push(format!(
+                "{}: fix at {} s is not after {} s (skipped)",
+                path.display(),
+                row.time_s,
+                prev.time_s
+            )),
+            _ => out.push(row),
+        }
+    }
+    Ok((out, skipped))
 }
 
 /// Reads the noise sigmas of `KittiEquivBiasedImu_metadata.txt`: (accel, gyro, integration,
 /// accel bias, gyro bias, average dt).
 pub fn read_metadata(path: &Path) -> Result<[f64; 6], KittiError> {
-    let rows = read_rows(path, &[' ', '\t'], 12)?;
+    let (rows, _) = read_rows(path, &[' ', '\t'], 12)?;
     let v = rows.first().ok_or_else(|| KittiError::TooLittle(format!("{}: no values", path.display())))?;
     Ok([v[6], v[7], v[8], v[9], v[10], v[11]])
 }
@@ -163,6 +184,8 @@ pub struct KittiResult {
     pub errors_m: Vec<f64>,
     /// GPS factors used.
     pub gps_factors: usize,
+    /// Input lines skipped, with file, line and why.
+    pub skipped_lines: Vec<String>,
 }
 
 /// Runs the example on rows already read. `noise` as from the metadata (bias sigmas per
@@ -217,6 +240,12 @@ pub fn run(
     let mut solving = false;
     for i in (first + 1)..n_gps {
         let (t_prev, t) = (gps[i - 1].time_s, gps[i].time_s);
+        if t <= t_prev {
+            return Err(KittiError::TooLittle(format!(
+                "GPS fix {i} at {t} s is not after fix {} at {t_prev} s",
+                i - 1
+            )));
+        }
         let (_, _, bias) = w.latest().ok_or_else(|| KittiError::TooLittle("empty window".into()))?;
         let mut pim = Preintegrated::new(*noise, bias);
         let before = pim.num_samples();
@@ -234,6 +263,9 @@ pub fn run(
         samples_so_far += in_interval;
         let count = if config.cumulative_bias_sigma { samples_so_far } else { in_interval } as f64;
         let walk = (count.max(1.0).sqrt() * noise.accel_bias_sigma, count.max(1.0).sqrt() * noise.gyro_bias_sigma);
+        if pim.num_samples() == 0 {
+            return Err(KittiError::TooLittle(format!("no IMU samples between {t_prev} s and {t} s")));
+        }
         let idx = w.add_keyframe_with_bias_walk(t, pim, None, Some(walk))?;
         if i % config.gps_skip == 0 {
             let nav = w.keyframes()[idx].nav;
@@ -272,7 +304,7 @@ pub fn run(
         max_error_m = max_error_m.max(e);
     }
     let rms_m = (sum / states.len().max(1) as f64).sqrt();
-    Ok(KittiResult { states, rms_m, max_error_m, errors_m, gps_factors })
+    Ok(KittiResult { states, rms_m, max_error_m, errors_m, gps_factors, skipped_lines: Vec::new() })
 }
 
 /// SPP-free coarse start (GVINS-style, from the fixes the factors use): heading and speed from
@@ -301,8 +333,9 @@ fn coarse_initialization(w: &mut SlidingWindow, gps: &[GpsRow], first: usize, sk
 
 /// Reads the three files from `dir` and runs.
 pub fn run_dir(dir: &Path, config: &KittiConfig) -> Result<KittiResult, KittiError> {
-    let imu = read_imu(&dir.join("KittiEquivBiasedImu.txt"))?;
-    let gps = read_gps(&dir.join("KittiGps_converted.txt"))?;
+    let (imu, mut skipped) = read_imu(&dir.join("KittiEquivBiasedImu.txt"))?;
+    let (gps, skipped_gps) = read_gps(&dir.join("KittiGps_converted.txt"))?;
+    skipped.extend(skipped_gps);
     let [accel, gyro, integration, accel_bias, gyro_bias, avg_dt] =
         read_metadata(&dir.join("KittiEquivBiasedImu_metadata.txt"))?;
     let noise = ImuNoise {
@@ -320,5 +353,31 @@ pub fn run_dir(dir: &Path, config: &KittiConfig) -> Result<KittiResult, KittiErr
     if avg_dt.is_nan() || avg_dt <= 0.0 {
         return Err(KittiError::TooLittle(format!("average dt {avg_dt}")));
     }
-    run(&imu, &gps, &noise, avg_dt, config)
+    let mut r = run(&imu, &gps, &noise, avg_dt, config)?;
+    r.skipped_lines = skipped;
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_lines_are_skipped_and_named() {
+        let dir = std::env::temp_dir().join(format!("chiro-kitti-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let gps = dir.join("gps.txt");
+        std::fs::write(&gps, "Time,X,Y,Z\n1,0,0,0\n2,1,NaN,0\n3,2,0\n2.5,1,1,1\n4,3,0,0\nfoo,1,2,3\n0.5,0,0,0\n")
+            .unwrap();
+        let (rows, skipped) = read_gps(&gps).unwrap();
+        assert_eq!(rows.iter().map(|r| r.time_s).collect::<Vec<_>>(), vec![1.0, 2.5, 4.0]);
+        assert_eq!(skipped.len(), 4, "{skipped:?}");
+        assert!(skipped.iter().any(|s| s.contains("gps.txt:3:")));
+        let imu = dir.join("imu.txt");
+        std::fs::write(&imu, "Time dt ax ay az gx gy gz\n0 0.01 0 0 9.8 0 0 0\n0.01 0.01 0 0 9.8 0 0\n").unwrap();
+        let (rows, skipped) = read_imu(&imu).unwrap();
+        assert_eq!((rows.len(), skipped.len()), (1, 1));
+        assert!(matches!(read_imu(&dir.join("missing.txt")), Err(KittiError::Io { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
