@@ -2,6 +2,11 @@
 //! channel, 64 KiB to 8 MiB (the 640×480 RGB frame is 921,600 B). Each iteration loans and
 //! fills the frame outside the timed span (the producer writes it once either way), then
 //! times send → receive → read the last byte; the baseline times clone → send → recv → read.
+//!
+//! MCAP throughput on the shared files (`../shared/data/mcap`, or `CHIRO_DATA_DIR`): reading
+//! (the scan behind `chiro info`, in memory; MB/s of file bytes), and writing their messages
+//! into a zstd-chunked log (MB/s of payload bytes). `scripts/mcap_python_throughput.py` times
+//! the Python `mcap` reader and writer on the same files for the comparison.
 
 #![allow(clippy::expect_used)] // a bench that cannot set up has nothing to measure
 
@@ -50,5 +55,49 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+fn data_dir() -> Option<std::path::PathBuf> {
+    let dir = std::env::var_os("CHIRO_DATA_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    dir.is_dir().then_some(dir)
+}
+
+fn bench_mcap(c: &mut Criterion) {
+    use chiro_runtime::log;
+    let Some(dir) = data_dir() else {
+        eprintln!("SKIP runtime/mcap: no ../shared/data (set CHIRO_DATA_DIR)");
+        return;
+    };
+    let mut g = c.benchmark_group("runtime/mcap");
+    let tmp = tempfile::tempdir().expect("tempdir");
+    for name in ["uncompressed.mcap", "compressed.mcap", "nav2_turtlebot.mcap"] {
+        let path = dir.join("mcap").join(name);
+        let buf = std::fs::read(&path).expect("shared MCAP file");
+        g.throughput(Throughput::Bytes(buf.len() as u64));
+        g.bench_with_input(BenchmarkId::new("read_scan", name), &buf, |b, buf| {
+            b.iter(|| black_box(log::summarize_bytes(buf, &path).message_count))
+        });
+        let msgs = log::read_messages(&path).expect("readable");
+        let payload: u64 = msgs.iter().map(|m| m.data.len() as u64).sum();
+        g.throughput(Throughput::Bytes(payload));
+        let out = tmp.path().join(name);
+        g.bench_with_input(BenchmarkId::new("write_zstd", name), &msgs, |b, msgs| {
+            b.iter(|| {
+                let mut w = log::LogWriter::create(&out).expect("create");
+                for m in msgs {
+                    let schema = match (&m.schema_name, &m.schema_encoding, &m.schema_data) {
+                        (Some(n), Some(e), Some(d)) => Some((n.as_str(), e.as_str(), &d[..])),
+                        _ => None,
+                    };
+                    let id = w.channel(&m.topic, &m.message_encoding, schema).expect("channel");
+                    w.write(id, m.log_time_ns, &m.data).expect("write");
+                }
+                w.finish().expect("finish");
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_mcap);
 criterion_main!(benches);
