@@ -66,3 +66,36 @@ fn run_print_config_shows_the_effective_toml() {
     assert_eq!(out.status.code(), Some(2), "--loop 0 is a usage error");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `chiro info` on every shared MCAP file: the good ones exit 0, the broken ones (a chunk that
+/// is not closed; a chunk whose messages name a channel defined nowhere, which the Python
+/// reader rejects too) exit 1 with one error naming the file, and none panics.
+#[test]
+fn info_on_every_shared_mcap_file_exits_cleanly() {
+    let dir = std::env::var_os("CHIRO_DATA_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+        .join("mcap");
+    if !dir.is_dir() {
+        eprintln!("SKIP: no {} (set CHIRO_DATA_DIR)", dir.display());
+        return;
+    }
+    let broken = ["chunk_not_closed.mcap", "zstd_chunk_with_padding.mcap"];
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        let out = chiro(&["info", path.to_str().unwrap()]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
+        if broken.contains(&name.as_str()) {
+            assert_eq!(out.status.code(), Some(1), "{name}");
+            assert!(stderr.contains("Error:") && stderr.contains(&name), "{name}: {stderr}");
+            assert!(String::from_utf8_lossy(&out.stdout).contains("damaged:   yes"));
+        } else {
+            assert!(out.status.success(), "{name}: {stderr}");
+        }
+        seen += 1;
+    }
+    assert!(seen >= 7);
+}

@@ -233,3 +233,38 @@ fn killed_replay_does_not_block_the_next_and_sigterm_finishes_the_recording() {
     assert!(i.ok, "{}\n{}", i.stdout, i.stderr);
     assert!(i.messages > 100, "the recorder kept only {} of 200", i.messages);
 }
+
+/// A stage process killed with -9 mid-run is started again without restarting the others: the
+/// new `chiro node pose` takes over the services of the dead one (its stale publisher is
+/// cleaned), and the recorder, which kept running, has poses from before the kill and after
+/// the restart, and every input.
+#[test]
+fn a_killed_stage_process_restarts_without_the_others() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("rec.mcap"));
+    pose_log(&input, 400); // 4 s in real time
+    let prefix = format!("chiro-restart-{}", std::process::id());
+    let spawn = |args: &[&str]| chiro().args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let mut rec = chiro().args(["record", "--prefix", &prefix, "-o"]).arg(&out).stdout(Stdio::null()).spawn().unwrap();
+    let mut node = spawn(&["node", "pose", "--prefix", &prefix]);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut replay = chiro().args(["replay", "--prefix", &prefix]).arg(&input).stdout(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(1200));
+    node.kill().unwrap();
+    node.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let mut node = spawn(&["node", "pose", "--prefix", &prefix]);
+    assert!(replay.wait().unwrap().success());
+    for p in [&node, &rec] {
+        sigterm(p);
+    }
+    assert!(wait_exit(&mut node).success(), "the restarted node did not end cleanly");
+    assert!(wait_exit(&mut rec).success());
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let count = |t: &str| msgs.iter().filter(|m| m.topic == t).count();
+    assert_eq!(count(topics::GROUND_TRUTH_POSE), 400, "the recorder lost inputs");
+    let poses: Vec<u64> = msgs.iter().filter(|m| m.topic == topics::POSE).map(|m| m.log_time_ns).collect();
+    assert!(poses.iter().any(|&t| t < 1_000_000_000), "no poses from the first node");
+    assert!(poses.iter().any(|&t| t > 3_000_000_000), "no poses from the restarted node");
+    assert!(poses.len() < 400, "the gap while the node was dead should be visible: {}", poses.len());
+}
