@@ -603,3 +603,60 @@ fn seek_loop_and_periodic_diagnostics() {
     assert!(diags[0].contains("\"processed\":") && !diags[0].contains("latency"), "{}", diags[0]);
     assert!(diags.last().unwrap().contains("\"final\":true"));
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig {
+        cases: 48,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(20261213),
+        ..proptest::prelude::ProptestConfig::default()
+    })]
+    /// Every importer on random bytes, and on valid-looking headers followed by random fields
+    /// (numbers, NaN, missing columns, junk): never a panic; an error or a log that reads back.
+    #[test]
+    fn importers_never_panic_on_random_input(
+        junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..800),
+        fields in proptest::collection::vec(
+            proptest::prop_oneof![
+                proptest::prelude::Just("nan".to_owned()),
+                proptest::prelude::Just("".to_owned()),
+                proptest::prelude::Just("1e308".to_owned()),
+                proptest::prelude::Just("-0".to_owned()),
+                proptest::prelude::Strategy::prop_map(-1e3f64..1e3, |x| format!("{x}")),
+                proptest::prelude::Strategy::prop_map(0u32..5000, |x| x.to_string()),
+            ],
+            0..60,
+        ),
+        width in 1usize..10,
+    ) {
+        use chiro_runtime::import;
+        let tmp = tempfile::tempdir().unwrap();
+        let p = |n: &str| tmp.path().join(n);
+        let out = p("o.mcap");
+        let lines: Vec<String> = fields.chunks(width).map(|c| c.join(" ")).collect();
+        let csv: Vec<String> = fields.chunks(width).map(|c| c.join(",")).collect();
+        std::fs::write(p("imu.txt"), format!("Time dt ax ay az wx wy wz\n{}\n", lines.join("\n"))).unwrap();
+        std::fs::write(p("gps.txt"), format!("Time,X,Y,Z\n{}\n", csv.join("\n"))).unwrap();
+        std::fs::write(p("junk"), &junk).unwrap();
+        let read_back = |r: Result<import::ImportReport, import::ImportError>| {
+            if r.is_ok() { log::read_messages(&out).map(|_| ()).unwrap(); }
+        };
+        read_back(import::kitti_gtsam(&p("imu.txt"), &p("gps.txt"), &out));
+        read_back(import::kitti_gtsam(&p("junk"), &p("junk"), &out));
+        read_back(import::rinex(&p("junk"), &p("junk"), &out));
+        let obs = format!(
+            "     2.11           OBSERVATION DATA    G (GPS)             RINEX VERSION / TYPE\n\
+                  2    C1    L1                                          # / TYPES OF OBSERV\n\
+                                                                         END OF HEADER\n {}\n",
+            lines.join("\n ")
+        );
+        std::fs::write(p("obs"), obs).unwrap();
+        read_back(import::rinex(&p("obs"), &p("junk"), &out));
+        read_back(import::ublox(&p("junk"), Some(&p("imu.txt")), &out));
+        read_back(import::ublox(&p("junk"), Some(&p("junk")), &out));
+        std::fs::write(p("camera-intrinsics.txt"), lines.join("\n")).unwrap();
+        std::fs::write(p("frame-000000.pose.txt"), lines.join("\n")).unwrap();
+        std::fs::write(p("frame-000000.depth.png"), &junk).unwrap();
+        std::fs::write(p("frame-000000.color.png"), &junk).unwrap();
+        read_back(import::rgbd_folder(tmp.path(), &out, Default::default()));
+    }
+}
