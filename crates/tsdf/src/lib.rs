@@ -28,7 +28,8 @@
 //! - [`Mesher`]: incremental marching cubes over the blocks changed since its last call, one
 //!   [`BlockMesh`] per block with per-vertex color and label; [`write_ply`] (binary or ASCII).
 //! - [`Esdf`]: a Euclidean distance field computed from the TSDF around a point (site
-//!   propagation, see [`esdf`]); [`Esdf::distance_at`] answers queries.
+//!   propagation, see [`esdf`]), fully ([`Esdf::update`]) or from the blocks changed since the
+//!   last call ([`Esdf::update_incremental`]); [`Esdf::distance_at`] answers queries.
 //! - A memory bound: [`VolumetricMap::prune`] drops blocks beyond a radius or over a budget and
 //!   counts them.
 //!
