@@ -12,7 +12,7 @@ pub struct ReplayArgs {
     #[arg(long, value_enum, default_value_t = Pace::Realtime)]
     pub pace: Pace,
     /// Start this many seconds into the log.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long = "seek", alias = "seek-s", default_value_t = 0.0, value_name = "SECONDS")]
     pub seek_s: f64,
     /// Start again at the end.
     #[arg(long = "loop")]

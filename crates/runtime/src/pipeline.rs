@@ -361,23 +361,49 @@ pub fn run(
     run_with(input, output, stages, &RunOptions { pace, ..Default::default() }, cfg)
 }
 
-/// The input messages of a run: sorted by log time, sought, looped.
-fn prepare_inputs(input: &Path, opts: &RunOptions<'_>) -> Result<Vec<Envelope>, PipelineError> {
-    let mut schemas = Vec::new();
-    let mut messages = crate::log::read_messages(input)?;
-    // Log order (stable): the order stages see and the recorder writes.
-    messages.sort_by_key(|m| m.log_time_ns);
-    let first = messages.first().map_or(0, |m| m.log_time_ns);
-    let seek_ns = if opts.seek_s.is_finite() && opts.seek_s > 0.0 { (opts.seek_s * 1e9) as u64 } else { 0 };
-    messages.retain(|m| m.log_time_ns >= first.saturating_add(seek_ns));
-    let once: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
-    let (start, end) = (once.first().map_or(0, |e| e.log_time_ns), once.last().map_or(0, |e| e.log_time_ns));
-    let period = end - start + LOOP_GAP_NS;
-    let mut inputs = Vec::with_capacity(once.len() * opts.loops.max(1) as usize);
-    for pass in 0..u64::from(opts.loops.max(1)) {
-        inputs.extend(once.iter().map(|e| Envelope { log_time_ns: e.log_time_ns + pass * period, ..e.clone() }));
+/// The input messages of a run: the log sorted by log time and sought, played `loops` times
+/// (the passes are made on the fly, so a long loop does not grow memory).
+struct Inputs {
+    once: Vec<Envelope>,
+    period_ns: u64,
+    loops: u64,
+}
+
+impl Inputs {
+    fn load(input: &Path, opts: &RunOptions<'_>) -> Result<Self, PipelineError> {
+        let mut schemas = Vec::new();
+        let mut messages = crate::log::read_messages(input)?;
+        // Log order (stable): the order stages see and the recorder writes.
+        messages.sort_by_key(|m| m.log_time_ns);
+        let first = messages.first().map_or(0, |m| m.log_time_ns);
+        let seek_ns = if opts.seek_s.is_finite() && opts.seek_s > 0.0 { (opts.seek_s * 1e9) as u64 } else { 0 };
+        messages.retain(|m| m.log_time_ns >= first.saturating_add(seek_ns));
+        let once: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
+        let (start, end) = (once.first().map_or(0, |e| e.log_time_ns), once.last().map_or(0, |e| e.log_time_ns));
+        Ok(Inputs { once, period_ns: end - start + LOOP_GAP_NS, loops: u64::from(opts.loops.max(1)) })
     }
-    Ok(inputs)
+
+    fn len(&self) -> usize {
+        self.once.len().saturating_mul(self.loops as usize)
+    }
+
+    /// Every message of every pass with its index in one pass, shifted to its pass.
+    fn iter(&self) -> impl Iterator<Item = (usize, Envelope)> + '_ {
+        (0..self.loops).flat_map(move |pass| {
+            self.once
+                .iter()
+                .enumerate()
+                .map(move |(j, e)| (j, Envelope { log_time_ns: e.log_time_ns + pass * self.period_ns, ..e.clone() }))
+        })
+    }
+
+    /// The log time of the `n`-th message (0-based) over all passes.
+    fn time_of(&self, n: usize) -> Option<u64> {
+        let per = self.once.len();
+        let pass = n.checked_div(per)?;
+        (pass < self.loops as usize)
+            .then(|| self.once.get(n % per).map(|e| e.log_time_ns + pass as u64 * self.period_ns))?
+    }
 }
 
 /// [`run`] with seek, loop and an external stop.
@@ -388,14 +414,14 @@ pub fn run_with(
     opts: &RunOptions<'_>,
     cfg: &RuntimeConfig,
 ) -> Result<RunReport, PipelineError> {
-    let inputs = prepare_inputs(input, opts)?;
+    let inputs = Inputs::load(input, opts)?;
     let mut w = LogWriter::create_with(output, crate::log::Compression::Zstd, cfg.chunk_bytes)?;
     let stopped = |i: usize| i.is_multiple_of(16) && opts.stop.is_some_and(|s| s.load(Ordering::Relaxed));
     let (stats, read) = match opts.pace {
         Pace::Lockstep => run_lockstep(&inputs, stages, &mut w, cfg, &stopped)?,
         Pace::Fast | Pace::Realtime => run_threaded(&inputs, stages, &mut w, opts.pace, cfg, &stopped)?,
     };
-    let last_time = inputs.get(..read).and_then(<[Envelope]>::last).map_or(0, |m| m.log_time_ns);
+    let last_time = read.checked_sub(1).and_then(|n| inputs.time_of(n)).unwrap_or(0);
     let stopped_early = read < inputs.len();
     let diag = serde_json::json!({
         "pace": opts.pace, "input_messages": read, "stopped_early": stopped_early, "final": true, "stages": stats
@@ -434,7 +460,7 @@ fn stage_err(stage: &dyn Stage, e: Option<&Envelope>, cause: String) -> Pipeline
 }
 
 fn run_lockstep(
-    inputs: &[Envelope],
+    inputs: &Inputs,
     mut stages: Vec<Box<dyn Stage>>,
     w: &mut LogWriter,
     cfg: &RuntimeConfig,
@@ -448,11 +474,12 @@ fn run_lockstep(
     let mut out = Vec::new();
     let mut next_diag = None;
     let mut read = 0;
-    for (i, e) in inputs.iter().enumerate() {
+    for (i, (_, e)) in inputs.iter().enumerate() {
         if stopped(i) {
             break;
         }
         read += 1;
+        let e = &e;
         write_envelope(w, e)?;
         for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
             if !s.accepts(&e.topic) {
@@ -493,7 +520,7 @@ struct LiveCounters {
 }
 
 fn run_threaded(
-    inputs: &[Envelope],
+    inputs: &Inputs,
     stages: Vec<Box<dyn Stage>>,
     w: &mut LogWriter,
     pace: Pace,
@@ -508,7 +535,7 @@ fn run_threaded(
     let counters: Vec<Arc<LiveCounters>> = stages.iter().map(|_| Arc::new(LiveCounters::default())).collect();
     let names: Vec<String> = stages.iter().map(|s| s.name().to_owned()).collect();
     let accepts: Vec<Vec<bool>> = {
-        let topics: Vec<&str> = inputs.iter().map(|e| &*e.topic).collect();
+        let topics: Vec<&str> = inputs.once.iter().map(|e| &*e.topic).collect();
         stages.iter().map(|s| topics.iter().map(|t| s.accepts(t)).collect()).collect()
     };
     std::thread::scope(|scope| -> Result<(Vec<StageStats>, usize), PipelineError> {
@@ -560,10 +587,10 @@ fn run_threaded(
         let queues_src = queues.clone();
         let source = scope.spawn(move || -> usize {
             let t0 = Instant::now();
-            let first = inputs.first().map_or(0, |e| e.log_time_ns);
+            let first = inputs.once.first().map_or(0, |e| e.log_time_ns);
             let mut next_diag = None;
             let mut read = 0;
-            for (i, e) in inputs.iter().enumerate() {
+            for (i, (j, e)) in inputs.iter().enumerate() {
                 if stopped(i) {
                     break;
                 }
@@ -576,7 +603,7 @@ fn run_threaded(
                 read += 1;
                 let _ = source_tx.send(e.clone());
                 for (q, acc) in queues_src.iter().zip(&accepts) {
-                    if acc.get(i).copied().unwrap_or(false) {
+                    if acc.get(j).copied().unwrap_or(false) {
                         q.push(e.clone());
                     }
                 }
