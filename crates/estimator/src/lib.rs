@@ -19,7 +19,11 @@
 //!   odometry-to-world yaw ψ): IMU, bias-walk, pseudorange, Doppler, clock-walk, position and
 //!   prior factors with analytic Jacobians, Huber/Cauchy kernels and outlier rejection,
 //!   Levenberg–Marquardt on faer's sparse Cholesky, and Schur-complement marginalization of
-//!   the oldest keyframe into the prior of Eq. 2.
+//!   the oldest keyframe into the prior of Eq. 2. [`window::init`] starts it coarse-to-fine
+//!   as GVINS does: SPP with Doppler velocity on the first epochs, the ENU anchor at the first
+//!   good fix, then ψ in closed form from the Doppler velocities against the IMU-propagated
+//!   ones (with a linear drift term), with typed errors for too few epochs or satellites and
+//!   for a start whose velocity does not change (ψ unobservable).
 //! - [`kitti`]: GTSAM's `IMUKittiExampleGPS` on the window (example `kitti_imu_gps`).
 //!
 //! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, visual

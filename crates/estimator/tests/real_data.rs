@@ -214,12 +214,13 @@ mod ublox_walk {
 
     /// Tightly coupled IMU + GNSS on the walk: pseudorange and Doppler factors per satellite
     /// (1 Hz keyframes, GPS + Galileo clocks), the IMU between them; against the RTK track, next
-    /// to SPP on the same epochs. ψ (IMU heading against ENU) is found by trying 8 starts.
+    /// to SPP on the same epochs. ψ (IMU heading against ENU) comes from `window::init`.
     #[test]
     fn imu_gnss_window_on_the_walk_against_rtk() {
-        use chiro_estimator::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+        use chiro_estimator::preintegration::{ImuNoise, Preintegrated};
         use chiro_estimator::window::gnss_input::{GnssInputConfig, measurements_from_epoch};
-        use chiro_estimator::window::{GnssGeometry, InitialPrior, SlidingWindow, WindowConfig};
+        use chiro_estimator::window::init::{InitConfig, fit_yaw, initialize};
+        use chiro_estimator::window::{SlidingWindow, WindowConfig};
         use chiro_types::geo::EnuFrame;
         let Some(dir) = data_dir("gnss-imu-ublox-walk") else { return };
         let log = ubx::read_file(&dir.join("gnss_1730.ubx")).unwrap();
@@ -244,22 +245,12 @@ mod ublox_walk {
         let spp_config = SppConfig { cn0_mask_dbhz: 25.0, ..SppConfig::default() };
         let epochs: Vec<_> = log.epochs.iter().step_by(4).filter(|e| e.time.is_some()).cloned().collect();
         let spp = chiro_estimator::gnss::solve_all(&epochs, &store, &spp_config);
-        let Some(first_fix) = spp.iter().find_map(|s| s.as_ref().ok()) else { panic!("no SPP fix") };
-        let anchor = EnuFrame::new(Geodetic::from_ecef(&first_fix.position_ecef).unwrap());
-        let geometry = GnssGeometry { anchor, lever_arm_body_m: Vector3::zeros() };
         let input = GnssInputConfig {
             cn0_mask_dbhz: 25.0,
             pseudorange_sigma_m: 3.0,
             range_rate_sigma_mps: 0.2,
             ..GnssInputConfig::default()
         };
-        let t_start = epochs[0].time.unwrap().secs_since_epoch();
-        // Roll and pitch from the first 0.5 s of specific force; the odometry yaw is the IMU's.
-        let f0: Vector3<f64> =
-            imu.iter().filter(|(t, ..)| *t < t_start + 0.5).map(|(_, a, _)| *a).sum::<Vector3<f64>>()
-                / imu.iter().filter(|(t, ..)| *t < t_start + 0.5).count().max(1) as f64;
-        let tilt =
-            nalgebra::Rotation3::rotation_between(&f0, &Vector3::z()).unwrap_or_else(nalgebra::Rotation3::identity);
         let noise = ImuNoise {
             accel_sigma: 0.05,
             gyro_sigma: 2e-3,
@@ -267,7 +258,48 @@ mod ublox_walk {
             accel_bias_sigma: 2e-3,
             gyro_bias_sigma: 2e-4,
         };
-        let run = |psi0: f64, n: usize| -> (Vec<(f64, Vector3<f64>)>, f64) {
+        // Coarse-to-fine initialization on the first 20 epochs (20 s): SPP, the ENU anchor at the
+        // first fix, ψ from the Doppler velocities against the IMU's.
+        let init_config = InitConfig::default();
+        let init = initialize(&epochs[..20], &store, &imu, None, &spp_config, noise, &init_config).unwrap();
+        let geometry = init.geometry;
+        eprintln!(
+            "walk init: anchor at epoch {}, psi {:.3} rad (fit sigma {:.3}, prior sigma {:.3}), residual RMS {:.3} m/s, \
+             excitation {:.2} m/s over {} epochs",
+            init.first_epoch,
+            init.yaw.yaw_rad,
+            init.yaw.yaw_sigma_rad,
+            init.prior.yaw_sigma,
+            init.yaw.residual_rms_mps,
+            init.yaw.excitation_mps,
+            init.yaw.epochs
+        );
+        // The same fit on the RTK velocities of those epochs: ψ as the reference sees it.
+        let rtk_velocities: Vec<(f64, Vector3<f64>)> = epochs[init.first_epoch..20]
+            .iter()
+            .filter_map(|e| {
+                let t = e.time?.secs_since_epoch();
+                rtk.iter().find(|(tr, ..)| (tr - t).abs() < 0.02).map(|(_, _, v)| (t, *v))
+            })
+            .collect();
+        let rtk_fit = fit_yaw(&rtk_velocities, &imu, &init.prior.nav.rotation, noise, &init_config).unwrap();
+        // Without the drift term the zero-bias IMU velocity drifts into ψ.
+        let plain = InitConfig { remove_drift: false, ..InitConfig::default() };
+        let rtk_plain = fit_yaw(&rtk_velocities, &imu, &init.prior.nav.rotation, noise, &plain).unwrap();
+        eprintln!(
+            "walk init without the drift term: psi from RTK velocities {:.3} rad (residual RMS {:.3} m/s)",
+            rtk_plain.yaw_rad, rtk_plain.residual_rms_mps
+        );
+        let yaw_error = (init.yaw.yaw_rad - rtk_fit.yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        eprintln!(
+            "walk init: psi from RTK velocities {:.3} rad (residual RMS {:.3} m/s); SPP/Doppler psi off by {yaw_error:.3} rad",
+            rtk_fit.yaw_rad, rtk_fit.residual_rms_mps
+        );
+        assert!(yaw_error.abs() < init.prior.yaw_sigma && yaw_error.abs() < 0.25, "psi off by {yaw_error} rad");
+        let epochs = &epochs[init.first_epoch..];
+        let t_start = init.prior.stamp_s;
+        let run = |n: usize| -> (Vec<(f64, Vector3<f64>)>, f64) {
             let config = WindowConfig {
                 imu_noise: noise,
                 clock_bias_q: 10.0,
@@ -276,16 +308,7 @@ mod ublox_walk {
                 relative_tolerance: 1e-6,
                 ..WindowConfig::default()
             };
-            let prior = InitialPrior {
-                stamp_s: t_start,
-                nav: NavState { rotation: tilt, velocity: Vector3::zeros(), position: Vector3::zeros() },
-                nav_sigmas: [0.05, 0.05, 0.01, 1.0, 1.0, 1.0, 20.0, 20.0, 20.0],
-                bias: ImuBias::default(),
-                bias_sigmas: [0.2, 0.2, 0.2, 0.01, 0.01, 0.01],
-                yaw_rad: psi0,
-                yaw_sigma: 3.0,
-            };
-            let mut w = SlidingWindow::new(config, &prior).unwrap();
+            let mut w = SlidingWindow::new(config, &init.prior).unwrap();
             w.set_geometry(geometry);
             let mut out = Vec::new();
             let mut j = imu.partition_point(|(t, ..)| *t < t_start);
@@ -323,16 +346,13 @@ mod ublox_walk {
                     out.push((kf.stamp_s, geometry.antenna_ecef(&p, w.yaw())));
                 }
             }
-            let cost = w.graph.cost().unwrap();
             for i in 0..w.keyframes().len() {
                 let (p, _) = w.nav(i).unwrap();
                 out.push((w.keyframes()[i].stamp_s, geometry.antenna_ecef(&p, w.yaw())));
             }
-            (out, cost)
+            (out, w.yaw())
         };
-        let starts: Vec<f64> = (0..8).map(|k| k as f64 * std::f64::consts::FRAC_PI_4 - std::f64::consts::PI).collect();
-        let best = starts.iter().map(|psi| (*psi, run(*psi, 40).1)).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
-        let (track, _) = run(best.0, epochs.len());
+        let (track, yaw_final) = run(epochs.len());
         let stats = |fixes: &[(f64, Vector3<f64>)]| {
             let mut errors = Vec::new();
             for (t, x) in fixes {
@@ -357,8 +377,8 @@ mod ublox_walk {
         let (nw, hw, dw, hdw, mw) = stats(&common);
         let (ns, hs, ds, hds, ms) = stats(&spp_common);
         eprintln!(
-            "walk, psi start {:.2} rad: window {nw} epochs: horizontal RMS {hw:.2} m, 3-D {dw:.2} m, horizontal about the mean {hdw:.2} m, mean ENU {:.2?}",
-            best.0,
+            "walk, psi init {:.3} rad, final {yaw_final:.3} rad: window {nw} epochs: horizontal RMS {hw:.2} m, 3-D {dw:.2} m, horizontal about the mean {hdw:.2} m, mean ENU {:.2?}",
+            init.yaw.yaw_rad,
             mw.as_slice()
         );
         eprintln!(

@@ -10,6 +10,9 @@
 //!   the marginal prior; robust kernels.
 //! - [`solver`]: Levenberg–Marquardt over the sparse normal equations (faer).
 //! - [`marginal`]: Schur-complement marginalization into the prior of Eq. 2.
+//! - [`gnss_input`]: raw epochs to pseudorange and Doppler measurements.
+//! - [`init`]: the coarse-to-fine start (SPP → ENU anchor → ψ) that gives the first keyframe's
+//!   prior and the anchor.
 //! - [`SlidingWindow`]: keyframe bookkeeping on top: add keyframes with their preintegration,
 //!   attach GNSS epochs or fixes, solve with outlier rejection, marginalize the oldest.
 //!
@@ -18,6 +21,7 @@
 
 pub mod factors;
 pub mod gnss_input;
+pub mod init;
 pub mod marginal;
 pub mod solver;
 pub mod values;
