@@ -268,3 +268,86 @@ fn a_killed_stage_process_restarts_without_the_others() {
     assert!(poses.iter().any(|&t| t > 3_000_000_000), "no poses from the restarted node");
     assert!(poses.len() < 400, "the gap while the node was dead should be visible: {}", poses.len());
 }
+
+/// A child whose stderr lines arrive on a channel as they are written.
+struct Watched {
+    child: Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl Watched {
+    fn spawn(cmd: &mut Command) -> Self {
+        use std::io::BufRead;
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        Watched { child, lines, seen: Vec::new() }
+    }
+
+    /// Waits (at most 60 s) for a stderr line with every one of `words`; returns it.
+    fn wait_line(&mut self, words: &[&str]) -> String {
+        let t0 = Instant::now();
+        loop {
+            if let Some(l) = self.seen.iter().find(|l| words.iter().all(|w| l.contains(w))) {
+                return l.clone();
+            }
+            let left = Duration::from_secs(60).checked_sub(t0.elapsed());
+            match left.map(|d| self.lines.recv_timeout(d)) {
+                Some(Ok(l)) => self.seen.push(l),
+                _ => panic!("no stderr line with {words:?} in 60 s; seen:\n{}", self.seen.join("\n")),
+            }
+        }
+    }
+}
+
+/// A stage process killed with -9 is reported by the recorder, which keeps running: a warning
+/// naming the stage, a `/chiro/diagnostics` message with the count and the count in its final
+/// summary; its stale resources are removed so the stage starts again and its poses reach
+/// the recording.
+#[test]
+fn a_killed_stage_process_is_reported_by_the_recorder() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("rec.mcap"));
+    pose_log(&input, 100); // 1 s in real time
+    let prefix = format!("chiro-dead-{}", std::process::id());
+    let mut rec = Watched::spawn(chiro().args(["-v", "record", "--prefix", &prefix, "-o"]).arg(&out));
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    let mut node = Watched::spawn(chiro().args(["-v", "node", "pose", "--prefix", &prefix]));
+    node.wait_line(&["chiro-node-pose@", "dead node(s) cleaned"]);
+    node.child.kill().unwrap(); // SIGKILL
+    let pid = node.child.id();
+    node.child.wait().unwrap();
+    let warning = rec.wait_line(&["stage pose", "died"]);
+    assert!(warning.contains(&format!("process {pid}")) && warning.contains("WARN"), "{warning}");
+
+    let mut node = Watched::spawn(chiro().args(["-v", "node", "pose", "--prefix", &prefix]));
+    node.wait_line(&["chiro-node-pose@", "dead node(s) cleaned"]);
+    let replay = chiro().args(["replay", "--prefix", &prefix]).arg(&input).output().unwrap();
+    assert!(replay.status.success(), "{}", String::from_utf8_lossy(&replay.stderr));
+    sigterm(&node.child);
+    assert!(wait_exit(&mut node.child).success(), "the restarted node did not end cleanly");
+    sigterm(&rec.child);
+    assert!(wait_exit(&mut rec.child).success());
+    let mut summary = String::new();
+    std::io::Read::read_to_string(&mut rec.child.stdout.take().unwrap(), &mut summary).unwrap();
+    assert!(summary.contains("dead stage processes: 1 (pose)"), "{summary}");
+
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let diag: Vec<String> = msgs
+        .iter()
+        .filter(|m| m.topic == topics::DIAGNOSTICS)
+        .map(|m| String::from_utf8_lossy(&m.data).into_owned())
+        .collect();
+    assert_eq!(diag.len(), 1, "{diag:?}");
+    for field in ["\"event\":\"stage_died\"", "\"stage\":\"pose\"", "\"dead_stages\":1", &format!("\"pid\":{pid}")] {
+        assert!(diag[0].contains(field), "{field} in {}", diag[0]);
+    }
+    assert_eq!(msgs.iter().filter(|m| m.topic == topics::GROUND_TRUTH_POSE).count(), 100);
+    assert!(msgs.iter().any(|m| m.topic == topics::POSE), "no poses from the restarted node");
+}

@@ -56,8 +56,8 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         }
         Stage::Recorder => {
             let out = args.output.context("the recorder stage needs -o OUT.mcap")?;
-            let n = chiro_runtime::ipc::record(&out, &args.prefix, cfg.runtime.chunk_bytes, &stop).map_err(e)?;
-            println!("recorded {n} messages to {}", out.display());
+            let report = chiro_runtime::ipc::record(&out, &args.prefix, cfg.runtime.chunk_bytes, &stop).map_err(e)?;
+            super::record::print_summary(&report, &out);
         }
         Stage::Pose => {
             let stage = Box::new(chiro_runtime::pipeline::PoseStage::new(&cfg.runtime.pose_source));

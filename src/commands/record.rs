@@ -18,8 +18,19 @@ pub struct RecordArgs {
 
 pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     let stop = std::sync::atomic::AtomicBool::new(false);
-    let n = chiro_runtime::ipc::record(&args.output, &args.prefix, args.chunk_bytes, &stop)
+    let report = chiro_runtime::ipc::record(&args.output, &args.prefix, args.chunk_bytes, &stop)
         .map_err(|e| anyhow::anyhow!(e))?;
-    println!("recorded {n} messages to {}", args.output.display());
+    print_summary(&report, &args.output);
     Ok(())
+}
+
+/// The recorder's final summary: messages written and the stage processes that died.
+pub fn print_summary(report: &chiro_runtime::ipc::RecordReport, output: &std::path::Path) {
+    println!("recorded {} messages to {}", report.messages, output.display());
+    let stages: Vec<&str> = report.dead_stages.iter().map(|d| d.stage.as_str()).collect();
+    println!(
+        "dead stage processes: {}{}",
+        stages.len(),
+        if stages.is_empty() { String::new() } else { format!(" ({})", stages.join(", ")) }
+    );
 }

@@ -5,8 +5,13 @@
 //! Services are sized deliberately: a publisher's pool holds
 //! `subscribers × buffer + history + loans` samples of `max_frame_bytes` (the slice may grow by
 //! powers of two when a larger frame comes), and the estimate is logged when a service opens.
-//! A node created here first removes the resources of dead nodes (a killed run), so stale
-//! shared memory does not block the next one.
+//! A node created here first removes the resources of dead nodes of its own pipeline (a killed
+//! run), so stale shared memory does not block the next one. A pipeline's nodes are named
+//! `ROLE@PREFIX` (see [`ChiroNode::for_pipeline`]); iceoryx2's node liveness
+//! ([`Node::list`], [`NodeState::Dead`]) tells which of them died without closing (kill -9, a
+//! crash). The recorder looks for such nodes while it runs: each is reported once as a
+//! [`DeadStage`] (a warning naming the stage, a `/chiro/diagnostics` message with the count)
+//! and its stale resources are removed, so the stage can be started again.
 
 use std::time::Duration;
 
@@ -135,6 +140,43 @@ impl ServiceSizing {
 #[derive(Debug)]
 pub struct ChiroNode {
     node: Node<ipc::Service>,
+    /// The part of the node name after `@` (the pipeline's prefix; empty without one): only
+    /// dead nodes of the same scope are reported and cleaned by this node.
+    scope: String,
+}
+
+/// A stage process that died without closing its iceoryx2 node (kill -9, a crash), found by
+/// iceoryx2's node liveness; its stale resources have been removed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DeadStage {
+    /// The stage it ran: `pose`, `source` (`chiro replay`), `recorder`, ...; the node name for
+    /// a node that is not a chiro stage.
+    pub stage: String,
+    /// The iceoryx2 node name (`ROLE@PREFIX`).
+    pub node: String,
+    /// The dead process's id.
+    pub pid: i64,
+}
+
+impl std::fmt::Display for DeadStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stage {} (process {}, iceoryx2 node {})", self.stage, self.pid, self.node)
+    }
+}
+
+/// The scope of a node name: what follows the last `@`, or empty.
+fn scope_of(name: &str) -> &str {
+    name.rsplit_once('@').map_or("", |(_, scope)| scope)
+}
+
+/// The stage a chiro node name stands for.
+fn stage_of(name: &str) -> String {
+    let role = name.rsplit_once('@').map_or(name, |(role, _)| role);
+    match role {
+        "chiro-replay" => "source".to_owned(),
+        "chiro-record" => "recorder".to_owned(),
+        _ => role.strip_prefix("chiro-node-").unwrap_or(role).to_owned(),
+    }
 }
 
 /// A frame service's publisher.
@@ -167,13 +209,67 @@ fn setup(what: &'static str, name: &str, cause: impl std::fmt::Debug) -> IpcErro
 }
 
 impl ChiroNode {
-    /// Creates a node named `name` and removes what dead nodes left behind.
+    /// Creates a node named `name` and removes what dead nodes of its scope (the part of the
+    /// name after `@`) left behind, with a warning for each.
     pub fn new(name: &str) -> Result<Self, IpcError> {
         let node_name = NodeName::new(name).map_err(|e| setup("node name", name, e))?;
-        let node = NodeBuilder::new().name(&node_name).create::<ipc::Service>().map_err(|e| setup("node", name, e))?;
-        let cleaned = node.try_cleanup_dead_nodes();
-        tracing::info!("iceoryx2 node {name}: dead-node cleanup {cleaned:?}");
-        Ok(ChiroNode { node })
+        // iceoryx2 by default removes every dead node (of any pipeline) when a node is created
+        // or dropped and when a service is opened: then the recorder of the pipeline whose
+        // stage died might never see it. Cleanup is scoped to the pipeline here instead.
+        let mut config = iceoryx2::config::Config::global_config().clone();
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
+        config.global.service.cleanup_dead_nodes_on_open = false;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .create::<ipc::Service>()
+            .map_err(|e| setup("node", name, e))?;
+        let me = ChiroNode { node, scope: scope_of(name).to_owned() };
+        let dead = me.remove_dead_nodes();
+        for d in &dead {
+            tracing::warn!("{d} had died; its stale iceoryx2 resources are removed");
+        }
+        tracing::info!("iceoryx2 node {name}: {} dead node(s) cleaned", dead.len());
+        Ok(me)
+    }
+
+    /// The node of `role` (`chiro-record`, `chiro-node-pose`, ...) in the pipeline whose
+    /// services are named with `prefix`: named `ROLE@PREFIX` (cut to iceoryx2's 128 bytes).
+    pub fn for_pipeline(role: &str, prefix: &str) -> Result<Self, IpcError> {
+        let mut name = format!("{role}@{prefix}");
+        while name.len() > NodeName::max_len() {
+            name.pop();
+        }
+        Self::new(&name)
+    }
+
+    /// Finds the nodes of this node's scope whose process died without closing them
+    /// ([`NodeState::Dead`]) and removes their stale resources
+    /// ([`DeadNodeView::try_remove_stale_resources`](iceoryx2::node::DeadNodeView::try_remove_stale_resources)).
+    /// Returns those removed here (a node another process is cleaning, or whose details cannot
+    /// be read, is left to it).
+    pub fn remove_dead_nodes(&self) -> Vec<DeadStage> {
+        use iceoryx2::node::NodeView;
+        let mut dead = Vec::new();
+        let listed = Node::<ipc::Service>::list(self.node.config(), |state| {
+            if let NodeState::Dead(view) = state {
+                let Some(details) = view.details().clone() else { return CallbackProgression::Continue };
+                let name = details.name().as_str().to_owned();
+                if scope_of(&name) == self.scope {
+                    let pid = i64::from(details.process_id().value());
+                    match view.try_remove_stale_resources() {
+                        Ok(()) => dead.push(DeadStage { stage: stage_of(&name), node: name, pid }),
+                        Err(e) => tracing::debug!("dead iceoryx2 node {name}: cleanup left to another process: {e:?}"),
+                    }
+                }
+            }
+            CallbackProgression::Continue
+        });
+        if let Err(e) = listed {
+            tracing::warn!("iceoryx2 node list: {e:?}");
+        }
+        dead
     }
 
     /// Sleeps `cycle`; `false` once Ctrl-C or SIGTERM arrived.
@@ -378,7 +474,7 @@ pub fn replay(
     let first = msgs.first().map_or(0, |m| m.log_time_ns);
     let seek_ns = if seek_s.is_finite() && seek_s > 0.0 { (seek_s * 1e9) as u64 } else { 0 };
     msgs.retain(|m| m.log_time_ns >= first + seek_ns && SERVICE_TOPICS.iter().any(|t| t.0 == m.topic));
-    let node = ChiroNode::new("chiro-replay")?;
+    let node = ChiroNode::for_pipeline("chiro-replay", prefix)?;
     let mut pubs = std::collections::BTreeMap::new();
     // Publishers only for the topics the log has: the others belong to the stages.
     for (topic, _, _, initial) in SERVICE_TOPICS {
@@ -428,22 +524,38 @@ pub fn replay(
     }
 }
 
+/// What `chiro record` did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RecordReport {
+    /// Messages written from the services (diagnostics not counted).
+    pub messages: u64,
+    /// The stage processes of this pipeline found dead while recording, in the order found.
+    pub dead_stages: Vec<DeadStage>,
+}
+
+/// How often the recorder looks for dead stage processes.
+pub const DEAD_NODE_CHECK_PERIOD: Duration = Duration::from_millis(100);
+
 /// Records the [`SERVICE_TOPICS`] services into an MCAP log (the recorder alone,
 /// `chiro record`) until `stop`, Ctrl-C or SIGTERM; the log is finished and readable then.
-/// Returns messages written.
+/// Every [`DEAD_NODE_CHECK_PERIOD`] it looks for stage processes of its pipeline that died:
+/// each is warned about, its stale resources removed, and a `/chiro/diagnostics` JSON message
+/// (`"event":"stage_died"`, the stage, its pid and the running `dead_stages` count) written.
 pub fn record(
     output: &std::path::Path,
     prefix: &str,
     chunk_bytes: u64,
     stop: &std::sync::atomic::AtomicBool,
-) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
-    let node = ChiroNode::new("chiro-record")?;
+) -> Result<RecordReport, Box<dyn std::error::Error + Send + Sync>> {
+    let node = ChiroNode::for_pipeline("chiro-record", prefix)?;
     let mut subs = Vec::new();
     for (topic, type_name, schema, initial) in SERVICE_TOPICS {
         subs.push((*topic, *type_name, *schema, node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?));
     }
     let mut w = crate::log::LogWriter::create_with(output, crate::log::Compression::Zstd, chunk_bytes)?;
-    let mut written = 0;
+    let mut report = RecordReport::default();
+    let mut last_stamp_ns = 0u64;
+    let mut last_check = std::time::Instant::now();
     let mut run = true;
     while run {
         run = node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed);
@@ -464,11 +576,32 @@ pub fn record(
                 Some((type_name, crate::wire::ROS2MSG_SCHEMA_ENCODING, schema.as_bytes())),
             )?;
             w.write(id, t, &data)?;
-            written += 1;
+            last_stamp_ns = last_stamp_ns.max(t);
+            report.messages += 1;
+        }
+        if last_check.elapsed() >= DEAD_NODE_CHECK_PERIOD || !run {
+            last_check = std::time::Instant::now();
+            for d in node.remove_dead_nodes() {
+                report.dead_stages.push(d.clone());
+                tracing::warn!(
+                    "{d} died without closing; its stale iceoryx2 resources are removed (restart it with chiro node {}); {} stage process(es) died so far",
+                    d.stage,
+                    report.dead_stages.len()
+                );
+                let diag = serde_json::json!({
+                    "event": "stage_died",
+                    "stage": d.stage,
+                    "node": d.node,
+                    "pid": d.pid,
+                    "dead_stages": report.dead_stages.len(),
+                });
+                let id = w.channel(crate::import::topics::DIAGNOSTICS, "json", None)?;
+                w.write(id, last_stamp_ns, diag.to_string().as_bytes())?;
+            }
         }
     }
     w.finish()?;
-    Ok(written)
+    Ok(report)
 }
 
 /// Sets `stop` once Ctrl-C or SIGTERM arrives, from a thread that waits on an iceoryx2 node
@@ -500,7 +633,7 @@ pub fn run_node(
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<crate::pipeline::StageStats, Box<dyn std::error::Error + Send + Sync>> {
     use crate::pipeline::Envelope;
-    let node = ChiroNode::new(&format!("chiro-node-{}", stage.name()))?;
+    let node = ChiroNode::for_pipeline(&format!("chiro-node-{}", stage.name()), prefix)?;
     let mut subs = Vec::new();
     let mut pubs = std::collections::BTreeMap::new();
     for (topic, type_name, schema, initial) in SERVICE_TOPICS {
@@ -663,7 +796,7 @@ mod tests {
             let sent = replay(&input, &prefix, false, 0.0, false, &std::sync::atomic::AtomicBool::new(false)).unwrap();
             std::thread::sleep(Duration::from_millis(300));
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
-            (sent, rec.join().unwrap())
+            (sent, rec.join().unwrap().messages)
         });
         let topics: Vec<String> = crate::log::read_messages(&out).unwrap().into_iter().map(|m| m.topic).collect();
         assert_eq!((sent, written), (8, 8), "{topics:?}");
