@@ -99,3 +99,62 @@ fn info_on_every_shared_mcap_file_exits_cleanly() {
     }
     assert!(seen >= 7);
 }
+
+/// A bag whose topics differ from chiro's: the 7-Scenes import with its color, depth and
+/// camera-info topics renamed. With the default config `chiro run` sees no camera and makes no
+/// mesh; with `[runtime.topics]` naming them the lock-step output is byte for byte the output
+/// of the original log (the inputs are renamed to chiro's names as they are read).
+#[test]
+fn run_reads_a_log_with_configured_topic_names() {
+    use chiro_runtime::import::topics;
+    let data = std::env::var_os("CHIRO_DATA_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+        .join("rgbd-7scenes");
+    if !data.is_dir() {
+        eprintln!("SKIP: no {} (set CHIRO_DATA_DIR)", data.display());
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |n: &str| tmp.path().join(n).to_str().unwrap().to_owned();
+    let out = chiro(&["import", "rgbd-folder", data.to_str().unwrap(), "-o", &p("in.mcap"), "--max-frames", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let renames = [(topics::COLOR, "/cam/rgb"), (topics::DEPTH, "/cam/depth"), (topics::COLOR_INFO, "/cam/info")];
+    let mut w = chiro_runtime::log::LogWriter::create(std::path::Path::new(&p("renamed.mcap"))).unwrap();
+    for m in chiro_runtime::log::read_messages(std::path::Path::new(&p("in.mcap"))).unwrap() {
+        let topic = renames.iter().find(|(from, _)| *from == m.topic).map_or(m.topic.as_str(), |(_, to)| to);
+        let schema = match (&m.schema_name, &m.schema_encoding, &m.schema_data) {
+            (Some(n), Some(e), Some(d)) => Some((n.as_str(), e.as_str(), &d[..])),
+            _ => None,
+        };
+        let id = w.channel(topic, &m.message_encoding, schema).unwrap();
+        w.write(id, m.log_time_ns, &m.data).unwrap();
+    }
+    w.finish().unwrap();
+    std::fs::write(
+        p("topics.toml"),
+        "[runtime.topics]\ncolor = \"/cam/rgb\"\ndepth = \"/cam/depth\"\ncolor_info = \"/cam/info\"\n",
+    )
+    .unwrap();
+    let printed = chiro(&["run", "--print-config", "-c", &p("topics.toml")]);
+    let text = String::from_utf8_lossy(&printed.stdout);
+    assert!(text.contains("[runtime.topics]") && text.contains("depth = \"/cam/depth\""), "{text}");
+    assert!(text.contains(&format!("imu = \"{}\"", topics::IMU)), "the defaults are shown: {text}");
+    let run = |input: &str, output: &str, cfg: Option<&str>| {
+        let mut args = vec!["run", input, "-o", output, "--pace", "lockstep"];
+        if let Some(c) = cfg {
+            args.extend(["-c", c]);
+        }
+        let out = chiro(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        chiro_runtime::log::read_messages(std::path::Path::new(output)).unwrap()
+    };
+    let mesh = |msgs: &[chiro_runtime::log::LogMessage]| msgs.iter().filter(|m| m.topic.contains("mesh")).count();
+    let original = run(&p("in.mcap"), &p("a.mcap"), None);
+    assert!(mesh(&original) > 0, "the original log makes a mesh");
+    let blind = run(&p("renamed.mcap"), &p("b.mcap"), None);
+    assert_eq!(mesh(&blind), 0, "without the topics config the camera is not found");
+    let configured = run(&p("renamed.mcap"), &p("c.mcap"), Some(&p("topics.toml")));
+    assert!(mesh(&configured) > 0);
+    assert_eq!(std::fs::read(p("a.mcap")).unwrap(), std::fs::read(p("c.mcap")).unwrap());
+}

@@ -95,4 +95,24 @@ mod tests {
         assert!(e.contains("my.toml") && e.contains("queue_capacity"), "{e}");
         assert!(matches!(Config::load(Path::new("/nonexistent.toml")), Err(ConfigError::Io { .. })));
     }
+
+    #[test]
+    fn input_topics_are_configured_validated_and_renamed() {
+        use crate::import::topics;
+        let text = Config::default().to_toml_string();
+        assert!(text.contains("[runtime.topics]") && text.contains(topics::COLOR), "{text}");
+        let cfg = Config::from_toml_str("[runtime.topics]\ncolor = \"/cam/rgb\"\n", "t").unwrap();
+        let t = &cfg.runtime.topics;
+        assert_eq!((t.color.as_str(), t.depth.as_str()), ("/cam/rgb", topics::DEPTH));
+        assert_eq!(t.rename("/cam/rgb"), Some(topics::COLOR));
+        assert_eq!(t.rename(topics::DEPTH), Some(topics::DEPTH));
+        assert_eq!(t.rename(topics::COLOR), None, "the default name is no longer the color input");
+        assert_eq!(t.rename("/other"), Some("/other"));
+        let e = Config::from_toml_str("[runtime.topics]\ncolour = \"/x\"\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("colour"), "{e}");
+        let e = Config::from_toml_str("[runtime.topics]\ndepth = \"depth\"\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("runtime.topics.depth"), "{e}");
+        let e = Config::from_toml_str("[runtime.topics]\ndepth = \"/imu\"\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("runtime.topics.imu") && e.contains("runtime.topics.depth"), "{e}");
+    }
 }

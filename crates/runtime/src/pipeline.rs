@@ -285,6 +285,84 @@ pub struct RuntimeConfig {
     /// Log time between the per-stage diagnostics messages (processed, dropped, emitted; and
     /// latency except in lockstep), s; 0 writes only the final one.
     pub diagnostics_period_s: f64,
+    /// The input log's topic names (`[runtime.topics]`), for bags recorded with other names.
+    pub topics: InputTopics,
+}
+
+/// The topics of the input log that chiro reads (the `[runtime.topics]` table), defaults the
+/// [`topics`] chiro's importers write. `chiro run` renames each of them to chiro's own name as
+/// it reads the log, so the stages and the output see [`topics`]' names (the output keeps the
+/// inputs under those names).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InputTopics {
+    /// `sensor_msgs/Image` rgb8 (default [`topics::COLOR`]).
+    pub color: String,
+    /// `sensor_msgs/CameraInfo` of the color camera (default [`topics::COLOR_INFO`]).
+    pub color_info: String,
+    /// `sensor_msgs/Image` 16UC1 depth, mm (default [`topics::DEPTH`]).
+    pub depth: String,
+    /// `sensor_msgs/Imu` (default [`topics::IMU`]).
+    pub imu: String,
+    /// `sensor_msgs/NavSatFix` (default [`topics::FIX`]).
+    pub fix: String,
+    /// Raw UBX frames (default [`topics::UBX`]).
+    pub ubx: String,
+}
+
+impl Default for InputTopics {
+    fn default() -> Self {
+        InputTopics {
+            color: topics::COLOR.to_owned(),
+            color_info: topics::COLOR_INFO.to_owned(),
+            depth: topics::DEPTH.to_owned(),
+            imu: topics::IMU.to_owned(),
+            fix: topics::FIX.to_owned(),
+            ubx: topics::UBX.to_owned(),
+        }
+    }
+}
+
+impl InputTopics {
+    /// (field, configured name, chiro's name) for every input topic.
+    pub fn pairs(&self) -> [(&'static str, &str, &'static str); 6] {
+        [
+            ("color", &self.color, topics::COLOR),
+            ("color_info", &self.color_info, topics::COLOR_INFO),
+            ("depth", &self.depth, topics::DEPTH),
+            ("imu", &self.imu, topics::IMU),
+            ("fix", &self.fix, topics::FIX),
+            ("ubx", &self.ubx, topics::UBX),
+        ]
+    }
+
+    /// chiro's name for a topic of the input log: the configured input topics become
+    /// [`topics`]' names; a log topic that has one of chiro's input names but is not the
+    /// configured one (it was moved elsewhere) is `None` (ignored); any other topic is kept.
+    pub fn rename<'a>(&self, log_topic: &'a str) -> Option<&'a str> {
+        let pairs = self.pairs();
+        if let Some((_, _, ours)) = pairs.iter().find(|(_, configured, _)| *configured == log_topic) {
+            return Some(ours);
+        }
+        if pairs.iter().any(|(_, _, ours)| *ours == log_topic) {
+            return None;
+        }
+        Some(log_topic)
+    }
+
+    /// Each a topic starting with '/', no two the same.
+    pub fn validate(&self) -> Result<(), String> {
+        let pairs = self.pairs();
+        for (i, (field, name, _)) in pairs.iter().enumerate() {
+            if !name.starts_with('/') || name.len() < 2 || name.chars().any(char::is_whitespace) {
+                return Err(format!("runtime.topics.{field} must be a topic starting with '/', is {name:?}"));
+            }
+            if let Some((other, _, _)) = pairs.iter().take(i).find(|(_, n, _)| n == name) {
+                return Err(format!("runtime.topics.{field} is the same topic as runtime.topics.{other}: {name:?}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for RuntimeConfig {
@@ -294,6 +372,7 @@ impl Default for RuntimeConfig {
             pose_source: topics::GROUND_TRUTH_POSE.to_owned(),
             chunk_bytes: crate::log::DEFAULT_CHUNK_BYTES,
             diagnostics_period_s: 1.0,
+            topics: InputTopics::default(),
         }
     }
 }
@@ -316,7 +395,7 @@ impl RuntimeConfig {
         if !(4096..=1 << 30).contains(&self.chunk_bytes) {
             return Err(format!("runtime.chunk_bytes must be in 4096..=2^30, is {}", self.chunk_bytes));
         }
-        Ok(())
+        self.topics.validate()
     }
 }
 
@@ -370,9 +449,17 @@ struct Inputs {
 }
 
 impl Inputs {
-    fn load(input: &Path, opts: &RunOptions<'_>) -> Result<Self, PipelineError> {
+    fn load(input: &Path, opts: &RunOptions<'_>, input_topics: &InputTopics) -> Result<Self, PipelineError> {
         let mut schemas = Vec::new();
         let mut messages = crate::log::read_messages(input)?;
+        messages.retain_mut(|m| match input_topics.rename(&m.topic) {
+            Some(ours) if ours != m.topic => {
+                m.topic = ours.to_owned();
+                true
+            }
+            Some(_) => true,
+            None => false,
+        });
         // Log order (stable): the order stages see and the recorder writes.
         messages.sort_by_key(|m| m.log_time_ns);
         let first = messages.first().map_or(0, |m| m.log_time_ns);
@@ -414,7 +501,7 @@ pub fn run_with(
     opts: &RunOptions<'_>,
     cfg: &RuntimeConfig,
 ) -> Result<RunReport, PipelineError> {
-    let inputs = Inputs::load(input, opts)?;
+    let inputs = Inputs::load(input, opts, &cfg.topics)?;
     let mut w = LogWriter::create_with(output, crate::log::Compression::Zstd, cfg.chunk_bytes)?;
     let stopped = |i: usize| i.is_multiple_of(16) && opts.stop.is_some_and(|s| s.load(Ordering::Relaxed));
     let (stats, read) = match opts.pace {
