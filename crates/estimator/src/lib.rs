@@ -21,8 +21,8 @@
 //!   Levenberg–Marquardt on faer's sparse Cholesky, and Schur-complement marginalization of
 //!   the oldest keyframe into the prior of Eq. 2. [`window::init`] starts it coarse-to-fine
 //!   as GVINS does: SPP with Doppler velocity on the first epochs, the ENU anchor at the first
-//!   good fix, then ψ in closed form from the Doppler velocities against the IMU-propagated
-//!   ones (with a linear drift term), with typed errors for too few epochs or satellites and
+//!   good fix, then ψ in closed form from the Doppler velocity increments against the
+//!   IMU-propagated ones (a drift projected out), with typed errors for too few epochs or satellites and
 //!   for a start whose velocity does not change (ψ unobservable).
 //! - [`kitti`]: GTSAM's `IMUKittiExampleGPS` on the window (example `kitti_imu_gps`).
 //!

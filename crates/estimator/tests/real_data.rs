@@ -297,6 +297,32 @@ mod ublox_walk {
             rtk_fit.yaw_rad, rtk_fit.residual_rms_mps
         );
         assert!(yaw_error.abs() < init.prior.yaw_sigma && yaw_error.abs() < 0.25, "psi off by {yaw_error} rad");
+        for n in [10, 15, 30, 40] {
+            match initialize(&epochs[..n], &store, &imu, None, &spp_config, noise, &init_config) {
+                Ok(other) => {
+                    let rv: Vec<(f64, Vector3<f64>)> = epochs[other.first_epoch..n]
+                        .iter()
+                        .filter_map(|e| {
+                            let t = e.time?.secs_since_epoch();
+                            rtk.iter().find(|(tr, ..)| (tr - t).abs() < 0.02).map(|(_, _, v)| (t, *v))
+                        })
+                        .collect();
+                    let rf = fit_yaw(&rv, &imu, &other.prior.nav.rotation, noise, &init_config).unwrap();
+                    eprintln!(
+                        "walk init on {n} epochs: psi {:.3} rad (prior sigma {:.3}), residual RMS {:.3} m/s; from RTK velocities {:.3} rad",
+                        other.yaw.yaw_rad, other.prior.yaw_sigma, other.yaw.residual_rms_mps, rf.yaw_rad
+                    )
+                }
+                Err(e) => eprintln!("walk init on {n} epochs: {e}"),
+            }
+        }
+        // A C/N0 mask no satellite passes: a typed error, not a guess.
+        let strict = SppConfig { cn0_mask_dbhz: 60.0, ..spp_config.clone() };
+        let refused = initialize(&epochs[..20], &store, &imu, None, &strict, noise, &init_config);
+        assert!(
+            matches!(refused, Err(chiro_estimator::window::init::InitError::TooFewSatellites { good: 0, .. })),
+            "{refused:?}"
+        );
         let epochs = &epochs[init.first_epoch..];
         let t_start = init.prior.stamp_s;
         let run = |n: usize| -> (Vec<(f64, Vector3<f64>)>, f64) {

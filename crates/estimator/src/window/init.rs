@@ -5,10 +5,14 @@
 //! ψ comes in closed form. Over the epochs `k`, the Doppler velocity in ENU is
 //! `v_k = Rz(ψ)·(v₀ + d_k)`, where `d_k = g·t_k + R₀·Δv_k` is the IMU-propagated velocity change
 //! in the odometry frame (from the first epoch, zero bias) and `v₀` the unknown initial velocity.
-//! With the horizontal parts centred over the epochs (which removes `v₀`), the least-squares ψ
-//! is the 2-D Procrustes angle `atan2(Σ d̃ × ṽ, Σ d̃ · ṽ)`; its sigma follows from the
-//! residuals. ψ is observable only when the velocity changes: a static or constant-velocity
-//! start gives [`InitError::YawUnobservable`].
+//! Differencing consecutive epochs removes `v₀` and keeps the zero-bias integration error from
+//! accumulating over the span: `v_{k+1} − v_k = Rz(ψ)·(d_{k+1} − d_k) + c·Δt_k`, where the
+//! drift `c·Δt_k` (an accelerometer bias, a small tilt error) is projected out. The
+//! least-squares ψ is then the 2-D Procrustes angle `atan2(Σ d × v, Σ d · v)` over the
+//! horizontal increments; its sigma follows from their residuals, and `v₀` from the velocities
+//! with ψ fixed. ψ is observable only when the velocity changes: a static or constant-velocity
+//! start gives [`InitError::YawUnobservable`] (measured on the velocities about their mean and
+//! trend). The antenna's lever-arm velocity (ω × lever arm) is neglected here.
 //!
 //! The result is an [`InitialPrior`] and a [`GnssGeometry`] for [`super::SlidingWindow::new`]
 //! and [`super::SlidingWindow::set_geometry`]; the tightly coupled solve refines ψ from there.
@@ -37,9 +41,8 @@ pub struct InitConfig {
     /// The horizontal velocity change (RMS about its mean over the epochs, in the IMU and in the
     /// GNSS velocities alike) below which ψ is unobservable, m/s (0.3).
     pub min_excitation_mps: f64,
-    /// Fit a velocity drift linear in time (a constant acceleration bias, a small tilt error) in
-    /// the horizontal alongside ψ, instead of a constant offset only (true). Costs observability:
-    /// the velocity must change other than linearly.
+    /// Fit a velocity drift linear in time (a constant acceleration bias, a small tilt error)
+    /// alongside ψ (true). Costs observability: the velocity must change other than linearly.
     pub remove_drift: bool,
     /// Gravity magnitude, m/s² (9.81).
     pub gravity_mps2: f64,
@@ -193,7 +196,7 @@ pub struct YawFit {
     pub velocity_odom_mps: Vector3<f64>,
     /// Orientation (odometry from body) at the first fix.
     pub rotation: Rotation3<f64>,
-    /// RMS of the horizontal velocity residuals after the fit, m/s.
+    /// RMS of the horizontal velocity residuals (about their mean and trend) with ψ applied, m/s.
     pub residual_rms_mps: f64,
     /// RMS of the horizontal IMU velocity change about its mean, m/s.
     pub excitation_mps: f64,
@@ -286,35 +289,47 @@ pub fn fit_yaw(
     }
     let n = changes.len() as f64;
     let times: Vec<f64> = velocities_enu.iter().map(|(t, _)| t - t0).collect();
-    let (detrend_d, _) = detrend(&changes, &times, config.remove_drift);
     let vs: Vec<Vector3<f64>> = velocities_enu.iter().map(|(_, v)| *v).collect();
+    // Observability on the velocities themselves (about their mean and trend).
+    let (detrend_d, _) = detrend(&changes, &times, config.remove_drift);
     let (detrend_v, _) = detrend(&vs, &times, config.remove_drift);
-    let (mut dot, mut cross, mut d2, mut v2) = (0.0, 0.0, 0.0, 0.0);
-    for (d, v) in detrend_d.iter().zip(&detrend_v) {
-        let (dd, vv) = (d.xy(), v.xy());
-        dot += dd.dot(&vv);
-        cross += dd.x * vv.y - dd.y * vv.x;
-        d2 += dd.norm_squared();
-        v2 += vv.norm_squared();
-    }
+    let d2: f64 = detrend_d.iter().map(|d| d.xy().norm_squared()).sum();
+    let v2: f64 = detrend_v.iter().map(|v| v.xy().norm_squared()).sum();
     let (imu_mps, gnss_mps) = ((d2 / n).sqrt(), (v2 / n).sqrt());
     if !(imu_mps >= config.min_excitation_mps && gnss_mps >= config.min_excitation_mps) {
         return Err(InitError::YawUnobservable { imu_mps, gnss_mps, need_mps: config.min_excitation_mps });
     }
+    // ψ from the increments between consecutive epochs, so that the zero-bias integration error
+    // does not accumulate over the span; a drift proportional to the interval (bias, tilt) is
+    // projected out.
+    let steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    let inc_d = project_out(&changes.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>(), &steps, config.remove_drift);
+    let inc_v = project_out(&vs.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>(), &steps, config.remove_drift);
+    let (mut dot, mut cross, mut i2) = (0.0, 0.0, 0.0);
+    for (d, v) in inc_d.iter().zip(&inc_v) {
+        let (dd, vv) = (d.xy(), v.xy());
+        dot += dd.dot(&vv);
+        cross += dd.x * vv.y - dd.y * vv.x;
+        i2 += dd.norm_squared();
+    }
+    if i2.is_nan() || i2 <= 0.0 {
+        return Err(InitError::YawUnobservable { imu_mps, gnss_mps, need_mps: config.min_excitation_mps });
+    }
     let yaw = cross.atan2(dot);
     let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
+    let ri2: f64 = inc_d.iter().zip(&inc_v).map(|(d, v)| (v - rz * d).xy().norm_squared()).sum();
+    // 2(n−1) horizontal increment equations; ψ (and the horizontal drift) estimated.
+    let unknowns = if config.remove_drift { 3.0 } else { 1.0 };
+    let dof = (2.0 * (n - 1.0) - unknowns).max(1.0);
+    let yaw_sigma = (ri2 / dof).sqrt() / i2.sqrt();
     let r2: f64 = detrend_d.iter().zip(&detrend_v).map(|(d, v)| (v - rz * d).xy().norm_squared()).sum();
-    // 2n horizontal equations; ψ and per horizontal axis the offset (and the drift) estimated.
-    let unknowns = if config.remove_drift { 5.0 } else { 3.0 };
-    let dof = (2.0 * n - unknowns).max(1.0);
-    let sigma_v = (r2 / dof).sqrt();
     // The ENU velocity the IMU does not explain, at the first epoch: v₀ (rotated).
     let rest: Vec<Vector3<f64>> = vs.iter().zip(&changes).map(|(v, d)| v - rz * d).collect();
     let (_, (mean, slope, mean_t)) = detrend(&rest, &times, config.remove_drift);
     let v0 = rz.inverse() * (mean - slope * mean_t);
     Ok(YawFit {
         yaw_rad: yaw,
-        yaw_sigma_rad: sigma_v / d2.sqrt(),
+        yaw_sigma_rad: yaw_sigma,
         velocity_odom_mps: v0,
         rotation: *rotation,
         residual_rms_mps: (r2 / n).sqrt(),
@@ -338,6 +353,16 @@ fn detrend(x: &[Vector3<f64>], t: &[f64], drift: bool) -> (Vec<Vector3<f64>>, (V
     };
     let res = x.iter().zip(t).map(|(xi, ti)| xi - mean - slope * (ti - mean_t)).collect();
     (res, (mean, slope, mean_t))
+}
+
+/// `x` less its least-squares component along `w` (per axis) when `drift`.
+fn project_out(x: &[Vector3<f64>], w: &[f64], drift: bool) -> Vec<Vector3<f64>> {
+    let ww: f64 = w.iter().map(|v| v * v).sum();
+    if !drift || ww.is_nan() || ww <= 0.0 {
+        return x.to_vec();
+    }
+    let c = x.iter().zip(w).map(|(xi, wi)| xi * *wi).sum::<Vector3<f64>>() / ww;
+    x.iter().zip(w).map(|(xi, wi)| xi - c * *wi).collect()
 }
 
 /// A window ready for the tightly coupled solve.
@@ -576,9 +601,9 @@ mod tests {
                 fit.yaw_rad, fit.yaw_sigma_rad, fit.residual_rms_mps, fit.excitation_mps
             );
             worst = worst.max(err);
-            // The zero-bias integration over 10 s (0.02 m/s² accel bias, 2e-4 rad/s gyro bias)
-            // dominates: a few hundredths of a radian, well inside the prior the window gets.
-            assert!(err < 0.06, "psi {yaw}: error {err} rad");
+            // 0.02 m/s² accel bias, 2e-4 rad/s gyro bias, 0.05 m/s velocity noise: about a
+            // hundredth of a radian, well inside the prior the window gets.
+            assert!(err < 0.03, "psi {yaw}: error {err} rad");
             let prior_sigma = (fit.yaw_sigma_rad * config.yaw_sigma_scale).max(config.yaw_sigma_floor_rad);
             assert!(err < prior_sigma, "error {err} vs prior sigma {prior_sigma}");
             assert!((fit.velocity_odom_mps - (m.velocity)(0.0)).xy().norm() < 0.2, "{:?}", fit.velocity_odom_mps);
