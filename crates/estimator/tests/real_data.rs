@@ -316,6 +316,12 @@ mod ublox_walk {
                 Err(e) => eprintln!("walk init on {n} epochs: {e}"),
             }
         }
+        // The walker stands still for the first ten seconds: ψ cannot be seen there.
+        let standing = initialize(&epochs[..10], &store, &imu, None, &spp_config, noise, &init_config);
+        assert!(
+            matches!(standing, Err(chiro_estimator::window::init::InitError::YawUnobservable { .. })),
+            "{standing:?}"
+        );
         // A C/N0 mask no satellite passes: a typed error, not a guess.
         let strict = SppConfig { cn0_mask_dbhz: 60.0, ..spp_config.clone() };
         let refused = initialize(&epochs[..20], &store, &imu, None, &strict, noise, &init_config);
