@@ -661,6 +661,10 @@ mod tests {
             fit_yaw(&backwards, &imu, &r, noise, &cfg),
             Err(InitError::TimeNotIncreasing { index: 5, .. })
         ));
+        assert!(InitConfig::default().validate().is_ok());
+        assert!(InitConfig { min_epochs: 2, ..InitConfig::default() }.validate().is_err());
+        assert!(InitConfig { min_satellites: 3, ..InitConfig::default() }.validate().is_err());
+        assert!(InitConfig { nav_sigmas: [0.0; 9], ..InitConfig::default() }.validate().is_err());
         let bad = InitConfig { min_excitation_mps: f64::NAN, ..InitConfig::default() };
         assert!(matches!(fit_yaw(&gnss, &imu, &r, noise, &bad), Err(InitError::BadConfig(_))));
         // Raw epochs without satellites: no fix at all.
