@@ -51,7 +51,8 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
     match args.stage {
         Stage::Source => {
             let log = args.log.context("the source stage needs --log LOG.mcap")?;
-            let n = chiro_runtime::ipc::replay(&log, &args.prefix, true, 0.0, false, &stop).map_err(e)?;
+            let n = chiro_runtime::ipc::replay(&log, &args.prefix, true, 0.0, false, &cfg.runtime.topics, &stop)
+                .map_err(e)?;
             println!("published {n} messages");
         }
         Stage::Recorder => {

@@ -20,13 +20,28 @@ pub struct ReplayArgs {
     /// Service name prefix.
     #[arg(long, default_value = "chiro")]
     pub prefix: String,
+    /// Configuration file (TOML): `[runtime.topics]` names the log's input topics.
+    #[arg(short, long)]
+    pub config: Option<PathBuf>,
 }
 
 pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
+    let cfg = match &args.config {
+        Some(path) => chiro_runtime::config::Config::load(path)?,
+        None => chiro_runtime::config::Config::default(),
+    };
     let stop = std::sync::atomic::AtomicBool::new(false);
     let realtime = args.pace == Pace::Realtime;
-    let n = chiro_runtime::ipc::replay(&args.log, &args.prefix, realtime, args.seek_s, args.looping, &stop)
-        .map_err(|e| anyhow::anyhow!(e))?;
+    let n = chiro_runtime::ipc::replay(
+        &args.log,
+        &args.prefix,
+        realtime,
+        args.seek_s,
+        args.looping,
+        &cfg.runtime.topics,
+        &stop,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
     println!("published {n} messages");
     Ok(())
 }

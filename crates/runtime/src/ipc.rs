@@ -460,16 +460,20 @@ fn sizing_for(initial: usize) -> ServiceSizing {
 
 /// Publishes the log's messages on the [`SERVICE_TOPICS`] services (the source alone,
 /// `chiro replay`): paced in real time or as fast as possible, from `seek_s` into the log,
-/// once or in a loop, until the end or `stop` (or Ctrl-C / SIGTERM). Returns messages sent.
+/// once or in a loop, until the end or `stop` (or Ctrl-C / SIGTERM). The log's topics are
+/// first renamed to chiro's by `input_topics` (the config's `[runtime.topics]`). Returns
+/// messages sent.
 pub fn replay(
     log: &std::path::Path,
     prefix: &str,
     realtime: bool,
     seek_s: f64,
     looping: bool,
+    input_topics: &crate::pipeline::InputTopics,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
     let mut msgs = crate::log::read_messages(log)?;
+    input_topics.apply(&mut msgs);
     msgs.sort_by_key(|m| m.log_time_ns);
     let first = msgs.first().map_or(0, |m| m.log_time_ns);
     let seek_ns = if seek_s.is_finite() && seek_s > 0.0 { (seek_s * 1e9) as u64 } else { 0 };
@@ -793,7 +797,16 @@ mod tests {
             let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &stop).unwrap());
             // Let the recorder's subscribers connect before the source publishes.
             std::thread::sleep(Duration::from_millis(300));
-            let sent = replay(&input, &prefix, false, 0.0, false, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+            let sent = replay(
+                &input,
+                &prefix,
+                false,
+                0.0,
+                false,
+                &Default::default(),
+                &std::sync::atomic::AtomicBool::new(false),
+            )
+            .unwrap();
             std::thread::sleep(Duration::from_millis(300));
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
             (sent, rec.join().unwrap().messages)
@@ -805,6 +818,38 @@ mod tests {
         assert_eq!(imgs.len(), 4);
         let img: ImageMsg = crate::wire::decode(&imgs[3].data).unwrap();
         assert_eq!((img.header.sec, img.data), (3, &pixels[..]));
+    }
+
+    /// A log whose IMU topic is `/my/imu`: with `[runtime.topics] imu = "/my/imu"` replay
+    /// publishes it on chiro's `/imu` service and the recording has it there.
+    #[test]
+    fn replay_renames_configured_input_topics() {
+        use crate::wire::ImuMsg;
+        let tmp = tempfile::tempdir().unwrap();
+        let input = tmp.path().join("in.mcap");
+        let mut w = crate::log::LogWriter::create(&input).unwrap();
+        for i in 0..3u64 {
+            w.write_ros("/my/imu", i * 10_000_000, &ImuMsg::default()).unwrap();
+        }
+        w.finish().unwrap();
+        let topics = crate::pipeline::InputTopics { imu: "/my/imu".into(), ..Default::default() };
+        let prefix = unique("rename");
+        let out = tmp.path().join("out.mcap");
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let never = std::sync::atomic::AtomicBool::new(false);
+        let (sent, written) = std::thread::scope(|s| {
+            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &stop).unwrap());
+            std::thread::sleep(Duration::from_millis(300));
+            let sent = replay(&input, &prefix, false, 0.0, false, &topics, &never).unwrap();
+            std::thread::sleep(Duration::from_millis(300));
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            (sent, rec.join().unwrap().messages)
+        });
+        assert_eq!((sent, written), (3, 3));
+        let back = crate::log::read_messages(&out).unwrap();
+        assert!(back.iter().all(|m| m.topic == crate::import::topics::IMU), "{:?}", back.first().map(|m| &m.topic));
+        let default_sent = replay(&input, &prefix, false, 0.0, false, &Default::default(), &never).unwrap();
+        assert_eq!(default_sent, 0, "/my/imu is no service without the config");
     }
 
     #[test]

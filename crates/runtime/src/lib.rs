@@ -13,7 +13,9 @@
 //!   zstd-compressed, indexed log writer, which pushes every finished chunk to the file (a
 //!   kill -9 loses at most the open chunk).
 //! - [`import`]: RGB-D folders, KITTI/GTSAM IMU+GPS, u-blox UBX+IMU and RINEX into logs; the
-//!   channel names of everything chiro reads and writes are [`import::topics`].
+//!   channel names of everything chiro reads and writes are [`import::topics`]; a log with
+//!   other input names is read through the config's `[runtime.topics]`
+//!   ([`pipeline::InputTopics`]) by `chiro run` and `chiro replay`.
 //! - [`pipeline`]: the stage lifecycle, drop-oldest bounded queues, `realtime`/`fast`/`lockstep`
 //!   pacing, seek and loop, an external stop (Ctrl-C / SIGTERM finish the output log), per-stage
 //!   diagnostics every `diagnostics_period_s` of log time, and the pose stage (trajectory and
@@ -21,15 +23,18 @@
 //! - [`ipc`]: iceoryx2 services with `#[repr(C)]` [`ipc::FrameHeader`]s in front of `[u8]`
 //!   slices written in place, sized deliberately (the shared memory is logged); `replay`,
 //!   `record` and `run_node` for running stages as separate processes; dead nodes' resources
-//!   are cleaned at start and Ctrl-C / SIGTERM end them cleanly.
+//!   are cleaned at start (scoped to the pipeline's prefix) and Ctrl-C / SIGTERM end them
+//!   cleanly. The recorder finds a stage process that died (kill -9) by iceoryx2's node
+//!   liveness, warns naming the stage, counts it on `/chiro/diagnostics` and in its summary,
+//!   and removes its stale resources so the stage can be started again.
 //! - [`tsdf_stage`]: depth + color + poses into chiro-tsdf, each changed mesh block out as a
 //!   Foxglove `SceneUpdate` entity; [`tsdf_stage::mesh_from_log`] rebuilds the mesh for PLY.
 //! - [`export`]: the trajectory as latitude/longitude/height, the last scene graph, label
 //!   images as PNGs.
 //!
 //! Not built yet: the estimator, segnet and HSG stages in the pipeline (so nothing writes the
-//! label, scene-graph or ENU-origin channels that [`export`] reads yet), per-stage process
-//! supervision/restart, the soak test.
+//! label, scene-graph or ENU-origin channels that [`export`] reads yet); automatic restart of a
+//! dead stage process (it is reported, and restarted by hand with `chiro node`).
 //!
 //! ```
 //! use chiro_runtime::config::Config;

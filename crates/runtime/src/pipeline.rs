@@ -350,6 +350,18 @@ impl InputTopics {
         Some(log_topic)
     }
 
+    /// [`InputTopics::rename`] over a log's messages: renamed in place, the ignored removed.
+    pub fn apply(&self, messages: &mut Vec<crate::log::LogMessage>) {
+        messages.retain_mut(|m| match self.rename(&m.topic) {
+            Some(ours) if ours != m.topic => {
+                m.topic = ours.to_owned();
+                true
+            }
+            Some(_) => true,
+            None => false,
+        });
+    }
+
     /// Each a topic starting with '/', no two the same.
     pub fn validate(&self) -> Result<(), String> {
         let pairs = self.pairs();
@@ -452,14 +464,7 @@ impl Inputs {
     fn load(input: &Path, opts: &RunOptions<'_>, input_topics: &InputTopics) -> Result<Self, PipelineError> {
         let mut schemas = Vec::new();
         let mut messages = crate::log::read_messages(input)?;
-        messages.retain_mut(|m| match input_topics.rename(&m.topic) {
-            Some(ours) if ours != m.topic => {
-                m.topic = ours.to_owned();
-                true
-            }
-            Some(_) => true,
-            None => false,
-        });
+        input_topics.apply(&mut messages);
         // Log order (stable): the order stages see and the recorder writes.
         messages.sort_by_key(|m| m.log_time_ns);
         let first = messages.first().map_or(0, |m| m.log_time_ns);
