@@ -164,14 +164,14 @@ impl std::fmt::Display for DeadStage {
     }
 }
 
-/// The scope of a node name: what follows the last `@`, or empty.
+/// The scope of a node name: what follows the first `@` (roles have none), or empty.
 fn scope_of(name: &str) -> &str {
-    name.rsplit_once('@').map_or("", |(_, scope)| scope)
+    name.split_once('@').map_or("", |(_, scope)| scope)
 }
 
 /// The stage a chiro node name stands for.
 fn stage_of(name: &str) -> String {
-    let role = name.rsplit_once('@').map_or(name, |(role, _)| role);
+    let role = name.split_once('@').map_or(name, |(role, _)| role);
     match role {
         "chiro-replay" => "source".to_owned(),
         "chiro-record" => "recorder".to_owned(),
@@ -850,6 +850,14 @@ mod tests {
         assert!(back.iter().all(|m| m.topic == crate::import::topics::IMU), "{:?}", back.first().map(|m| &m.topic));
         let default_sent = replay(&input, &prefix, false, 0.0, false, &Default::default(), &never).unwrap();
         assert_eq!(default_sent, 0, "/my/imu is no service without the config");
+    }
+
+    #[test]
+    fn node_names_give_scope_and_stage() {
+        assert_eq!((scope_of("chiro-node-pose@chiro"), stage_of("chiro-node-pose@chiro")), ("chiro", "pose".into()));
+        assert_eq!((scope_of("chiro-replay@a@b"), stage_of("chiro-replay@a@b")), ("a@b", "source".into()));
+        assert_eq!((scope_of("chiro-record@x"), stage_of("chiro-record@x")), ("x", "recorder".into()));
+        assert_eq!((scope_of("chiro-run-7"), stage_of("chiro-run-7")), ("", "chiro-run-7".into()));
     }
 
     #[test]
