@@ -162,6 +162,11 @@ fn kill_9_during_record_keeps_every_finished_chunk() {
     replay.kill().unwrap();
     replay.wait().unwrap();
     check_killed_log(&out);
+    // The next process of the pipeline reports both dead stages and removes what they left.
+    let next = chiro().args(["replay", "--seek", "1000", "--prefix", &prefix]).arg(&input).output().unwrap();
+    assert!(next.status.success());
+    let stderr = String::from_utf8_lossy(&next.stderr);
+    assert!(stderr.contains("stage recorder") && stderr.contains("stage source"), "{stderr}");
 }
 
 fn sigterm(child: &Child) {
@@ -222,13 +227,17 @@ fn killed_replay_does_not_block_the_next_and_sigterm_finishes_the_recording() {
     first.kill().unwrap();
     first.wait().unwrap();
 
-    let mut rec = chiro().args(["record", "--prefix", &prefix, "-o"]).arg(&out).stdout(Stdio::null()).spawn().unwrap();
+    let mut rec = chiro().args(["record", "--prefix", &prefix, "-o"]).arg(&out).stdout(Stdio::piped()).spawn().unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let second = chiro().args(["replay", "--prefix", &prefix]).arg(&input).output().unwrap();
     assert!(second.status.success(), "second replay: {}", String::from_utf8_lossy(&second.stderr));
     assert!(String::from_utf8_lossy(&second.stdout).contains("published 200 messages"));
     sigterm(&rec);
     assert!(wait_exit(&mut rec).success());
+    // The recorder, started after the kill, counts the dead source it cleaned.
+    let mut summary = String::new();
+    std::io::Read::read_to_string(&mut rec.stdout.take().unwrap(), &mut summary).unwrap();
+    assert!(summary.contains("dead stage processes: 1 (source)"), "{summary}");
     let i = info(&out);
     assert!(i.ok, "{}\n{}", i.stdout, i.stderr);
     assert!(i.messages > 100, "the recorder kept only {} of 200", i.messages);

@@ -143,6 +143,8 @@ pub struct ChiroNode {
     /// The part of the node name after `@` (the pipeline's prefix; empty without one): only
     /// dead nodes of the same scope are reported and cleaned by this node.
     scope: String,
+    /// The dead nodes this node removed when it was created.
+    dead_at_start: Vec<DeadStage>,
 }
 
 /// A stage process that died without closing its iceoryx2 node (kill -9, a crash), found by
@@ -225,12 +227,13 @@ impl ChiroNode {
             .config(&config)
             .create::<ipc::Service>()
             .map_err(|e| setup("node", name, e))?;
-        let me = ChiroNode { node, scope: scope_of(name).to_owned() };
+        let mut me = ChiroNode { node, scope: scope_of(name).to_owned(), dead_at_start: Vec::new() };
         let dead = me.remove_dead_nodes();
         for d in &dead {
             tracing::warn!("{d} had died; its stale iceoryx2 resources are removed");
         }
         tracing::info!("iceoryx2 node {name}: {} dead node(s) cleaned", dead.len());
+        me.dead_at_start = dead;
         Ok(me)
     }
 
@@ -242,6 +245,11 @@ impl ChiroNode {
             name.pop();
         }
         Self::new(&name)
+    }
+
+    /// The dead nodes of its scope this node found and removed when it was created.
+    pub fn dead_at_start(&self) -> &[DeadStage] {
+        &self.dead_at_start
     }
 
     /// Finds the nodes of this node's scope whose process died without closing them
@@ -542,8 +550,8 @@ pub const DEAD_NODE_CHECK_PERIOD: Duration = Duration::from_millis(100);
 
 /// Records the [`SERVICE_TOPICS`] services into an MCAP log (the recorder alone,
 /// `chiro record`) until `stop`, Ctrl-C or SIGTERM; the log is finished and readable then.
-/// Every [`DEAD_NODE_CHECK_PERIOD`] it looks for stage processes of its pipeline that died:
-/// each is warned about, its stale resources removed, and a `/chiro/diagnostics` JSON message
+/// Every [`DEAD_NODE_CHECK_PERIOD`] it looks for stage processes of its pipeline that died
+/// (and counts those that had died before it started): each is warned about, its stale resources removed, and a `/chiro/diagnostics` JSON message
 /// (`"event":"stage_died"`, the stage, its pid and the running `dead_stages` count) written.
 pub fn record(
     output: &std::path::Path,
@@ -560,6 +568,8 @@ pub fn record(
     let mut report = RecordReport::default();
     let mut last_stamp_ns = 0u64;
     let mut last_check = std::time::Instant::now();
+    // Stage processes of this pipeline that had died before the recorder started count too.
+    let mut found: Vec<DeadStage> = node.dead_at_start().to_vec();
     let mut run = true;
     while run {
         run = node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed);
@@ -585,7 +595,8 @@ pub fn record(
         }
         if last_check.elapsed() >= DEAD_NODE_CHECK_PERIOD || !run {
             last_check = std::time::Instant::now();
-            for d in node.remove_dead_nodes() {
+            found.extend(node.remove_dead_nodes());
+            for d in found.drain(..) {
                 report.dead_stages.push(d.clone());
                 tracing::warn!(
                     "{d} died without closing; its stale iceoryx2 resources are removed (restart it with chiro node {}); {} stage process(es) died so far",
