@@ -56,9 +56,19 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         Pace::Fast => pipeline::Pace::Fast,
         Pace::Lockstep => pipeline::Pace::Lockstep,
     };
-    let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(cfg.tsdf.clone(), &cfg.runtime.pose_source)
+    let mut tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(cfg.tsdf.clone(), &cfg.runtime.pose_source)
+        .and_then(|t| t.with_hsg(&cfg.hsg))
         .map_err(|e| anyhow::anyhow!("tsdf stage: {e}"))?;
-    let stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source)), Box::new(tsdf)];
+    if !cfg.runtime.labels_source.is_empty() {
+        tsdf = tsdf.with_labels(&cfg.runtime.labels_source, &cfg.runtime.label_map_source);
+    }
+    let mut stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source))];
+    if cfg.segnet.enabled {
+        let segnet = chiro_runtime::segnet_stage::SegnetStage::new(&cfg.segnet)
+            .map_err(|e| anyhow::anyhow!("segnet stage ([segnet] enabled): {e}"))?;
+        stages.push(Box::new(segnet));
+    }
+    stages.push(Box::new(tsdf));
     anyhow::ensure!(args.seek.is_finite() && args.seek >= 0.0, "--seek must be a finite number of seconds >= 0");
     // Ctrl-C / SIGTERM stop the input; what is in flight is processed and the log finished.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));

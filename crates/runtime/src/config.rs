@@ -5,6 +5,8 @@ use std::path::Path;
 use chiro_tsdf::TsdfConfig;
 
 use crate::pipeline::RuntimeConfig;
+use crate::segnet_stage::SegnetStageConfig;
+use crate::tsdf_stage::HsgStageConfig;
 
 /// Why a configuration is unusable.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +45,10 @@ pub struct Config {
     pub runtime: RuntimeConfig,
     /// chiro-tsdf.
     pub tsdf: TsdfConfig,
+    /// The segnet stage (chiro-segnet; off by default).
+    pub segnet: SegnetStageConfig,
+    /// The scene-graph stage (chiro-hsg over the TSDF stage's map; off by default).
+    pub hsg: HsgStageConfig,
 }
 
 impl Config {
@@ -54,6 +60,8 @@ impl Config {
         cfg.tsdf
             .validate()
             .map_err(|e| ConfigError::Invalid { source_name: source_name.to_owned(), error: e.to_string() })?;
+        cfg.segnet.validate().map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
+        cfg.hsg.validate().map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
         Ok(cfg)
     }
 
@@ -94,6 +102,14 @@ mod tests {
         let e = Config::from_toml_str("[runtime]\nqueue_capacity = 0\n", "my.toml").unwrap_err().to_string();
         assert!(e.contains("my.toml") && e.contains("queue_capacity"), "{e}");
         assert!(matches!(Config::load(Path::new("/nonexistent.toml")), Err(ConfigError::Io { .. })));
+        let e = Config::from_toml_str("[segnet]\nenable = true\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("enable"), "{e}");
+        let e = Config::from_toml_str("[hsg]\nperiod_s = -1.0\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("hsg.period_s"), "{e}");
+        let e = Config::from_toml_str("[hsg.builder]\nmin_floor_area = 1.0\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("min_floor_area"), "{e}");
+        let cfg = Config::from_toml_str("[segnet]\nenabled = true\n[hsg]\nenabled = true\n", "t").unwrap();
+        assert!(cfg.segnet.enabled && cfg.hsg.enabled && !Config::default().segnet.enabled);
     }
 
     #[test]

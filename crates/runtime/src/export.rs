@@ -127,16 +127,26 @@ pub fn write_llh_csv(rows: &[(f64, Geodetic)], out: &mut impl std::io::Write) ->
     Ok(())
 }
 
-/// The last scene graph of the log (`/chiro/hsg`), as its JSON text, and how many there were.
+/// The last scene graph of the log (`/chiro/hsg`: a `std_msgs/String` in CDR, or the JSON
+/// itself on a `json` channel), as its JSON text, and how many there were.
 pub fn last_scene_graph(path: &Path) -> Result<(Vec<u8>, usize), ExportError> {
     let msgs = crate::log::read_messages(path)?;
     let graphs: Vec<&LogMessage> = of_topic(&msgs, topics::HSG).collect();
     let Some(last) = graphs.last() else {
         return Err(ExportError::Missing {
             path: path.to_owned(),
-            what: format!("no scene graph on {} (the HSG stage is not in chiro run yet)", topics::HSG),
+            what: format!("no scene graph on {} (enable the [hsg] stage of chiro run)", topics::HSG),
         });
     };
+    if last.message_encoding == wire::CDR_ENCODING {
+        let msg: wire::StringMsg = wire::decode(&last.data).map_err(|e| ExportError::Decode {
+            path: path.to_owned(),
+            topic: topics::HSG,
+            index: graphs.len() - 1,
+            cause: e.to_string(),
+        })?;
+        return Ok((msg.data.into_bytes(), graphs.len()));
+    }
     Ok((last.data.clone(), graphs.len()))
 }
 
@@ -148,7 +158,7 @@ pub fn label_images(path: &Path, dir: &Path) -> Result<usize, ExportError> {
     if labels.is_empty() {
         return Err(ExportError::Missing {
             path: path.to_owned(),
-            what: format!("no label images on {} (the segnet stage is not in chiro run yet)", topics::LABELS),
+            what: format!("no label images on {} (enable the [segnet] stage of chiro run)", topics::LABELS),
         });
     }
     std::fs::create_dir_all(dir).map_err(|e| ExportError::Write { path: dir.to_owned(), cause: e.to_string() })?;

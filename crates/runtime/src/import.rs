@@ -50,8 +50,12 @@ pub mod topics {
     /// north-up there (a GNSS-anchored run writes it once); `export trajectory --format llh`
     /// turns `/chiro/pose` into latitude, longitude and height with it.
     pub const ENU_ORIGIN: &str = "/chiro/enu_origin";
-    /// The scene graph as chiro HSG JSON (`json` encoding), one whole graph per message.
+    /// The scene graph as chiro HSG JSON in a `std_msgs/String`, one whole graph per message
+    /// (`chiro export hsg` also reads the JSON as a schema-less `json` channel).
     pub const HSG: &str = "/chiro/hsg";
+    /// `std_msgs/String`: the label map (chiro-types JSON) of the [`LABELS`] class ids, written
+    /// once before the first label image.
+    pub const LABEL_MAP: &str = "/chiro/label_map";
     /// Label images (`sensor_msgs/Image`, `mono8`: one class id per pixel).
     pub const LABELS: &str = "/chiro/labels";
 }

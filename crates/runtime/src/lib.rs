@@ -29,12 +29,20 @@
 //!   and removes its stale resources so the stage can be started again.
 //! - [`tsdf_stage`]: depth + color + poses into chiro-tsdf, each changed mesh block out as a
 //!   Foxglove `SceneUpdate` entity; [`tsdf_stage::mesh_from_log`] rebuilds the mesh for PLY.
+//!   Optionally fuses class-id images of a log channel (`runtime.labels_source`, e.g. a
+//!   simulator's true labels) as semantics, and (`[hsg]`) runs chiro-hsg's builder over the map
+//!   every `period_s` of log time and at the end, the graph out as chiro HSG JSON on
+//!   `/chiro/hsg`.
+//! - [`segnet_stage`] (`[segnet]`, off by default): BatNet on each color frame, `mono8` label
+//!   images on `/chiro/labels` with the input's stamp, the label map on `/chiro/label_map`;
+//!   bad frames are counted drops with a warning.
 //! - [`export`]: the trajectory as latitude/longitude/height, the last scene graph, label
 //!   images as PNGs.
 //!
-//! Not built yet: the estimator, segnet and HSG stages in the pipeline (so nothing writes the
-//! label, scene-graph or ENU-origin channels that [`export`] reads yet); automatic restart of a
-//! dead stage process (it is reported, and restarted by hand with `chiro node`).
+//! Not built yet: the estimator stage in the pipeline (so nothing writes the ENU-origin channel
+//! that [`export`] reads yet); feeding one stage's outputs to another (the segnet stage's
+//! labels are not fused by the TSDF stage); segnet and HSG as `chiro node` processes; automatic
+//! restart of a dead stage process (it is reported, and restarted by hand with `chiro node`).
 //!
 //! ```
 //! use chiro_runtime::config::Config;
@@ -56,5 +64,6 @@ pub mod import;
 pub mod ipc;
 pub mod log;
 pub mod pipeline;
+pub mod segnet_stage;
 pub mod tsdf_stage;
 pub mod wire;

@@ -287,6 +287,13 @@ pub struct RuntimeConfig {
     pub diagnostics_period_s: f64,
     /// The input log's topic names (`[runtime.topics]`), for bags recorded with other names.
     pub topics: InputTopics,
+    /// A log channel of `mono8` class-id images (`sensor_msgs/Image`, the depth's size and
+    /// stamps) that the TSDF stage fuses as semantics, e.g. `/camera/labels/image_raw` of a
+    /// `chiro sim` log; empty (the default): the map has no semantics.
+    pub labels_source: String,
+    /// The log channel with the label map of `labels_source` (`std_msgs/String` of label-map
+    /// JSON; default `/sim/label_map`, what `chiro sim` writes).
+    pub label_map_source: String,
 }
 
 /// The topics of the input log that chiro reads (the `[runtime.topics]` table), defaults the
@@ -385,6 +392,8 @@ impl Default for RuntimeConfig {
             chunk_bytes: crate::log::DEFAULT_CHUNK_BYTES,
             diagnostics_period_s: 1.0,
             topics: InputTopics::default(),
+            labels_source: String::new(),
+            label_map_source: "/sim/label_map".to_owned(),
         }
     }
 }
@@ -406,6 +415,18 @@ impl RuntimeConfig {
         }
         if !(4096..=1 << 30).contains(&self.chunk_bytes) {
             return Err(format!("runtime.chunk_bytes must be in 4096..=2^30, is {}", self.chunk_bytes));
+        }
+        if !(self.labels_source.is_empty() || self.labels_source.starts_with('/')) {
+            return Err(format!(
+                "runtime.labels_source must be empty or a topic starting with '/', is {:?}",
+                self.labels_source
+            ));
+        }
+        if !self.label_map_source.starts_with('/') {
+            return Err(format!(
+                "runtime.label_map_source must be a topic starting with '/', is {:?}",
+                self.label_map_source
+            ));
         }
         self.topics.validate()
     }

@@ -1,17 +1,74 @@
 //! The TSDF stage: depth (+ color) frames with poses from the configured pose source fused
 //! into chiro-tsdf's volume; each changed block's mesh published as a Foxglove `SceneUpdate`
 //! (JSON) entity named after the block, so a viewer replaces exactly the blocks that changed.
+//!
+//! Semantics: with [`TsdfStage::with_labels`] the stage also reads `mono8` class-id images
+//! from a log channel (e.g. a simulator's ground-truth labels) and their label map (a
+//! `std_msgs/String` of label-map JSON), and fuses each frame's labels as probabilities
+//! ([`TRUE_CLASS_PROBABILITY`] on the labelled class). Once the label map is known a frame
+//! waits for its label image too. Stage outputs do not feed other stages, so the segnet
+//! stage's `/chiro/labels` are not fused (yet).
+//!
+//! The scene graph ([`TsdfStage::with_hsg`], the `[hsg]` table): every `period_s` of log time,
+//! and once more at the end, chiro-hsg's [`Builder`] runs over the map (an ESDF updated over
+//! the map's bounding sphere) and the whole graph goes out as chiro HSG JSON in a
+//! `std_msgs/String` on [`topics::HSG`].
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use chiro_tsdf::{Depth, DepthFrame, MergedIntegrator, Mesher, TsdfConfig, VolumetricMap};
-use chiro_types::{DepthMm, ImageView, PinholeCamera, Rgb8, Stamp, Transform};
-use nalgebra::{Isometry3, Quaternion as NQuaternion, Translation3, UnitQuaternion};
+use chiro_hsg::volume::TsdfVolume;
+use chiro_hsg::{Builder, BuilderConfig, SceneGraph};
+use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, Mesher, TsdfConfig, VolumetricMap};
+use chiro_types::labels::LabelMap;
+use chiro_types::{DepthMm, ImageView, PinholeCamera, ProbabilityView, Rgb8, Stamp, Transform};
+use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Translation3, UnitQuaternion, Vector3};
 
 use crate::import::topics;
 use crate::pipeline::{Envelope, Stage};
-use crate::wire::{self, CameraInfoMsg, ImageMsg, PoseStampedMsg};
+use crate::wire::{self, CameraInfoMsg, ImageMsg, PoseStampedMsg, StringMsg};
+
+/// The probability a fused label image gives its pixel's class (the rest shared by the others).
+pub const TRUE_CLASS_PROBABILITY: f32 = 0.9;
+
+/// The `[hsg]` table of the config.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HsgStageConfig {
+    /// Build and publish the scene graph (default false).
+    pub enabled: bool,
+    /// Log time between scene graphs, s (default 5); one more is built at the end of the log.
+    pub period_s: f64,
+    /// chiro-hsg's builder parameters (`[hsg.builder]`, chiro-hsg's defaults).
+    pub builder: BuilderConfig,
+}
+
+impl Default for HsgStageConfig {
+    fn default() -> Self {
+        HsgStageConfig { enabled: false, period_s: 5.0, builder: BuilderConfig::default() }
+    }
+}
+
+impl HsgStageConfig {
+    /// `period_s` finite and positive; the builder's own checks.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.period_s.is_finite() && self.period_s > 0.0) {
+            return Err(format!("hsg.period_s must be finite and > 0, is {}", self.period_s));
+        }
+        Builder::new(self.builder.clone()).map(|_| ()).map_err(|e| format!("hsg.builder: {e}"))
+    }
+}
+
+/// The scene-graph state kept between builds.
+struct HsgState {
+    period_ns: u64,
+    next_ns: Option<u64>,
+    builder: Builder,
+    graph: SceneGraph,
+    esdf: Esdf,
+    frames_at_last_build: u64,
+    last_t: u64,
+}
 
 /// The mesh topic (`foxglove.SceneUpdate`, JSON).
 pub const MESH_TOPIC: &str = "/chiro/mesh";
@@ -32,8 +89,15 @@ pub struct TsdfStage {
     depth: BTreeMap<u64, Arc<[u8]>>,
     color: BTreeMap<u64, Arc<[u8]>>,
     poses: BTreeMap<u64, Isometry3<f64>>,
+    labels_source: Option<(String, String)>,
+    labels: BTreeMap<u64, Arc<[u8]>>,
+    classes: usize,
+    probabilities: Vec<f32>,
+    hsg: Option<HsgState>,
     /// Frames fused.
     pub frames_integrated: u64,
+    /// Scene graphs published.
+    pub graphs_published: u64,
 }
 
 impl std::fmt::Debug for TsdfStage {
@@ -55,8 +119,115 @@ impl TsdfStage {
             depth: BTreeMap::new(),
             color: BTreeMap::new(),
             poses: BTreeMap::new(),
+            labels_source: None,
+            labels: BTreeMap::new(),
+            classes: 0,
+            probabilities: Vec::new(),
+            hsg: None,
             frames_integrated: 0,
+            graphs_published: 0,
         })
+    }
+
+    /// Also fuses `mono8` class-id images from `labels_topic`, with the label map (JSON in a
+    /// `std_msgs/String`) from `label_map_topic`.
+    pub fn with_labels(mut self, labels_topic: &str, label_map_topic: &str) -> Self {
+        self.labels_source = Some((labels_topic.to_owned(), label_map_topic.to_owned()));
+        self
+    }
+
+    /// Also builds and publishes the scene graph (when `cfg.enabled`).
+    pub fn with_hsg(mut self, cfg: &HsgStageConfig) -> Result<Self, String> {
+        cfg.validate()?;
+        if cfg.enabled {
+            self.hsg = Some(HsgState {
+                period_ns: (cfg.period_s * 1e9).round().max(1.0) as u64,
+                next_ns: None,
+                builder: Builder::new(cfg.builder.clone()).map_err(|e| e.to_string())?,
+                graph: SceneGraph::new(),
+                esdf: Esdf::new(EsdfConfig::default(), self.map.config().voxel_size_m),
+                frames_at_last_build: 0,
+                last_t: 0,
+            });
+        }
+        Ok(self)
+    }
+
+    fn set_label_map(&mut self, data: &[u8]) -> Result<(), String> {
+        let msg: StringMsg = wire::decode(data).map_err(|e| e.to_string())?;
+        let map = LabelMap::from_json_str(&msg.data, "label map message").map_err(|e| e.to_string())?;
+        if self.map.label_map().is_some() {
+            return Ok(());
+        }
+        if self.frames_integrated > 0 {
+            tracing::warn!("tsdf: a label map arrived after {} frames were fused; ignored", self.frames_integrated);
+            return Ok(());
+        }
+        self.classes = map.len();
+        self.map = VolumetricMap::with_semantics(self.map.config().clone(), map).map_err(|e| e.to_string())?;
+        Ok(())
+    }
+
+    /// One-hot-ish planar probabilities from a label image of the depth's size, or `None`.
+    fn fill_probabilities(&mut self, t: u64, width: u32, height: u32) -> Result<bool, String> {
+        let Some(bytes) = self.labels.get(&t) else { return Ok(false) };
+        let l: ImageMsg = wire::decode(bytes).map_err(|e| e.to_string())?;
+        let (w, h, step) = (l.width as usize, l.height as usize, l.step as usize);
+        if l.width != width || l.height != height || step < w || l.data.len() < step.saturating_mul(h) {
+            tracing::warn!("tsdf: label image at {t} ns is {w}x{h} (step {step}), not the depth's {width}x{height}");
+            return Ok(false);
+        }
+        let plane = w * h;
+        let classes = self.classes;
+        let rest = if classes > 1 { (1.0 - TRUE_CLASS_PROBABILITY) / (classes - 1) as f32 } else { 0.0 };
+        self.probabilities.clear();
+        self.probabilities.resize(classes * plane, rest);
+        for (y, row) in l.data.chunks(step).take(h).enumerate() {
+            for (x, &label) in row.iter().take(w).enumerate() {
+                if let Some(p) = self.probabilities.get_mut(usize::from(label) * plane + y * w + x) {
+                    *p = TRUE_CLASS_PROBABILITY;
+                }
+            }
+        }
+        Ok(true)
+    }
+
+    fn build_graph(&mut self, t: u64, out: &mut Vec<Envelope>) -> Result<(), String> {
+        let Some(h) = self.hsg.as_mut() else { return Ok(()) };
+        h.frames_at_last_build = self.frames_integrated;
+        let blocks = self.map.tsdf().sorted_indices();
+        if blocks.is_empty() {
+            return Ok(());
+        }
+        let bs = self.map.config().block_size_m();
+        let (mut lo, mut hi) =
+            (Point3::from(Vector3::repeat(f64::INFINITY)), Point3::from(Vector3::repeat(f64::NEG_INFINITY)));
+        for b in &blocks {
+            let o = b.origin(bs);
+            lo = lo.inf(&o);
+            hi = hi.sup(&(o + Vector3::repeat(bs)));
+        }
+        let center = nalgebra::center(&lo, &hi);
+        h.esdf.update(self.map.tsdf(), &center, (hi - lo).norm() / 2.0);
+        let volume = TsdfVolume::new(&self.map, &h.esdf);
+        let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
+        h.builder.update(&mut h.graph, &volume, stamp).map_err(|e| format!("scene graph: {e}"))?;
+        h.graph.drain_changes();
+        let json = chiro_hsg::io::to_string(&h.graph, chiro_hsg::io::Format::Chiro).map_err(|e| e.to_string())?;
+        out.push(Envelope::ros(topics::HSG, t, &StringMsg { data: json }));
+        self.graphs_published += 1;
+        Ok(())
+    }
+
+    fn maybe_build_graph(&mut self, t: u64, out: &mut Vec<Envelope>) -> Result<(), String> {
+        let Some(h) = self.hsg.as_mut() else { return Ok(()) };
+        h.last_t = h.last_t.max(t);
+        let next = *h.next_ns.get_or_insert(t.saturating_add(h.period_ns));
+        if t >= next && self.frames_integrated > h.frames_at_last_build {
+            h.next_ns = Some(t.saturating_add(h.period_ns));
+            return self.build_graph(t, out);
+        }
+        Ok(())
     }
 
     fn try_integrate(&mut self, t: u64, out: &mut Vec<Envelope>) -> Result<(), String> {
@@ -64,9 +235,14 @@ impl TsdfStage {
         else {
             return Ok(());
         };
-        let d: ImageMsg = wire::decode(depth_bytes).map_err(|e| e.to_string())?;
+        let (depth_bytes, pose) = (depth_bytes.clone(), *pose);
+        if self.map.label_map().is_some() && !self.labels.contains_key(&t) {
+            return Ok(());
+        }
+        let d: ImageMsg = wire::decode(&depth_bytes).map_err(|e| e.to_string())?;
         let depth = ImageView::<DepthMm>::from_ros(d.width, d.height, &d.encoding, d.is_bigendian != 0, d.step, d.data)
             .map_err(|e| format!("depth: {e}"))?;
+        let have_probabilities = self.map.label_map().is_some() && self.fill_probabilities(t, d.width, d.height)?;
         let color_msg = match self.color.get(&t) {
             Some(c) => Some(wire::decode::<ImageMsg>(c).map_err(|e| e.to_string())?),
             None => None,
@@ -77,8 +253,16 @@ impl TsdfStage {
             .and_then(|c| ImageView::<Rgb8>::from_ros(c.width, c.height, &c.encoding, false, c.step, c.data).ok());
         let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
         let frame =
-            DepthFrame { depth: Depth::Mm(depth), color, camera, world_from_camera: Transform::new(*pose), stamp };
-        self.integrator.integrate(&mut self.map, &frame, None).map_err(|e| e.to_string())?;
+            DepthFrame { depth: Depth::Mm(depth), color, camera, world_from_camera: Transform::new(pose), stamp };
+        let probabilities = if have_probabilities {
+            Some(
+                ProbabilityView::new(self.classes, d.width, d.height, &self.probabilities)
+                    .map_err(|e| e.to_string())?,
+            )
+        } else {
+            None
+        };
+        self.integrator.integrate(&mut self.map, &frame, probabilities.as_ref()).map_err(|e| e.to_string())?;
         self.frames_integrated += 1;
         let changed = self.mesher.update(self.map.tsdf(), self.map.semantic());
         let (sec, nsec) = (t / 1_000_000_000, t % 1_000_000_000);
@@ -130,6 +314,7 @@ impl TsdfStage {
         self.depth = self.depth.split_off(&(t + 1));
         self.color = self.color.split_off(&(t + 1));
         self.poses = self.poses.split_off(&(t + 1));
+        self.labels = self.labels.split_off(&(t + 1));
         Ok(())
     }
 }
@@ -145,7 +330,11 @@ impl Stage for TsdfStage {
         "tsdf"
     }
     fn accepts(&self, topic: &str) -> bool {
-        topic == topics::DEPTH || topic == topics::COLOR || topic == topics::COLOR_INFO || topic == self.pose_source
+        topic == topics::DEPTH
+            || topic == topics::COLOR
+            || topic == topics::COLOR_INFO
+            || topic == self.pose_source
+            || self.labels_source.as_ref().is_some_and(|(l, m)| topic == l || topic == m)
     }
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
         let t = input.log_time_ns;
@@ -164,6 +353,14 @@ impl Stage for TsdfStage {
                     .map_err(|e| format!("camera_info: {e}"))?;
                 self.camera = Some(cam);
             }
+            topic if self.labels_source.as_ref().is_some_and(|(l, _)| l == topic) => {
+                self.labels.insert(t, input.data.clone());
+                keep_recent(&mut self.labels);
+            }
+            topic if self.labels_source.as_ref().is_some_and(|(_, m)| m == topic) => {
+                self.set_label_map(&input.data)?;
+                return self.maybe_build_graph(t, out);
+            }
             topic if topic == self.pose_source => {
                 let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
                 let q = UnitQuaternion::from_quaternion(NQuaternion::new(
@@ -178,7 +375,17 @@ impl Stage for TsdfStage {
             }
             _ => return Ok(()),
         }
-        self.try_integrate(t, out)
+        self.try_integrate(t, out)?;
+        self.maybe_build_graph(t, out)
+    }
+    fn stop(&mut self, out: &mut Vec<Envelope>) -> Result<(), String> {
+        match &self.hsg {
+            Some(h) if self.frames_integrated > h.frames_at_last_build || self.graphs_published == 0 => {
+                let t = h.last_t;
+                self.build_graph(t, out)
+            }
+            _ => Ok(()),
+        }
     }
 }
 

@@ -1,0 +1,148 @@
+//! The segnet stage: BatNet (chiro-segnet) on each color frame, the class ids out as a
+//! `sensor_msgs/Image` `mono8` on [`topics::LABELS`] with the input's header (same stamp),
+//! and the model's label map once, before the first label image, as a `std_msgs/String` on
+//! [`topics::LABEL_MAP`].
+//!
+//! A frame that cannot be segmented (not rgb8, a buffer too short for its size, an empty
+//! image) is a drop: counted in [`SegnetStage::frames_dropped`], warned about, never a panic.
+
+use std::path::PathBuf;
+
+use chiro_segnet::{Segmenter, SegnetConfig};
+use chiro_types::{ImageView, Rgb8};
+
+use crate::import::topics;
+use crate::pipeline::{Envelope, Stage};
+use crate::wire::{self, ImageMsg, StringMsg};
+
+/// The `[segnet]` table of the config.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegnetStageConfig {
+    /// Run the stage (default false: `chiro run` without `[segnet] enabled = true` writes no
+    /// label images, and needs no ONNX Runtime).
+    pub enabled: bool,
+    /// The BatNet ONNX model, its label map beside it as `MODEL.labels.json` (default
+    /// `models/batnet-tiny-camvid.onnx`, relative to the working directory).
+    pub model: PathBuf,
+    /// ONNX Runtime intra-op threads; 0 lets ONNX Runtime choose (default 0).
+    pub intra_threads: usize,
+}
+
+impl Default for SegnetStageConfig {
+    fn default() -> Self {
+        SegnetStageConfig { enabled: false, model: PathBuf::from("models/batnet-tiny-camvid.onnx"), intra_threads: 0 }
+    }
+}
+
+impl SegnetStageConfig {
+    /// Range checks (the model file itself is checked when the stage is built).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.model.as_os_str().is_empty() {
+            return Err("segnet.model must name an ONNX file".into());
+        }
+        SegnetConfig { intra_threads: self.intra_threads, ..Default::default() }
+            .validate()
+            .map_err(|e| format!("segnet.intra_threads: {e}"))
+    }
+}
+
+/// Segments color frames.
+pub struct SegnetStage {
+    segmenter: Segmenter,
+    label_map_sent: bool,
+    /// Frames segmented.
+    pub frames_segmented: u64,
+    /// Frames that could not be segmented.
+    pub frames_dropped: u64,
+}
+
+impl std::fmt::Debug for SegnetStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SegnetStage")
+            .field("model", &self.segmenter.model_path())
+            .field("frames_segmented", &self.frames_segmented)
+            .field("frames_dropped", &self.frames_dropped)
+            .finish()
+    }
+}
+
+impl SegnetStage {
+    /// Loads the model of `cfg` (ONNX Runtime from `ORT_DYLIB_PATH` or the project's `.venv/`).
+    pub fn new(cfg: &SegnetStageConfig) -> Result<Self, String> {
+        cfg.validate()?;
+        let config = SegnetConfig { intra_threads: cfg.intra_threads, ..Default::default() };
+        let segmenter = Segmenter::load(&cfg.model, &config).map_err(|e| e.to_string())?;
+        Ok(SegnetStage { segmenter, label_map_sent: false, frames_segmented: 0, frames_dropped: 0 })
+    }
+
+    fn segment(&mut self, input: &Envelope) -> Result<Envelope, String> {
+        let img: ImageMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
+        let view = ImageView::<Rgb8>::from_ros(img.width, img.height, &img.encoding, false, img.step, img.data)
+            .map_err(|e| format!("{}x{} {}: {e}", img.width, img.height, img.encoding))?;
+        let seg = self.segmenter.segment_at_image_size(&view).map_err(|e| e.to_string())?;
+        let labels = ImageMsg {
+            header: img.header.clone(),
+            height: seg.height(),
+            width: seg.width(),
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: seg.width(),
+            data: seg.labels(),
+        };
+        Ok(Envelope::ros(topics::LABELS, input.log_time_ns, &labels))
+    }
+}
+
+impl Stage for SegnetStage {
+    fn name(&self) -> &str {
+        "segnet"
+    }
+    fn accepts(&self, topic: &str) -> bool {
+        topic == topics::COLOR
+    }
+    fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
+        match self.segment(input) {
+            Ok(e) => {
+                if !self.label_map_sent {
+                    let map = StringMsg { data: self.segmenter.labels().to_json_string() };
+                    out.push(Envelope::ros(topics::LABEL_MAP, input.log_time_ns, &map));
+                    self.label_map_sent = true;
+                }
+                out.push(e);
+                self.frames_segmented += 1;
+            }
+            Err(cause) => {
+                self.frames_dropped += 1;
+                tracing::warn!(
+                    "segnet: dropped the color frame at {} ns ({} dropped so far): {cause}",
+                    input.log_time_ns,
+                    self.frames_dropped
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_defaults_and_validation() {
+        let c = SegnetStageConfig::default();
+        assert!(!c.enabled);
+        assert!(c.validate().is_ok());
+        let bad = SegnetStageConfig { intra_threads: 100_000, ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("segnet.intra_threads"));
+        let bad = SegnetStageConfig { model: PathBuf::new(), ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("segnet.model"));
+    }
+
+    #[test]
+    fn a_missing_model_is_an_error_not_a_panic() {
+        let c = SegnetStageConfig { model: "/nonexistent/model.onnx".into(), enabled: true, ..Default::default() };
+        assert!(SegnetStage::new(&c).is_err());
+    }
+}
