@@ -80,7 +80,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     println!("{} input messages -> {}", report.input_messages, output.display());
     for s in &report.stages {
-        println!("  stage {}: {} processed, {} dropped, {} emitted", s.stage, s.processed, s.dropped, s.emitted);
+        let failed = if s.failed > 0 { format!(", {} failed", s.failed) } else { String::new() };
+        println!(
+            "  stage {}: {} processed, {} dropped, {} emitted{failed}",
+            s.stage, s.processed, s.dropped, s.emitted
+        );
     }
     Ok(())
 }

@@ -677,6 +677,7 @@ pub fn run_node(
                 out.clear();
                 stage.process(&input, &mut out)?;
                 st.processed += 1;
+                st.failed = stage.failed();
                 for o in &out {
                     let Some(&(_, _, _, initial)) = SERVICE_TOPICS.iter().find(|t| *t.0 == *o.topic) else {
                         tracing::warn!("stage {}: output topic {} has no service; dropped", stage.name(), o.topic);

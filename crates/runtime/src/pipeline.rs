@@ -130,6 +130,11 @@ pub trait Stage: Send {
     }
     /// One input; outputs go to `out`.
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String>;
+    /// Inputs the stage could not use so far (counted and warned about, not fatal), e.g. a
+    /// color frame the segnet stage could not segment.
+    fn failed(&self) -> u64 {
+        0
+    }
     /// Called once after the last message; may emit final outputs.
     fn stop(&mut self, _out: &mut Vec<Envelope>) -> Result<(), String> {
         Ok(())
@@ -214,12 +219,19 @@ pub struct StageStats {
     pub dropped: u64,
     /// Outputs emitted.
     pub emitted: u64,
+    /// Inputs the stage could not use ([`Stage::failed`]; omitted while 0).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub failed: u64,
     /// Mean processing time, µs (omitted in lockstep output to keep it deterministic).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mean_latency_us: Option<f64>,
     /// Worst processing time, µs (likewise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_latency_us: Option<f64>,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// What a run did.
@@ -602,6 +614,7 @@ fn run_lockstep(
             s.process(e, &mut out).map_err(|c| stage_err(s.as_ref(), Some(e), c))?;
             st.processed += 1;
             st.emitted += out.len() as u64;
+            st.failed = s.failed();
             for o in &out {
                 write_envelope(w, o)?;
             }
@@ -627,6 +640,7 @@ fn run_lockstep(
 #[derive(Debug, Default)]
 struct LiveCounters {
     processed: AtomicU64,
+    failed: AtomicU64,
     emitted: AtomicU64,
     total_ns: AtomicU64,
     max_ns: AtomicU64,
@@ -673,6 +687,7 @@ fn run_threaded(
                     let ns = u64::try_from(elapsed.as_nanos()).unwrap_or(u64::MAX);
                     live.processed.fetch_add(1, Ordering::Relaxed);
                     live.emitted.fetch_add(out.len() as u64, Ordering::Relaxed);
+                    live.failed.store(stage.failed(), Ordering::Relaxed);
                     live.total_ns.fetch_add(ns, Ordering::Relaxed);
                     live.max_ns.fetch_max(ns, Ordering::Relaxed);
                     for o in out.drain(..) {
@@ -687,6 +702,7 @@ fn run_threaded(
                     let _ = tx.send(o);
                 }
                 st.dropped = q.dropped();
+                st.failed = stage.failed();
                 if st.processed > 0 {
                     st.mean_latency_us = Some(total_us / st.processed as f64);
                     st.max_latency_us = Some(max_us);
@@ -733,6 +749,7 @@ fn run_threaded(
                                 processed,
                                 dropped: q.dropped(),
                                 emitted: c.emitted.load(Ordering::Relaxed),
+                                failed: c.failed.load(Ordering::Relaxed),
                                 mean_latency_us: (processed > 0).then(|| total_ns as f64 * 1e-3 / processed as f64),
                                 max_latency_us: (processed > 0).then(|| c.max_ns.load(Ordering::Relaxed) as f64 * 1e-3),
                             }

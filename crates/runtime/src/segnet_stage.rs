@@ -101,6 +101,9 @@ impl Stage for SegnetStage {
     fn accepts(&self, topic: &str) -> bool {
         topic == topics::COLOR
     }
+    fn failed(&self) -> u64 {
+        self.frames_dropped
+    }
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
         match self.segment(input) {
             Ok(e) => {
@@ -138,6 +141,48 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("segnet.intra_threads"));
         let bad = SegnetStageConfig { model: PathBuf::new(), ..Default::default() };
         assert!(bad.validate().unwrap_err().contains("segnet.model"));
+    }
+
+    /// Bad frames are counted drops; a good one gives labels of its size and stamp, after the
+    /// label map. Needs ONNX Runtime (`ORT_DYLIB_PATH`).
+    #[test]
+    fn bad_frames_are_drops_good_ones_labels() {
+        if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+            eprintln!("skipping bad_frames_are_drops_good_ones_labels: ORT_DYLIB_PATH is not set (make test sets it)");
+            return;
+        }
+        let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/batnet-tiny-camvid.onnx");
+        let cfg = SegnetStageConfig { enabled: true, model, intra_threads: 1 };
+        let mut stage = SegnetStage::new(&cfg).unwrap();
+        let header = crate::wire::Header { sec: 3, nanosec: 5, frame_id: "camera".into() };
+        let px = vec![100u8; 40 * 30 * 3];
+        let image = |w: u32, h: u32, enc: &str, data: &[u8]| {
+            let msg = ImageMsg {
+                header: header.clone(),
+                height: h,
+                width: w,
+                encoding: enc.into(),
+                is_bigendian: 0,
+                step: w * 3,
+                data,
+            };
+            Envelope::ros(topics::COLOR, 7, &msg)
+        };
+        let mut out = Vec::new();
+        for bad in [image(40, 31, "rgb8", &px), image(0, 0, "rgb8", &[]), image(40, 30, "16UC1", &px)] {
+            stage.process(&bad, &mut out).unwrap();
+        }
+        let garbage = Envelope { data: vec![1u8, 2, 3].into(), ..image(40, 30, "rgb8", &px) };
+        stage.process(&garbage, &mut out).unwrap();
+        assert_eq!((stage.failed(), out.len()), (4, 0));
+        stage.process(&image(40, 30, "rgb8", &px), &mut out).unwrap();
+        assert_eq!((stage.failed(), stage.frames_segmented), (4, 1));
+        assert_eq!(out.iter().map(|e| &*e.topic).collect::<Vec<_>>(), [topics::LABEL_MAP, topics::LABELS]);
+        let labels: ImageMsg = wire::decode(&out[1].data).unwrap();
+        assert_eq!((labels.width, labels.height, labels.step, labels.encoding.as_str()), (40, 30, 40, "mono8"));
+        assert_eq!((labels.header, out[1].log_time_ns), (header, 7));
+        let classes = stage.segmenter.labels().len();
+        assert!(labels.data.len() == 1200 && labels.data.iter().all(|&l| usize::from(l) < classes));
     }
 
     #[test]
