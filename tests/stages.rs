@@ -28,15 +28,15 @@ fn sim_log(dir: &Path, scenario: &str) -> PathBuf {
 }
 
 /// Runs `log` in lock-step twice with `config`; asserts the outputs are the same bytes.
-fn run_twice(dir: &Path, log: &Path, config: &str) -> PathBuf {
+/// Returns the output and the run's summary.
+fn run_twice(dir: &Path, log: &Path, config: &str) -> (PathBuf, String) {
     let cfg = dir.join("config.toml");
     std::fs::write(&cfg, config).unwrap();
     let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
-    for out in [&a, &b] {
-        ok(&["run", s(log), "-o", s(out), "-c", s(&cfg), "--pace", "lockstep"]);
-    }
+    let summary = ok(&["run", s(log), "-o", s(&a), "-c", s(&cfg), "--pace", "lockstep"]);
+    ok(&["run", s(log), "-o", s(&b), "-c", s(&cfg), "--pace", "lockstep"]);
     assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "lock-step outputs differ");
-    a
+    (a, summary)
 }
 
 #[test]
@@ -45,7 +45,7 @@ fn hsg_stage_publishes_a_scene_graph_with_a_story() {
     let log = sim_log(tmp.path(), "apartment");
     // The simulator's true labels are fused as semantics (floors give stories); a 1 s flight
     // sees little floor, so the floor area a story needs is lowered.
-    let out = run_twice(
+    let (out, _) = run_twice(
         tmp.path(),
         &log,
         "[runtime]\nlabels_source = \"/camera/labels/image_raw\"\n\
@@ -80,8 +80,14 @@ fn segnet_stage_publishes_label_images() {
     let tmp = tempfile::tempdir().unwrap();
     let log = sim_log(tmp.path(), "apartment");
     // One intra-op thread: ONNX Runtime's result then does not depend on thread scheduling.
-    let out =
+    let (out, summary) =
         run_twice(tmp.path(), &log, &format!("[segnet]\nenabled = true\nmodel = {:?}\nintra_threads = 1\n", s(&model)));
+    // The TSDF stage takes segnet's 11 label images and its label map besides the 44 frames'
+    // color, camera info, depth and pose messages.
+    assert!(
+        summary.contains("stage segnet: 11 processed") && summary.contains("stage tsdf: 56 processed"),
+        "{summary}"
+    );
     let dir = tmp.path().join("labels");
     let text = ok(&["export", "labels", s(&out), "-o", s(&dir)]);
     assert!(text.contains("wrote 11 label images"), "{text}");

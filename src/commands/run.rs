@@ -61,6 +61,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("tsdf stage: {e}"))?;
     if !cfg.runtime.labels_source.is_empty() {
         tsdf = tsdf.with_labels(&cfg.runtime.labels_source, &cfg.runtime.label_map_source);
+    } else if cfg.segnet.enabled {
+        use chiro_runtime::import::topics;
+        tsdf = tsdf.with_labels(topics::LABELS, topics::LABEL_MAP);
     }
     let mut stages: Vec<Box<dyn Stage>> = vec![Box::new(PoseStage::new(&cfg.runtime.pose_source))];
     if cfg.segnet.enabled {

@@ -35,13 +35,14 @@
 //!   `/chiro/hsg`.
 //! - [`segnet_stage`] (`[segnet]`, off by default): BatNet on each color frame, `mono8` label
 //!   images on `/chiro/labels` with the input's stamp, the label map on `/chiro/label_map`;
-//!   bad frames are counted drops with a warning.
+//!   bad frames are counted drops with a warning. A stage's [`pipeline::Stage::outputs`] go on
+//!   to the later stages that accept them (segnet's labels into the TSDF stage).
 //! - [`export`]: the trajectory as latitude/longitude/height, the last scene graph, label
 //!   images as PNGs.
 //!
 //! Not built yet: the estimator stage in the pipeline (so nothing writes the ENU-origin channel
-//! that [`export`] reads yet); feeding one stage's outputs to another (the segnet stage's
-//! labels are not fused by the TSDF stage); segnet and HSG as `chiro node` processes; automatic
+//! that [`export`] reads yet); segnet and HSG as `chiro node` processes (there stage outputs
+//! are not routed to other stages); automatic
 //! restart of a dead stage process (it is reported, and restarted by hand with `chiro node`).
 //!
 //! ```

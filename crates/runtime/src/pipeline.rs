@@ -130,6 +130,12 @@ pub trait Stage: Send {
     }
     /// One input; outputs go to `out`.
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String>;
+    /// The topics of this stage's outputs that later stages may take as inputs (each output
+    /// on one of them goes to every later stage that [`Stage::accepts`] it; the rest are
+    /// only recorded). Default: none.
+    fn outputs(&self) -> &[&'static str] {
+        &[]
+    }
     /// Inputs the stage could not use so far (counted and warned about, not fatal), e.g. a
     /// color frame the segnet stage could not segment.
     fn failed(&self) -> u64 {
@@ -301,7 +307,8 @@ pub struct RuntimeConfig {
     pub topics: InputTopics,
     /// A log channel of `mono8` class-id images (`sensor_msgs/Image`, the depth's size and
     /// stamps) that the TSDF stage fuses as semantics, e.g. `/camera/labels/image_raw` of a
-    /// `chiro sim` log; empty (the default): the map has no semantics.
+    /// `chiro sim` log; empty (the default): the segnet stage's `/chiro/labels` (with its
+    /// `/chiro/label_map`) when `[segnet]` is enabled, else the map has no semantics.
     pub labels_source: String,
     /// The log channel with the label map of `labels_source` (`std_msgs/String` of label-map
     /// JSON; default `/sim/label_map`, what `chiro sim` writes).
@@ -604,36 +611,94 @@ fn run_lockstep(
             break;
         }
         read += 1;
-        let e = &e;
-        write_envelope(w, e)?;
-        for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
-            if !s.accepts(&e.topic) {
-                continue;
-            }
-            out.clear();
-            s.process(e, &mut out).map_err(|c| stage_err(s.as_ref(), Some(e), c))?;
-            st.processed += 1;
-            st.emitted += out.len() as u64;
-            st.failed = s.failed();
-            for o in &out {
-                write_envelope(w, o)?;
+        write_envelope(w, &e)?;
+        let input_time_ns = e.log_time_ns;
+        // The input, then (in order) what stages emit on their routed topics, each through the
+        // stages after its producer.
+        let mut work: VecDeque<(Envelope, usize)> = VecDeque::from([(e, 0)]);
+        while let Some((e, first)) = work.pop_front() {
+            for (k, (s, st)) in stages.iter_mut().zip(stats.iter_mut()).enumerate().skip(first) {
+                if !s.accepts(&e.topic) {
+                    continue;
+                }
+                out.clear();
+                s.process(&e, &mut out).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
+                st.processed += 1;
+                st.emitted += out.len() as u64;
+                st.failed = s.failed();
+                for o in out.drain(..) {
+                    write_envelope(w, &o)?;
+                    if s.outputs().contains(&&*o.topic) {
+                        work.push_back((o, k + 1));
+                    }
+                }
             }
         }
         // Counters only (no timings): the output stays byte-identical.
-        if diagnostics_due(&mut next_diag, e.log_time_ns, cfg.diagnostics_period_s) {
+        if diagnostics_due(&mut next_diag, input_time_ns, cfg.diagnostics_period_s) {
             let diag = serde_json::json!({ "pace": Pace::Lockstep, "input_messages": read, "stages": stats });
-            write_envelope(w, &Envelope::json(topics::DIAGNOSTICS, e.log_time_ns, &diag))?;
+            write_envelope(w, &Envelope::json(topics::DIAGNOSTICS, input_time_ns, &diag))?;
         }
     }
-    for (s, st) in stages.iter_mut().zip(stats.iter_mut()) {
+    for k in 0..stages.len() {
+        let Some(s) = stages.get_mut(k) else { continue };
         out.clear();
         s.stop(&mut out).map_err(|c| stage_err(s.as_ref(), None, c))?;
-        st.emitted += out.len() as u64;
-        for o in &out {
-            write_envelope(w, o)?;
+        if let Some(st) = stats.get_mut(k) {
+            st.emitted += out.len() as u64;
+        }
+        let mut work: VecDeque<(Envelope, usize)> = VecDeque::new();
+        for o in out.drain(..) {
+            write_envelope(w, &o)?;
+            if s.outputs().contains(&&*o.topic) {
+                work.push_back((o, k + 1));
+            }
+        }
+        // A stopping stage's routed outputs still go through the stages after it.
+        while let Some((e, first)) = work.pop_front() {
+            for (j, (s, st)) in stages.iter_mut().zip(stats.iter_mut()).enumerate().skip(first) {
+                if !s.accepts(&e.topic) {
+                    continue;
+                }
+                let mut more = Vec::new();
+                s.process(&e, &mut more).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
+                st.processed += 1;
+                st.emitted += more.len() as u64;
+                st.failed = s.failed();
+                for o in more {
+                    write_envelope(w, &o)?;
+                    if s.outputs().contains(&&*o.topic) {
+                        work.push_back((o, j + 1));
+                    }
+                }
+            }
         }
     }
     Ok((stats, read))
+}
+
+/// One producer of queue `j` is done; the last one closes it.
+fn release(queues: &[Arc<BoundedQueue<Envelope>>], producers: &[Arc<std::sync::atomic::AtomicUsize>], j: usize) {
+    if let (Some(q), Some(p)) = (queues.get(j), producers.get(j))
+        && p.fetch_sub(1, Ordering::AcqRel) == 1
+    {
+        q.close();
+    }
+}
+
+/// Releases a stage thread's downstream queues when dropped (also on error or panic).
+struct Release {
+    targets: Vec<usize>,
+    queues: Vec<Arc<BoundedQueue<Envelope>>>,
+    producers: Vec<Arc<std::sync::atomic::AtomicUsize>>,
+}
+
+impl Drop for Release {
+    fn drop(&mut self) {
+        for &j in &self.targets {
+            release(&self.queues, &self.producers, j);
+        }
+    }
 }
 
 /// A stage thread's counters, read by the source for the periodic diagnostics.
@@ -665,11 +730,47 @@ fn run_threaded(
         let topics: Vec<&str> = inputs.once.iter().map(|e| &*e.topic).collect();
         stages.iter().map(|s| topics.iter().map(|t| s.accepts(t)).collect()).collect()
     };
+    // Routed outputs: stage i's outputs on its `outputs()` topics go to the later stages that
+    // accept them. A stage's queue closes once the source and every stage routing to it are done.
+    let routes: Vec<Vec<(&'static str, Vec<usize>)>> = stages
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let targets =
+                |t: &str| (i + 1..stages.len()).filter(|&j| stages.get(j).is_some_and(|x| x.accepts(t))).collect();
+            s.outputs().iter().map(|t| (*t, targets(t))).filter(|(_, v): &(_, Vec<usize>)| !v.is_empty()).collect()
+        })
+        .collect();
+    let producers: Vec<Arc<std::sync::atomic::AtomicUsize>> = (0..stages.len())
+        .map(|j| {
+            let upstream = routes.iter().filter(|r| r.iter().any(|(_, v)| v.contains(&j))).count();
+            Arc::new(std::sync::atomic::AtomicUsize::new(1 + upstream))
+        })
+        .collect();
     std::thread::scope(|scope| -> Result<(Vec<StageStats>, usize), PipelineError> {
         let mut handles = Vec::new();
-        for ((mut stage, q), live) in stages.into_iter().zip(queues.iter().cloned()).zip(counters.iter().cloned()) {
+        for (i, ((mut stage, q), live)) in
+            stages.into_iter().zip(queues.iter().cloned()).zip(counters.iter().cloned()).enumerate()
+        {
             let tx = to_recorder.clone();
+            let my_routes = routes.get(i).cloned().unwrap_or_default();
+            let mut downstream: Vec<usize> = my_routes.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+            downstream.sort_unstable();
+            downstream.dedup();
+            // Releases the downstream queues when the thread ends, however it ends.
+            let _release = Release { targets: downstream, queues: queues.clone(), producers: producers.clone() };
+            let route_queues = queues.clone();
+            let route = move |o: &Envelope| {
+                if let Some((_, targets)) = my_routes.iter().find(|(t, _)| *t == &*o.topic) {
+                    for j in targets {
+                        if let Some(q) = route_queues.get(*j) {
+                            q.push(o.clone());
+                        }
+                    }
+                }
+            };
             handles.push(scope.spawn(move || -> Result<StageStats, PipelineError> {
+                let _release = _release;
                 let mut st = StageStats { stage: stage.name().to_owned(), ..Default::default() };
                 stage.start().map_err(|c| stage_err(stage.as_ref(), None, c))?;
                 let mut out = Vec::new();
@@ -691,6 +792,7 @@ fn run_threaded(
                     live.total_ns.fetch_add(ns, Ordering::Relaxed);
                     live.max_ns.fetch_max(ns, Ordering::Relaxed);
                     for o in out.drain(..) {
+                        route(&o);
                         // The recorder only goes away on error, which the caller reports.
                         let _ = tx.send(o);
                     }
@@ -699,6 +801,7 @@ fn run_threaded(
                 stage.stop(&mut out).map_err(|c| stage_err(stage.as_ref(), None, c))?;
                 st.emitted += out.len() as u64;
                 for o in out.drain(..) {
+                    route(&o);
                     let _ = tx.send(o);
                 }
                 st.dropped = q.dropped();
@@ -759,8 +862,8 @@ fn run_threaded(
                     let _ = source_tx.send(Envelope::json(topics::DIAGNOSTICS, e.log_time_ns, &diag));
                 }
             }
-            for q in &queues_src {
-                q.close();
+            for j in 0..queues_src.len() {
+                release(&queues_src, &producers, j);
             }
             read
         });
@@ -799,6 +902,71 @@ mod tests {
         let got: Vec<i32> = std::iter::from_fn(|| q.pop()).collect();
         assert_eq!(got, vec![7, 8, 9]);
         assert_eq!(q.dropped(), 7);
+    }
+
+    /// Emits `/routed` (a later stage takes it) and `/recorded` (only recorded) per input, and
+    /// one more `/routed` at stop.
+    struct Producer;
+    impl Stage for Producer {
+        fn name(&self) -> &str {
+            "producer"
+        }
+        fn accepts(&self, topic: &str) -> bool {
+            topic == "/in"
+        }
+        fn outputs(&self) -> &[&'static str] {
+            &["/routed"]
+        }
+        fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
+            for t in ["/routed", "/recorded"] {
+                out.push(Envelope { topic: t.into(), ..input.clone() });
+            }
+            Ok(())
+        }
+        fn stop(&mut self, out: &mut Vec<Envelope>) -> Result<(), String> {
+            out.push(Envelope::json("/routed", 1_000, &serde_json::json!({})));
+            Ok(())
+        }
+    }
+
+    /// Counts what it gets.
+    struct Consumer(u64, &'static str);
+    impl Stage for Consumer {
+        fn name(&self) -> &str {
+            self.1
+        }
+        fn accepts(&self, topic: &str) -> bool {
+            topic == "/routed" || topic == "/recorded"
+        }
+        fn process(&mut self, _: &Envelope, _: &mut Vec<Envelope>) -> Result<(), String> {
+            self.0 += 1;
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn outputs_are_routed_to_later_stages_only() {
+        let tmp = tempfile::tempdir().unwrap();
+        let input = tmp.path().join("in.mcap");
+        let mut w = LogWriter::create(&input).unwrap();
+        let id = w.channel("/in", "json", None).unwrap();
+        for t in 0..5u64 {
+            w.write(id, t, b"{}").unwrap();
+        }
+        w.finish().unwrap();
+        let cfg = RuntimeConfig { queue_capacity: 64, ..Default::default() };
+        for pace in [Pace::Lockstep, Pace::Fast] {
+            let output = tmp.path().join("out.mcap");
+            let stages: Vec<Box<dyn Stage>> =
+                vec![Box::new(Consumer(0, "before")), Box::new(Producer), Box::new(Consumer(0, "after"))];
+            let report = run(&input, &output, stages, pace, &cfg).unwrap();
+            let count = |name: &str| report.stages.iter().find(|s| s.stage == name).unwrap().processed;
+            // 5 routed outputs plus the one emitted at stop; not `/recorded`; not the earlier stage.
+            assert_eq!((count("before"), count("producer"), count("after")), (0, 5, 6), "{pace:?}");
+            let msgs = crate::log::read_messages(&output).unwrap();
+            assert_eq!(msgs.iter().filter(|m| m.topic == "/routed").count(), 6, "{pace:?}");
+            assert_eq!(msgs.iter().filter(|m| m.topic == "/recorded").count(), 5, "{pace:?}");
+        }
     }
 
     #[test]

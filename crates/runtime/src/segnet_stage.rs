@@ -3,6 +3,9 @@
 //! and the model's label map once, before the first label image, as a `std_msgs/String` on
 //! [`topics::LABEL_MAP`].
 //!
+//! Both go on to the later stages ([`Stage::outputs`]): the TSDF stage fuses the labels when
+//! it is told to (`chiro run` does so when `runtime.labels_source` is empty).
+//!
 //! A frame that cannot be segmented (not rgb8, a buffer too short for its size, an empty
 //! image) is a drop: counted in [`SegnetStage::frames_dropped`], warned about, never a panic.
 
@@ -100,6 +103,9 @@ impl Stage for SegnetStage {
     }
     fn accepts(&self, topic: &str) -> bool {
         topic == topics::COLOR
+    }
+    fn outputs(&self) -> &[&'static str] {
+        &[topics::LABELS, topics::LABEL_MAP]
     }
     fn failed(&self) -> u64 {
         self.frames_dropped

@@ -5,9 +5,10 @@
 //! Semantics: with [`TsdfStage::with_labels`] the stage also reads `mono8` class-id images
 //! from a log channel (e.g. a simulator's ground-truth labels) and their label map (a
 //! `std_msgs/String` of label-map JSON), and fuses each frame's labels as probabilities
-//! ([`TRUE_CLASS_PROBABILITY`] on the labelled class). Once the label map is known a frame
-//! waits for its label image too. Stage outputs do not feed other stages, so the segnet
-//! stage's `/chiro/labels` are not fused (yet).
+//! ([`TRUE_CLASS_PROBABILITY`] on the labelled class), or the segnet stage's `/chiro/labels`
+//! (routed to this stage by the pipeline). Once the label map is known a frame waits for its
+//! label image too (in `fast`/`realtime` pacing a frame whose labels were dropped is not fused;
+//! frames fused before the label map arrived stay without semantics).
 //!
 //! The scene graph ([`TsdfStage::with_hsg`], the `[hsg]` table): every `period_s` of log time,
 //! and once more at the end, chiro-hsg's [`Builder`] runs over the map (an ESDF updated over
