@@ -31,6 +31,7 @@ fn demo_runs_and_reports_measured_figures() {
         "mesh_labels.ply",
         "truth_mesh.ply",
         "spp.tum",
+        "ldmf.tum",
         "truth.tum",
         "scene_graph.json",
         "scene_truth.json",
@@ -58,4 +59,46 @@ fn demo_runs_and_reports_measured_figures() {
     assert_eq!(rows.len() as f64, figure(&report, "spp_solved"));
     assert!(rows.iter().all(|r| r.split_whitespace().count() == 8));
     assert!(Path::new(&out.join("truth.tum")).is_file());
+    // The LDMF window: one keyframe per epoch, metres from the truth on the apron.
+    assert_eq!(figure(&report, "ldmf_keyframes"), 6.0);
+    let ldmf = figure(&report, "ldmf_rms_3d_m");
+    assert!(ldmf > 0.0 && ldmf < 5.0, "LDMF 3-D RMS {ldmf} m\n{report}");
+}
+
+/// The whole 40 s flight into the building, at a tiny resolution and coarse voxels (the
+/// estimator's figures do not depend on the images): the LDMF window beats SPP outdoors and
+/// its IMU-only drift through the outage indoors stays bounded, where SPP's one indoor fix
+/// (4 satellites at the door) is off by about a hundred metres.
+#[test]
+fn demo_ldmf_window_outdoors_and_indoors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
+        .args(["demo", "--duration", "40", "--resolution", "32x24", "--voxel-size", "0.2", "-o"])
+        .arg(&out)
+        .status()
+        .expect("running chiro demo");
+    assert!(status.success(), "chiro demo failed: {status}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let epochs = figure(&report, "gnss_epochs");
+    assert_eq!(epochs, 41.0);
+    assert_eq!(figure(&report, "ldmf_keyframes"), epochs, "{report}");
+    // Indoors most epochs track no satellite: the window carries on with the IMU alone.
+    assert!(figure(&report, "ldmf_keyframes_imu_only") >= 5.0, "{report}");
+    let (ldmf_out, spp_out) = (figure(&report, "ldmf_rms_3d_outdoors_m"), figure(&report, "spp_rms_3d_outdoors_m"));
+    assert!(ldmf_out < 4.0 && ldmf_out < 0.7 * spp_out, "LDMF outdoors {ldmf_out} m vs SPP {spp_out} m\n{report}");
+    let (ldmf_in, spp_in) = (figure(&report, "ldmf_rms_3d_indoors_m"), figure(&report, "spp_rms_3d_indoors_m"));
+    assert!(ldmf_in < 6.0 && ldmf_in < spp_in, "LDMF indoors {ldmf_in} m vs SPP {spp_in} m\n{report}");
+    let worst_in = figure(&report, "ldmf_max_3d_indoors_m");
+    assert!(worst_in < 10.0, "LDMF worst indoor keyframe {worst_in} m\n{report}");
+    // One TUM row per keyframe, 8 columns, times increasing.
+    let tum = std::fs::read_to_string(out.join("ldmf.tum")).unwrap();
+    let rows: Vec<Vec<f64>> = tum
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| l.split_whitespace().map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len() as f64, epochs);
+    assert!(rows.iter().all(|r| r.len() == 8));
+    assert!(rows.windows(2).all(|w| w[1][0] > w[0][0]));
 }

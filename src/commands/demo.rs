@@ -4,11 +4,15 @@
 //! 1. chiro-sim renders an `outdoor-to-indoor` flight (RGB, measured depth, labels, IMU, raw
 //!    GPS L1 epochs).
 //! 2. chiro-tsdf fuses each frame's measured depth and color at the simulator's TRUE camera
-//!    pose (the LDMF sliding-window estimator is not built yet), with class probabilities made
+//!    pose (the estimate below is reported but not used for the map yet), with class probabilities made
 //!    from the simulator's label image; marching cubes gives the mesh, compared with the
 //!    simulator's box geometry.
 //! 3. chiro-estimator solves single-point positions from the simulated GNSS epochs with the
 //!    broadcast ephemerides the simulator used; the error is taken against the true antenna.
+//!    Then the tightly coupled LDMF sliding window runs on the simulated IMU (200 Hz) and the
+//!    raw epochs: a keyframe per epoch (1 Hz), IMU-only where no satellite is tracked indoors.
+//!    `window::init` gives ψ when the start moves enough; otherwise the simulator's initial
+//!    orientation and velocity are the stated prior (the report says which).
 //! 4. chiro-hsg builds the scene graph from the fused map (its `TsdfVolume` adapter over the
 //!    map and an ESDF) and compares stories, rooms and objects with the simulator's truth.
 //! 5. A report (`report.md`) with the figures, and the files beside it.
@@ -25,10 +29,12 @@ use chiro_hsg::volume::{SemanticVolume, TsdfVolume};
 use chiro_hsg::{Builder, BuilderConfig, LayerId, SceneGraph};
 use chiro_sim::{Scenario, SimConfig, SimSample, Simulation};
 use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, Mesher, PlyFormat, TsdfConfig, VolumetricMap};
+use chiro_types::geo::EnuFrame;
 use chiro_types::gnss::ObservationEpoch;
+use chiro_types::time::GpsTime;
 use chiro_types::{ProbabilityView, Stamp, Transform};
 use clap::Args;
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, Rotation3, UnitQuaternion, Vector3};
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {
@@ -69,6 +75,7 @@ struct Timings {
     mesh: Duration,
     accuracy: Duration,
     spp: Duration,
+    ldmf: Duration,
     esdf: Duration,
     hsg: Duration,
     write: Duration,
@@ -130,6 +137,186 @@ fn create(path: &Path) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
     Ok(std::io::BufWriter::new(f))
 }
 
+/// The LDMF window's outcome over the flight.
+struct LdmfRun {
+    /// Per GNSS epoch index: the estimated body position (world ENU) and `world_from_body`.
+    poses: Vec<(usize, Vector3<f64>, UnitQuaternion<f64>)>,
+    /// How ψ and the first keyframe were initialized (for the report).
+    init_note: String,
+    /// Keyframes with GNSS factors / IMU only.
+    keyframes_gnss: usize,
+    keyframes_imu_only: usize,
+    outliers_rejected: usize,
+    yaw_final_rad: f64,
+}
+
+/// Epochs given to `window::init` (the first seconds of the flight).
+const LDMF_INIT_EPOCHS: usize = 10;
+
+/// The tightly coupled sliding window (chiro-estimator) on the simulated IMU and raw GNSS
+/// epochs: a keyframe at every GNSS epoch (1 Hz), with pseudorange and Doppler factors when
+/// satellites were tracked and IMU only when not. `imu` holds (GPS s, accel, gyro);
+/// `initial` is the simulator's state at the start (used as the stated prior only when
+/// `window::init` cannot see ψ).
+fn run_ldmf(
+    epochs: &[(ObservationEpoch, Stamp, Vector3<f64>, bool)],
+    store: &EphemerisStore,
+    imu: &[(f64, Vector3<f64>, Vector3<f64>)],
+    initial: (f64, UnitQuaternion<f64>, Vector3<f64>),
+    sim_enu: &EnuFrame,
+    spp_cfg: &SppConfig,
+) -> anyhow::Result<LdmfRun> {
+    use chiro_estimator::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+    use chiro_estimator::window::gnss_input::{GnssInputConfig, measurements_from_epoch};
+    use chiro_estimator::window::init::{InitConfig, InitError, initialize};
+    use chiro_estimator::window::{GnssGeometry, InitialPrior, SlidingWindow, WindowConfig};
+    let gravity = chiro_types::imu::STANDARD_GRAVITY;
+    // The simulator's IMU densities (chiro-sim defaults), accel/gyro white noise doubled.
+    let noise = ImuNoise {
+        accel_sigma: 4e-3,
+        gyro_sigma: 3.4e-4,
+        integration_sigma: 0.0,
+        accel_bias_sigma: 3e-3,
+        gyro_bias_sigma: 2e-5,
+    };
+    let init_cfg = InitConfig { gravity_mps2: gravity, ..InitConfig::default() };
+    let obs: Vec<ObservationEpoch> = epochs.iter().map(|e| e.0.clone()).collect();
+    let n_init = LDMF_INIT_EPOCHS.min(obs.len());
+    let (prior, geometry, first_epoch, init_note) =
+        match initialize(&obs[..n_init], store, imu, None, spp_cfg, noise, &init_cfg) {
+            Ok(init) => {
+                let note = format!(
+                    "`window::init` on the first {n_init} epochs: SPP, ENU anchor at epoch {}, ψ {:.3} rad from the \
+                     Doppler velocities (prior sigma {:.3} rad)",
+                    init.first_epoch, init.yaw.yaw_rad, init.prior.yaw_sigma
+                );
+                (init.prior, init.geometry, init.first_epoch, note)
+            }
+            Err(e @ (InitError::YawUnobservable { .. } | InitError::TooFewSatellites { .. })) => {
+                // The stated prior: the simulator's initial orientation and velocity (the flight's
+                // known start), the position from the first SPP fix (the ENU anchor), ψ = 0 with
+                // the odometry frame taken as the anchor's ENU axes.
+                let (index, fix) = obs
+                    .iter()
+                    .enumerate()
+                    .find_map(|(i, o)| chiro_estimator::gnss::solve_epoch(o, store, spp_cfg, None).ok().map(|s| (i, s)))
+                    .context("no GNSS epoch of the flight gives an SPP fix to anchor the window")?;
+                let origin = chiro_types::geo::Geodetic::from_ecef(&fix.position_ecef)
+                    .context("the first SPP fix is not a valid position")?;
+                let anchor = EnuFrame::new(origin);
+                let geometry = GnssGeometry { anchor, lever_arm_body_m: Vector3::zeros() };
+                // World (sim ENU) axes to the anchor's ENU axes.
+                let anchor_from_world = anchor.enu_from_ecef() * sim_enu.enu_from_ecef().transpose();
+                let t_anchor = fix.time.secs_since_epoch();
+                let (t0, q0, v0) = initial;
+                // The start state propagated to the anchor epoch would need the IMU; the anchor is the
+                // first epoch of the flight, at (or within a second of) the start.
+                let rotation = Rotation3::from_matrix_unchecked(anchor_from_world * q0.to_rotation_matrix().matrix());
+                let prior = InitialPrior {
+                    stamp_s: t_anchor,
+                    nav: NavState { rotation, velocity: anchor_from_world * v0, position: Vector3::zeros() },
+                    nav_sigmas: [0.01, 0.01, 0.01, 0.1, 0.1, 0.1, 10.0, 10.0, 10.0],
+                    bias: ImuBias::default(),
+                    bias_sigmas: init_cfg.bias_sigmas,
+                    yaw_rad: 0.0,
+                    yaw_sigma: 0.01,
+                };
+                let note = format!(
+                    "`window::init` refused ({e}); stated prior instead: the simulator's initial orientation and \
+                     velocity (at {:.1} s of the flight), position from the first SPP fix (epoch {index}), ψ = 0",
+                    t_anchor - t0
+                );
+                (prior, geometry, index, note)
+            }
+            Err(e) => return Err(anyhow::Error::new(e).context("initializing the LDMF window")),
+        };
+    let input = GnssInputConfig { pseudorange_sigma_m: 3.0, range_rate_sigma_mps: 0.1, ..GnssInputConfig::default() };
+    let config = WindowConfig {
+        imu_noise: noise,
+        gravity_mps2: gravity,
+        clock_bias_q: 10.0,
+        clock_drift_q: 1.0,
+        max_iterations: 10,
+        relative_tolerance: 1e-6,
+        ..WindowConfig::default()
+    };
+    let mut w = SlidingWindow::new(config, &prior).context("creating the LDMF window")?;
+    w.set_geometry(geometry);
+    let to_world = |w: &SlidingWindow, p: &NavState| -> (Vector3<f64>, UnitQuaternion<f64>) {
+        let ecef = geometry.antenna_ecef(p, w.yaw());
+        let (s, c) = w.yaw().sin_cos();
+        let rz = nalgebra::Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+        let r = sim_enu.enu_from_ecef() * geometry.anchor.enu_from_ecef().transpose() * rz * p.rotation.matrix();
+        (sim_enu.to_enu(&ecef), UnitQuaternion::from_matrix(&r))
+    };
+    let mut poses = Vec::new();
+    let mut kf_epoch: std::collections::VecDeque<usize> = std::collections::VecDeque::new();
+    let (mut keyframes_gnss, mut keyframes_imu_only) = (0usize, 0usize);
+    let mut j = imu.partition_point(|(t, ..)| *t < prior.stamp_s);
+    for (k, (epoch, ..)) in epochs.iter().enumerate().skip(first_epoch) {
+        let Some(t) = epoch.time.map(|t| t.secs_since_epoch()) else { continue };
+        let idx = if k == first_epoch {
+            0
+        } else {
+            let (t_prev, _, bias) = w.latest().context("the window has no keyframe")?;
+            let mut pim = Preintegrated::new(noise, bias);
+            let mut last = t_prev;
+            while let Some((ti, a, g)) = imu.get(j) {
+                if *ti > t {
+                    break;
+                }
+                if *ti > last {
+                    // The reading at `last` holds until `ti`.
+                    if let Some((_, ap, gp)) = imu.get(j.saturating_sub(1)) {
+                        let _ = pim.integrate(ap, gp, ti - last);
+                    } else {
+                        let _ = pim.integrate(a, g, ti - last);
+                    }
+                    last = *ti;
+                }
+                j += 1;
+            }
+            if t > last
+                && let Some((_, a, g)) = imu.get(j.saturating_sub(1))
+            {
+                let _ = pim.integrate(a, g, t - last);
+            }
+            w.add_keyframe(t, pim, None).with_context(|| format!("LDMF keyframe at epoch {k}"))?
+        };
+        kf_epoch.push_back(k);
+        let (_, p, _) = w.latest().context("the window has no keyframe")?;
+        let approx = geometry.antenna_ecef(&p, w.yaw());
+        let (m, _) = measurements_from_epoch(epoch, store, &approx, &input);
+        if m.is_empty() {
+            keyframes_imu_only += 1;
+        } else {
+            keyframes_gnss += 1;
+            w.add_gnss(idx, &m).with_context(|| format!("LDMF GNSS factors at epoch {k}"))?;
+        }
+        w.solve().with_context(|| format!("LDMF solve at epoch {k}"))?;
+        while let Some((_, p, _)) = w.marginalize_if_full().context("LDMF marginalization")? {
+            let (pos, q) = to_world(&w, &p);
+            if let Some(e) = kf_epoch.pop_front() {
+                poses.push((e, pos, q));
+            }
+        }
+    }
+    for (i, e) in kf_epoch.iter().enumerate() {
+        if let Some((p, _)) = w.nav(i) {
+            let (pos, q) = to_world(&w, &p);
+            poses.push((*e, pos, q));
+        }
+    }
+    Ok(LdmfRun {
+        poses,
+        init_note,
+        keyframes_gnss,
+        keyframes_imu_only,
+        outliers_rejected: w.stats().outliers_rejected,
+        yaw_final_rad: w.yaw(),
+    })
+}
+
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let t_total = Instant::now();
     let mut times = Timings::default();
@@ -175,6 +362,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut truth_rows: Vec<String> = Vec::new();
     let mut rooms_visited: BTreeSet<u32> = BTreeSet::new();
     let (mut truth_ticks, mut ticks_indoors) = (0usize, 0usize);
+    let mut imu: Vec<(f64, Vector3<f64>, Vector3<f64>)> = Vec::new();
+    let mut initial_state: Option<(f64, UnitQuaternion<f64>, Vector3<f64>)> = None;
+    let gps_s = |stamp: Stamp| GpsTime::from_stamp(stamp).map(|g| g.secs_since_epoch());
     let mut last_stamp = sim.start_stamp();
     let mut samples = sim.samples();
     loop {
@@ -185,6 +375,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         match sample {
             SimSample::Truth(t) => {
                 let p = t.body.position;
+                if initial_state.is_none() {
+                    initial_state = gps_s(t.stamp).map(|s| (s, t.body.world_from_body, t.body.velocity));
+                }
                 if truth_ticks % TRUTH_DECIMATION == 0 {
                     let q = t.body.world_from_body.quaternion();
                     truth_rows.push(format!(
@@ -207,7 +400,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     rooms_visited.insert(r.id);
                 }
             }
-            SimSample::Imu(_) => {}
+            SimSample::Imu(i) => {
+                if let Some(s) = gps_s(i.stamp) {
+                    imu.push((s, i.accel.0, i.gyro.0));
+                }
+            }
             SimSample::Gnss(g) => {
                 let truth_enu = sim.enu().to_enu(&g.receiver_ecef);
                 let indoors = sim.scene().is_inside(&truth_enu);
@@ -338,6 +535,35 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         *spp_errors.entry(key).or_default() += 1;
     }
 
+    // ---- 3b. the LDMF window (IMU + raw GNSS, tightly coupled) ----
+    let t_ldmf = Instant::now();
+    let initial = initial_state.context("the simulation produced no truth state")?;
+    let ldmf = run_ldmf(&epochs, &store, &imu, initial, sim.enu(), &spp_cfg)?;
+    times.ldmf = t_ldmf.elapsed();
+    let ldmf_err = |indoors: Option<bool>| {
+        rms(ldmf
+            .poses
+            .iter()
+            .filter_map(|(k, p, _)| epochs.get(*k).map(|e| (p - e.2, e.3)))
+            .filter(|(_, ind)| indoors.is_none_or(|want| *ind == want))
+            .map(|(e, _)| e.norm()))
+    };
+    let ldmf_3d = ldmf_err(None);
+    let ldmf_out_3d = ldmf_err(Some(false));
+    let ldmf_in_3d = ldmf_err(Some(true));
+    let ldmf_max_in = ldmf
+        .poses
+        .iter()
+        .filter_map(|(k, p, _)| epochs.get(*k).filter(|e| e.3).map(|e| (p - e.2).norm()))
+        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
+    // SPP on the epochs the window estimated, for the side-by-side.
+    let spp_same_out = rms(ldmf
+        .poses
+        .iter()
+        .filter_map(|(k, ..)| spp_rows.get(*k))
+        .filter(|r| !r.indoors)
+        .filter_map(|r| r.fix.map(|f| f.1.norm())));
+
     // ---- 4. the scene graph ----
     let t_esdf = Instant::now();
     let blocks = map.tsdf().sorted_indices();
@@ -432,6 +658,27 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         }
         w.flush().with_context(|| format!("writing {}", spp_path.display()))?;
     }
+    let ldmf_path = out.join("ldmf.tum");
+    {
+        let mut w = create(&ldmf_path)?;
+        writeln!(w, "# chiro demo: LDMF sliding-window keyframes (IMU + raw GNSS), world ENU, world_from_body")?;
+        for (k, p, q) in &ldmf.poses {
+            let Some(e) = epochs.get(*k) else { continue };
+            writeln!(
+                w,
+                "{} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
+                tum_time(e.1),
+                p.x,
+                p.y,
+                p.z,
+                q.i,
+                q.j,
+                q.k,
+                q.w
+            )?;
+        }
+        w.flush().with_context(|| format!("writing {}", ldmf_path.display()))?;
+    }
     let truth_path = out.join("truth.tum");
     {
         let mut w = create(&truth_path)?;
@@ -476,11 +723,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "1. **chiro-sim** rendered the flight (RGB, measured depth with noise and dropouts, labels, instances, \
          IMU at 200 Hz, GPS L1 epochs at 1 Hz from the embedded broadcast ephemerides).\n\
          2. **chiro-tsdf** fused measured depth + color of every frame with the simulator's **true** \
-         `world_from_camera` (not an estimate: the LDMF sliding window is not built), class probabilities \
+         `world_from_camera` (not the LDMF estimate of step 3), class probabilities \
          {TRUE_CLASS_PROBABILITY} on the true label of each pixel (the simulator's label image, not a network), \
          then marching cubes.\n\
          3. **chiro-estimator** single-point positioning (pseudorange least squares, Klobuchar + troposphere models) \
-         on every simulated epoch, with an ephemeris store built from the same broadcast ephemerides.\n\
+         on every simulated epoch, with an ephemeris store built from the same broadcast ephemerides; then the \
+         tightly coupled LDMF sliding window (IMU + pseudorange + Doppler) over the whole flight.\n\
          4. **chiro-hsg** `Builder` over `TsdfVolume` (the map's surface voxels with the label map's roles + an ESDF \
          over the whole map), one update at the end of the flight.\n"
     );
@@ -535,6 +783,30 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         "- Flight time indoors: {:.0} % of the IMU ticks.",
         if truth_ticks == 0 { 0.0 } else { 100.0 * ticks_indoors as f64 / truth_ticks as f64 }
     );
+    let _ = writeln!(r, "\n### LDMF sliding window, IMU + raw GNSS (chiro-estimator)\n");
+    let _ = writeln!(
+        r,
+        "Tightly coupled window (pseudorange + Doppler factors per satellite, IMU preintegration between 1 Hz \
+         keyframes at the GNSS epochs, IMU-only keyframes where no satellite was tracked, clock random walk, \
+         marginalization of the oldest keyframe). Error of each keyframe's body position (at marginalization, or \
+         the final window for the last ones) against the simulator's truth.\n"
+    );
+    let _ = writeln!(r, "- Initialization: {}.", ldmf.init_note);
+    let _ = writeln!(r, "- `ldmf_keyframes`: {}", ldmf.poses.len());
+    let _ = writeln!(r, "- `ldmf_keyframes_gnss`: {}", ldmf.keyframes_gnss);
+    let _ = writeln!(r, "- `ldmf_keyframes_imu_only`: {}", ldmf.keyframes_imu_only);
+    let _ = writeln!(r, "- `ldmf_outliers_rejected`: {}", ldmf.outliers_rejected);
+    let _ = writeln!(r, "- `ldmf_yaw_final_rad`: {:.4}", ldmf.yaw_final_rad);
+    let _ = writeln!(r, "- `ldmf_rms_3d_m`: {} (SPP: {})", fmt_opt(ldmf_3d, 2), fmt_opt(spp_3d_rms, 2));
+    let _ = writeln!(
+        r,
+        "- `ldmf_rms_3d_outdoors_m`: {} (SPP on the same epochs: {})",
+        fmt_opt(ldmf_out_3d, 2),
+        fmt_opt(spp_same_out, 2)
+    );
+    let _ = writeln!(r, "- `ldmf_rms_3d_indoors_m`: {} (SPP: {})", fmt_opt(ldmf_in_3d, 2), fmt_opt(spp_in_3d, 2));
+    let _ = writeln!(r, "- `ldmf_max_3d_indoors_m`: {}", fmt_opt(ldmf_max_in, 2));
+    let _ = writeln!(r, "- `ldmf_s`: {:.3}", times.ldmf.as_secs_f64());
     let _ = writeln!(r, "\n### Scene graph (chiro-hsg) vs the simulator's truth\n");
     let _ = writeln!(r, "- `esdf_blocks`: {esdf_blocks}");
     let _ = writeln!(
@@ -588,6 +860,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ("meshing", times.mesh),
         ("mesh accuracy", times.accuracy),
         ("SPP", times.spp),
+        ("LDMF window (IMU + GNSS)", times.ldmf),
         ("ESDF", times.esdf),
         ("scene graph", times.hsg),
         ("writing files", times.write),
@@ -600,8 +873,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(r, "\n## Not built yet (so not in this demo)\n");
     let _ = writeln!(
         r,
-        "- **LDMF sliding-window estimator** (IMU preintegration + vision + GNSS factors): the TSDF is fused at the \
-         simulator's true poses, and the IMU samples are simulated but not used. The only estimate here is per-epoch SPP.\n\
+        "- **LDMF visual factors** and **mapping at estimated poses**: the window runs on IMU + GNSS only, and the \
+         TSDF is still fused at the simulator's true poses, not at the window's estimate.\n\
          - **BatNet-sim segmentation**: no trained model is run; the semantic layer is fed the simulator's true labels.\n\
          - **The live runtime pipeline** (iceoryx2 nodes, MCAP logging of this run): not used by the demo.\n\
          - The scene graph is built once at the end, not incrementally during the flight.\n\
@@ -613,6 +886,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&sem_path, "the same mesh colored by class"),
         (&truth_mesh_path, "the simulator's true surface mesh"),
         (&spp_path, "SPP trajectory (TUM, world ENU)"),
+        (&ldmf_path, "LDMF window keyframes (TUM, world ENU)"),
         (&truth_path, "true trajectory (TUM, world ENU)"),
         (&hsg_path, "scene graph (chiro HSG JSON)"),
         (&scene_path, "simulator scene truth (JSON)"),
