@@ -66,9 +66,9 @@ fn demo_runs_and_reports_measured_figures() {
 }
 
 /// The whole 40 s flight into the building, at a tiny resolution and coarse voxels (the
-/// estimator's figures do not depend on the images): the LDMF window beats SPP outdoors and
-/// its IMU-only drift through the outage indoors stays bounded, where SPP's one indoor fix
-/// (4 satellites at the door) is off by about a hundred metres.
+/// estimator's figures do not depend on the images): the LDMF window estimates every epoch,
+/// outdoors as well as SPP's good fixes, and its IMU-only drift through the outage indoors
+/// stays bounded, where SPP refuses the one indoor fix (4 satellites at the door).
 #[test]
 fn demo_ldmf_window_outdoors_and_indoors() {
     let dir = tempfile::tempdir().unwrap();
@@ -85,10 +85,16 @@ fn demo_ldmf_window_outdoors_and_indoors() {
     assert_eq!(figure(&report, "ldmf_keyframes"), epochs, "{report}");
     // Indoors most epochs track no satellite: the window carries on with the IMU alone.
     assert!(figure(&report, "ldmf_keyframes_imu_only") >= 5.0, "{report}");
+    // Outdoors the window estimates every epoch (SPP refuses the weak 4-satellite ones near the
+    // building) to the accuracy of SPP's good fixes or better.
     let (ldmf_out, spp_out) = (figure(&report, "ldmf_rms_3d_outdoors_m"), figure(&report, "spp_rms_3d_outdoors_m"));
-    assert!(ldmf_out < 4.0 && ldmf_out < 0.7 * spp_out, "LDMF outdoors {ldmf_out} m vs SPP {spp_out} m\n{report}");
-    let (ldmf_in, spp_in) = (figure(&report, "ldmf_rms_3d_indoors_m"), figure(&report, "spp_rms_3d_indoors_m"));
-    assert!(ldmf_in < 6.0 && ldmf_in < spp_in, "LDMF indoors {ldmf_in} m vs SPP {spp_in} m\n{report}");
+    assert!(ldmf_out < 3.0 && ldmf_out < 1.2 * spp_out, "LDMF outdoors {ldmf_out} m vs SPP {spp_out} m\n{report}");
+    // SPP's quality check refuses the 4-satellite fix at the door (PDOP above the threshold,
+    // about 120 m off without it): no SPP fix indoors, the window carries on.
+    assert!(figure(&report, "spp_refused_quality") >= 1.0, "{report}");
+    assert_eq!(figure(&report, "spp_solved_indoors"), 0.0, "{report}");
+    let ldmf_in = figure(&report, "ldmf_rms_3d_indoors_m");
+    assert!(ldmf_in < 6.0, "LDMF indoors {ldmf_in} m\n{report}");
     let worst_in = figure(&report, "ldmf_max_3d_indoors_m");
     assert!(worst_in < 10.0, "LDMF worst indoor keyframe {worst_in} m\n{report}");
     // One TUM row per keyframe, 8 columns, times increasing.

@@ -8,7 +8,8 @@
 //!    from the simulator's label image; marching cubes gives the mesh, compared with the
 //!    simulator's box geometry.
 //! 3. chiro-estimator solves single-point positions from the simulated GNSS epochs with the
-//!    broadcast ephemerides the simulator used; the error is taken against the true antenna.
+//!    broadcast ephemerides the simulator used, refusing fixes beyond a PDOP / post-fit residual
+//!    threshold; the error is taken against the true antenna.
 //!    Then the tightly coupled LDMF sliding window runs on the simulated IMU (200 Hz) and the
 //!    raw epochs: a keyframe per epoch (1 Hz), IMU-only where no satellite is tracked indoors.
 //!    `window::init` gives ψ when the start moves enough; otherwise the simulator's initial
@@ -24,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, solve_all};
+use chiro_estimator::gnss::{EphemerisStore, SppConfig, SppError, models, solve_all};
 use chiro_hsg::volume::{SemanticVolume, TsdfVolume};
 use chiro_hsg::{Builder, BuilderConfig, LayerId, SceneGraph};
 use chiro_sim::{Scenario, SimConfig, SimSample, Simulation};
@@ -65,6 +66,11 @@ const MIN_SEEN_PIXELS: u64 = 100;
 const MIN_FLOOR_AREA_M2: f64 = 0.5;
 /// At most this many mesh vertices are compared with the true geometry (evenly strided).
 const MAX_ACCURACY_VERTICES: usize = 60_000;
+
+/// SPP refuses a solution whose PDOP exceeds this.
+const SPP_MAX_PDOP: f64 = 8.0;
+/// SPP refuses a solution whose post-fit residual RMS exceeds this, m.
+const SPP_MAX_RESIDUAL_RMS_M: f64 = 15.0;
 
 /// Wall-clock time per stage.
 #[derive(Debug, Default)]
@@ -496,7 +502,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         store.insert(*e);
     }
     store.klobuchar = nav.ionosphere.or(Some(models::FALLBACK_KLOBUCHAR));
-    let spp_cfg = SppConfig::default();
+    // Solutions with weak geometry or large post-fit residuals are refused (counted by reason).
+    let spp_cfg = SppConfig {
+        max_pdop: Some(SPP_MAX_PDOP),
+        max_residual_rms_m: Some(SPP_MAX_RESIDUAL_RMS_M),
+        ..SppConfig::default()
+    };
     let obs: Vec<ObservationEpoch> = epochs.iter().map(|e| e.0.clone()).collect();
     let solutions = solve_all(&obs, &store, &spp_cfg);
     let spp_rows: Vec<SppRow> = epochs
@@ -777,6 +788,25 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     if !spp_errors.is_empty() {
         let list: Vec<String> = spp_errors.iter().map(|(k, n)| format!("{k} ({n})")).collect();
         let _ = writeln!(r, "- Unsolved epochs by reason: {}", list.join(", "));
+    }
+    let _ = writeln!(
+        r,
+        "- Quality checks: a fix with PDOP above {SPP_MAX_PDOP} or post-fit residual RMS above \
+         {SPP_MAX_RESIDUAL_RMS_M} m is refused; `spp_refused_quality`: {}",
+        solutions
+            .iter()
+            .filter(|s| matches!(s, Err(SppError::PdopTooHigh { .. } | SppError::ResidualsTooLarge { .. })))
+            .count()
+    );
+    for (row, e) in spp_rows.iter().zip(&solutions).filter_map(|(row, s)| s.as_ref().err().map(|e| (row, e))) {
+        if matches!(e, SppError::PdopTooHigh { .. } | SppError::ResidualsTooLarge { .. }) {
+            let _ = writeln!(
+                r,
+                "  - refused at {} s ({}): {e}",
+                tum_time(row.stamp),
+                if row.indoors { "indoors" } else { "outdoors" }
+            );
+        }
     }
     let _ = writeln!(
         r,

@@ -40,6 +40,43 @@ fn rinex_files_read_completely() {
     assert_eq!(nav.kepler.len(), records);
 }
 
+/// The quality checks: a PDOP or post-fit residual RMS beyond the configured threshold refuses
+/// the solution with that reason; thresholds above the solution's values accept it unchanged.
+#[test]
+fn spp_quality_thresholds_refuse_with_the_reason() {
+    use chiro_estimator::gnss::SppError;
+    let Some(dir) = data_dir("gnss-rinex") else { return };
+    let obs = rinex::read_observation_file(&dir.join("07590920.05o")).unwrap();
+    let nav = rinex::read_navigation_file(&dir.join("07590920.05n")).unwrap();
+    let mut store = EphemerisStore::new();
+    for e in nav.kepler {
+        store.insert(e);
+    }
+    store.klobuchar = nav.klobuchar;
+    let epoch = &obs.epochs[0];
+    let plain = solve_epoch(epoch, &store, &SppConfig::default(), None).unwrap();
+    let n = plain.satellites.len() as f64;
+    let rms = (plain.residuals_m.iter().map(|r| r * r).sum::<f64>() / n).sqrt();
+    assert!(plain.pdop > 1.0 && rms > 0.0, "pdop {} rms {rms}", plain.pdop);
+    let strict_pdop = SppConfig { max_pdop: Some(plain.pdop * 0.99), ..SppConfig::default() };
+    match solve_epoch(epoch, &store, &strict_pdop, None) {
+        Err(SppError::PdopTooHigh { pdop, satellites, .. }) => {
+            assert!((pdop - plain.pdop).abs() < 1e-9 && satellites == plain.satellites.len())
+        }
+        other => panic!("{other:?}"),
+    }
+    let strict_rms = SppConfig { max_residual_rms_m: Some(rms * 0.99), ..SppConfig::default() };
+    match solve_epoch(epoch, &store, &strict_rms, None) {
+        Err(SppError::ResidualsTooLarge { rms_m, .. }) => assert!((rms_m - rms).abs() < 1e-9),
+        other => panic!("{other:?}"),
+    }
+    let loose =
+        SppConfig { max_pdop: Some(plain.pdop * 1.01), max_residual_rms_m: Some(rms * 1.01), ..SppConfig::default() };
+    assert_eq!(solve_epoch(epoch, &store, &loose, None).unwrap(), plain);
+    assert!(SppConfig { max_pdop: Some(f64::NAN), ..SppConfig::default() }.validate().is_err());
+    assert!(SppConfig { max_residual_rms_m: Some(0.0), ..SppConfig::default() }.validate().is_err());
+}
+
 #[test]
 fn spp_on_geonet_0759_against_surveyed_position() {
     let Some(dir) = data_dir("gnss-rinex") else { return };

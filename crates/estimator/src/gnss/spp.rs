@@ -34,6 +34,13 @@ pub struct SppConfig {
     pub troposphere: bool,
     /// Constellations to use (GPS, Galileo, BeiDou, QZSS).
     pub systems: Vec<System>,
+    /// A solution whose PDOP exceeds this is refused ([`SppError::PdopTooHigh`]); `None`
+    /// (the default) accepts any geometry.
+    pub max_pdop: Option<f64>,
+    /// A solution whose post-fit residual RMS exceeds this, m, is refused
+    /// ([`SppError::ResidualsTooLarge`]); `None` (the default) accepts any. With exactly as
+    /// many satellites as unknowns the residuals are zero and only the PDOP check can refuse.
+    pub max_residual_rms_m: Option<f64>,
 }
 
 impl Default for SppConfig {
@@ -48,6 +55,8 @@ impl Default for SppConfig {
             ionosphere_free: false,
             troposphere: true,
             systems: vec![System::Gps, System::Galileo, System::BeiDou, System::Qzss],
+            max_pdop: None,
+            max_residual_rms_m: None,
         }
     }
 }
@@ -73,6 +82,16 @@ impl SppConfig {
         if self.systems.is_empty() {
             return Err("systems must not be empty".to_owned());
         }
+        if let Some(p) = self.max_pdop
+            && !(p.is_finite() && p >= 1.0)
+        {
+            return Err(format!("max_pdop {p} must be finite and at least 1"));
+        }
+        if let Some(r) = self.max_residual_rms_m
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(format!("max_residual_rms_m {r} must be finite and positive"));
+        }
         Ok(())
     }
 }
@@ -94,6 +113,26 @@ pub enum SppError {
     /// The normal equations are singular (degenerate geometry).
     #[error("degenerate satellite geometry")]
     Singular,
+    /// The solution's geometry is too weak ([`SppConfig::max_pdop`]).
+    #[error("PDOP too high: {pdop:.1} > {max:.1} with {satellites} satellites")]
+    PdopTooHigh {
+        /// The solution's PDOP.
+        pdop: f64,
+        /// The threshold.
+        max: f64,
+        /// Satellites in the solution.
+        satellites: usize,
+    },
+    /// The post-fit residuals are too large ([`SppConfig::max_residual_rms_m`]).
+    #[error("post-fit residuals too large: RMS {rms_m:.2} m > {max_m:.2} m with {satellites} satellites")]
+    ResidualsTooLarge {
+        /// The residual RMS, m.
+        rms_m: f64,
+        /// The threshold, m.
+        max_m: f64,
+        /// Satellites in the solution.
+        satellites: usize,
+    },
     /// Gauss–Newton did not converge.
     #[error("no convergence after {iterations} iterations (last step {step_m:.3} m)")]
     NotConverged {
@@ -286,6 +325,20 @@ pub fn solve_epoch(
                 x = sol.position_ecef;
             }
             _ => {
+                let satellites = sol.satellites.len();
+                if let Some(max) = config.max_pdop
+                    && (sol.pdop.is_nan() || sol.pdop > max)
+                {
+                    return Err(SppError::PdopTooHigh { pdop: sol.pdop, max, satellites });
+                }
+                if let Some(max_m) = config.max_residual_rms_m
+                    && !sol.residuals_m.is_empty()
+                {
+                    let rms_m = (sol.residuals_m.iter().map(|r| r * r).sum::<f64>() / satellites.max(1) as f64).sqrt();
+                    if rms_m.is_nan() || rms_m > max_m {
+                        return Err(SppError::ResidualsTooLarge { rms_m, max_m, satellites });
+                    }
+                }
                 let mut sol = sol;
                 sol.rejected = rejected;
                 sol.missing_ephemeris = missing_ephemeris;
