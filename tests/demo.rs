@@ -89,6 +89,9 @@ fn demo_ldmf_window_outdoors_and_indoors() {
     // building) to the accuracy of SPP's good fixes or better.
     let (ldmf_out, spp_out) = (figure(&report, "ldmf_rms_3d_outdoors_m"), figure(&report, "spp_rms_3d_outdoors_m"));
     assert!(ldmf_out < 3.0 && ldmf_out < 1.2 * spp_out, "LDMF outdoors {ldmf_out} m vs SPP {spp_out} m\n{report}");
+    let (ldmf_same, spp_same) =
+        (figure(&report, "ldmf_rms_3d_spp_epochs_m"), figure(&report, "spp_rms_3d_same_epochs_m"));
+    assert!(ldmf_same < 1.2 * spp_same, "same epochs: LDMF {ldmf_same} m vs SPP {spp_same} m\n{report}");
     // SPP's quality check refuses the 4-satellite fix at the door (PDOP above the threshold,
     // about 120 m off without it): no SPP fix indoors, the window carries on.
     assert!(figure(&report, "spp_refused_quality") >= 1.0, "{report}");

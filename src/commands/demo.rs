@@ -567,13 +567,19 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .iter()
         .filter_map(|(k, p, _)| epochs.get(*k).filter(|e| e.3).map(|e| (p - e.2).norm()))
         .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
-    // SPP on the epochs the window estimated, for the side-by-side.
-    let spp_same_out = rms(ldmf
-        .poses
-        .iter()
-        .filter_map(|(k, ..)| spp_rows.get(*k))
-        .filter(|r| !r.indoors)
-        .filter_map(|r| r.fix.map(|f| f.1.norm())));
+    // Side by side on the same epochs: those SPP solved (outdoors) that the window estimated.
+    let (mut same_ldmf, mut same_spp) = (Vec::new(), Vec::new());
+    for (k, p, _) in &ldmf.poses {
+        if let (Some(row), Some(e)) = (spp_rows.get(*k), epochs.get(*k))
+            && let Some((_, spp_err)) = row.fix
+            && !row.indoors
+        {
+            same_ldmf.push((p - e.2).norm());
+            same_spp.push(spp_err.norm());
+        }
+    }
+    let ldmf_same_out = rms(same_ldmf.iter().copied());
+    let spp_same_out = rms(same_spp.iter().copied());
 
     // ---- 4. the scene graph ----
     let t_esdf = Instant::now();
@@ -827,11 +833,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(r, "- `ldmf_keyframes_imu_only`: {}", ldmf.keyframes_imu_only);
     let _ = writeln!(r, "- `ldmf_outliers_rejected`: {}", ldmf.outliers_rejected);
     let _ = writeln!(r, "- `ldmf_yaw_final_rad`: {:.4}", ldmf.yaw_final_rad);
-    let _ = writeln!(r, "- `ldmf_rms_3d_m`: {} (SPP: {})", fmt_opt(ldmf_3d, 2), fmt_opt(spp_3d_rms, 2));
     let _ = writeln!(
         r,
-        "- `ldmf_rms_3d_outdoors_m`: {} (SPP on the same epochs: {})",
-        fmt_opt(ldmf_out_3d, 2),
+        "- `ldmf_rms_3d_m`: {} over all {} keyframes (SPP: {} over its {} fixes)",
+        fmt_opt(ldmf_3d, 2),
+        ldmf.poses.len(),
+        fmt_opt(spp_3d_rms, 2),
+        solved.len()
+    );
+    let _ = writeln!(r, "- `ldmf_rms_3d_outdoors_m`: {} (every outdoor epoch)", fmt_opt(ldmf_out_3d, 2));
+    let _ = writeln!(
+        r,
+        "- `ldmf_rms_3d_spp_epochs_m`: {} on the {} outdoor epochs SPP solved (`spp_rms_3d_same_epochs_m`: {})",
+        fmt_opt(ldmf_same_out, 2),
+        same_ldmf.len(),
         fmt_opt(spp_same_out, 2)
     );
     let _ = writeln!(r, "- `ldmf_rms_3d_indoors_m`: {} (SPP: {})", fmt_opt(ldmf_in_3d, 2), fmt_opt(spp_in_3d, 2));
