@@ -675,7 +675,10 @@ impl LogWriter {
             media_type: media_type.to_owned(),
             data: std::borrow::Cow::Borrowed(bytes),
         };
-        self.writer.attach(&attachment).map_err(|e| self.err(e))
+        self.writer.attach(&attachment).map_err(|e| self.err(e))?;
+        // mcap finishes the open chunk before an attachment: the next chunk starts empty.
+        self.chunk_used = 0;
+        Ok(())
     }
 
     /// Finishes the open chunk and pushes it to the file (what a crash after this keeps).
