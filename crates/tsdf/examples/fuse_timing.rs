@@ -26,6 +26,8 @@ fn main() {
     // VOXEL (m, default 0.02; truncation 4 voxels), ONLY (projective|merged|reference),
     // FREE (band|allocated|carve), SKIP_REFERENCE select what runs.
     let voxel_m: f64 = std::env::var("VOXEL").ok().and_then(|v| v.parse().ok()).unwrap_or(0.02);
+    // REPEAT (default 1): passes over the frames into the same map (steady state, for profiling).
+    let repeat: usize = std::env::var("REPEAT").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
     let cam = PinholeCamera::new(640, 480, 585.0, 585.0, 320.0, 240.0).unwrap();
     let frames: Vec<(Vec<u8>, Transform<_, _>)> = (0..n)
         .map(|i| {
@@ -61,7 +63,7 @@ fn main() {
             let t0 = Instant::now();
             let c0 = cpu_ns();
             let mut rays = 0;
-            for (i, (d, pose)) in frames.iter().enumerate() {
+            for (i, (d, pose)) in frames.iter().cycle().take(n * repeat).enumerate() {
                 let f = DepthFrame {
                     depth: Depth::Mm(ImageView::<DepthMm>::tight(640, 480, d).unwrap()),
                     color: None,
@@ -74,13 +76,17 @@ fn main() {
                     "merged" => mi.integrate(&mut map, &f, None),
                     _ => ri.integrate(&mut map, &f, None),
                 };
-                rays += s.unwrap().rays;
+                let s = s.unwrap();
+                rays += s.rays;
+                if std::env::var_os("STATS").is_some() {
+                    eprintln!("frame {i}: blocks touched {}, voxels updated {}", s.blocks_touched, s.voxels_updated);
+                }
             }
-            let ms = t0.elapsed().as_secs_f64() * 1e3 / n as f64;
-            let cpu_ms = (cpu_ns() - c0) as f64 * 1e-6 / n as f64;
+            let ms = t0.elapsed().as_secs_f64() * 1e3 / (n * repeat) as f64;
+            let cpu_ms = (cpu_ns() - c0) as f64 * 1e-6 / (n * repeat) as f64;
             println!(
                 "{name:9} {which:10}: {ms:7.1} ms/frame wall, {cpu_ms:7.1} ms/frame CPU, {} rays/frame, {} blocks",
-                rays / n,
+                rays / (n * repeat),
                 map.tsdf().block_count()
             );
         }

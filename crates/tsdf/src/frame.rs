@@ -30,6 +30,50 @@ impl Depth<'_> {
         }
     }
 
+    /// Writes row `y`'s depths in metres into `out` where they lie in `[min_z, max_z]` (and, when
+    /// given, the pixel's ray is finite), 0 elsewhere; returns how many pixels were written with a
+    /// depth. One tight loop per encoding that compiles to SIMD.
+    pub(crate) fn row_into(&self, y: u32, min_z: f32, max_z: f32, rays: Option<&[[f32; 4]]>, out: &mut [f32]) -> usize {
+        // u32 lanes: a usize counter would make the loops work on 64-bit halves.
+        let mut valid = 0u32;
+        let written = match self {
+            Depth::Mm(v) => {
+                let bytes = v.row_bytes(y).unwrap_or(&[]);
+                for (dst, b) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                    let mm = u16::from_le_bytes([b[0], b[1]]);
+                    let z = f32::from(mm) / 1000.0;
+                    let ok = mm != 0 && mm != u16::MAX && z >= min_z && z <= max_z;
+                    *dst = if ok { z } else { 0.0 };
+                    valid += u32::from(ok);
+                }
+                bytes.len() / 2
+            }
+            Depth::M(v) => {
+                let bytes = v.row_bytes(y).unwrap_or(&[]);
+                for (dst, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                    let z = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    // Comparisons are false for NaN; +inf fails z <= max_z.
+                    let ok = z > 0.0 && z >= min_z && z <= max_z;
+                    *dst = if ok { z } else { 0.0 };
+                    valid += u32::from(ok);
+                }
+                bytes.len() / 4
+            }
+        };
+        if let Some(rest) = out.get_mut(written..) {
+            rest.fill(0.0);
+        }
+        if let Some(rays) = rays {
+            for (dst, r) in out.iter_mut().zip(rays) {
+                if *dst > 0.0 && !r[3].is_finite() {
+                    *dst = 0.0;
+                    valid -= 1;
+                }
+            }
+        }
+        valid as usize
+    }
+
     /// Writes one row's depths in metres (NaN where there is no measurement) into `out`.
     pub(crate) fn row_metres(&self, y: u32, out: &mut Vec<f32>) {
         out.clear();

@@ -14,6 +14,7 @@ use crate::frame::DepthFrame;
 use crate::hash::BlockMap;
 use crate::layer::{Block, Layer, linear};
 use crate::map::VolumetricMap;
+use crate::rays::RayCache;
 use crate::semantic::{SemanticBlock, SemanticLayer, log_likelihood_units};
 use crate::voxel::{FusableVoxel, Measurement};
 use crate::{BlockIndex, FreeSpace, GlobalVoxelIndex, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
@@ -189,6 +190,35 @@ pub(crate) fn traverse(a: [f32; 3], b: [f32; 3], mut f: impl FnMut([i32; 3])) {
     let mut v = [floor_i32(a[0]), floor_i32(a[1]), floor_i32(a[2])];
     let end = [floor_i32(b[0]), floor_i32(b[1]), floor_i32(b[2])];
     let d = sub(b, a);
+    if (0..3).all(|i| (end[i] - v[i]).abs() <= 1) {
+        // A short segment (a truncation band against blocks) crosses at most one boundary per
+        // axis: visit the crossings in the order of their ray parameter, ties to the lower axis,
+        // which is the order the general walk below takes.
+        let mut t = [f32::INFINITY; 3];
+        for i in 0..3 {
+            if end[i] > v[i] {
+                t[i] = (v[i] as f32 + 1.0 - a[i]) / d[i];
+            } else if end[i] < v[i] {
+                t[i] = (v[i] as f32 - a[i]) / d[i];
+            }
+        }
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&i, &j| t[i].partial_cmp(&t[j]).unwrap_or(std::cmp::Ordering::Equal).then(i.cmp(&j)));
+        f(v);
+        for i in order {
+            if end[i] != v[i] {
+                v[i] = end[i];
+                f(v);
+            }
+        }
+        return;
+    }
+    traverse_long(a, v, end, d, f);
+}
+
+/// The general walk of [`traverse`] from voxel `v` to `end`.
+#[inline]
+fn traverse_long(a: [f32; 3], mut v: [i32; 3], end: [i32; 3], d: [f32; 3], mut f: impl FnMut([i32; 3])) {
     let mut step = [0i32; 3];
     let mut t_max = [f32::INFINITY; 3];
     let mut t_delta = [f32::INFINITY; 3];
@@ -244,32 +274,6 @@ fn clip_to_block(a: [f32; 3], b: [f32; 3], block: BlockIndex) -> Option<([f32; 3
     (t0 <= t1).then(|| (add(a, scale(d, t0)), add(a, scale(d, t1))))
 }
 
-/// Cached per-pixel ray directions (z = 1) for one camera.
-#[derive(Debug, Default)]
-struct RayTable {
-    camera: Option<chiro_types::PinholeCamera>,
-    /// NaN where the camera model cannot unproject.
-    dirs: Vec<[f32; 3]>,
-}
-
-impl RayTable {
-    fn update(&mut self, camera: &chiro_types::PinholeCamera) {
-        if self.camera.as_ref() == Some(camera) {
-            return;
-        }
-        let (w, h) = (camera.width as usize, camera.height as usize);
-        self.dirs.clear();
-        self.dirs.reserve(w * h);
-        for y in 0..h {
-            for x in 0..w {
-                let r = camera.unproject(&nalgebra::Point2::new(x as f64, y as f64));
-                self.dirs.push(r.map_or([f32::NAN; 3], |r| [r.x as f32, r.y as f32, r.z as f32]));
-            }
-        }
-        self.camera = Some(*camera);
-    }
-}
-
 /// How the pixels of a frame are classified (static / time-varying / sky) from the semantics.
 pub(crate) struct Semantics<'a> {
     pub(crate) probs: ProbabilityView<'a>,
@@ -310,7 +314,7 @@ fn roles_of(label_map: &LabelMap) -> Vec<Option<Role>> {
 fn pixel_points(
     cfg: &TsdfConfig,
     frame: &DepthFrame,
-    rays: &RayTable,
+    rays: &RayCache,
     sem: Option<&Semantics>,
     out: &mut Vec<PixelPoint>,
 ) -> [f32; 3] {
@@ -333,7 +337,7 @@ fn pixel_points(
         let y = y as u32;
         frame.depth.row_metres(y, depth_row);
         let color_row = frame.color.as_ref().and_then(|c| c.row_bytes(y));
-        let dirs = rays.dirs.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
+        let dirs = rays.row(y as usize, w as usize);
         for (x, ((pp, &z), dir)) in row.iter_mut().zip(depth_row.iter()).zip(dirs).enumerate() {
             // Ray length limits apply to the depth (z), as Open3D's depth_max does.
             if !(z >= min_z && z <= max_z && dir[0].is_finite()) {
@@ -381,7 +385,7 @@ fn count_kinds(points: &[PixelPoint], stats: &mut IntegrationStats) {
 #[derive(Debug)]
 pub struct ReferenceIntegrator {
     cfg: TsdfConfig,
-    rays: RayTable,
+    rays: RayCache,
     points: Vec<PixelPoint>,
     ll: Vec<i16>,
 }
@@ -389,7 +393,7 @@ pub struct ReferenceIntegrator {
 impl ReferenceIntegrator {
     /// An integrator for maps built with `cfg`.
     pub fn new(cfg: TsdfConfig) -> Self {
-        ReferenceIntegrator { cfg, rays: RayTable::default(), points: Vec::new(), ll: Vec::new() }
+        ReferenceIntegrator { cfg, rays: RayCache::default(), points: Vec::new(), ll: Vec::new() }
     }
 
     /// Fuses one frame (and, with a semantic map, its class probabilities).
@@ -521,7 +525,7 @@ const BUNDLES_PER_TASK: usize = 2048;
 #[derive(Debug)]
 pub struct MergedIntegrator {
     cfg: TsdfConfig,
-    rays: RayTable,
+    rays: RayCache,
     points: Vec<PixelPoint>,
     bundles: Vec<Bundle>,
     /// Quantised log-likelihoods per bundle (classes × bundles), static bundles only.
@@ -536,7 +540,7 @@ impl MergedIntegrator {
     pub fn new(cfg: TsdfConfig) -> Self {
         MergedIntegrator {
             cfg,
-            rays: RayTable::default(),
+            rays: RayCache::default(),
             points: Vec::new(),
             bundles: Vec::new(),
             ll: Vec::new(),
@@ -788,6 +792,30 @@ mod tests {
         let mut n = 0;
         traverse([f32::NAN, 0.0, 0.0], [1.0, 1.0, 1.0], |_| n += 1);
         assert_eq!(n, 0);
+    }
+
+    #[test]
+    fn the_short_segment_path_visits_what_the_general_walk_visits() {
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut short = 0;
+        for _ in 0..20_000 {
+            let a = [next() * 6.0 - 3.0, next() * 6.0 - 3.0, next() * 6.0 - 3.0];
+            let b = [a[0] + next() * 2.4 - 1.2, a[1] + next() * 2.4 - 1.2, a[2] + next() * 2.4 - 1.2];
+            let (mut fast, mut general) = (Vec::new(), Vec::new());
+            traverse(a, b, |v| fast.push(v));
+            let v = a.map(floor_i32);
+            let end = b.map(floor_i32);
+            short += usize::from((0..3).all(|i| (end[i] - v[i]).abs() <= 1));
+            traverse_long(a, v, end, sub(b, a), |v| general.push(v));
+            assert_eq!(fast, general, "{a:?} -> {b:?}");
+        }
+        assert!(short > 10_000, "{short}");
     }
 
     #[test]

@@ -90,6 +90,7 @@ mod layer;
 mod map;
 pub mod mesh;
 pub mod projective;
+mod rays;
 mod semantic;
 mod voxel;
 

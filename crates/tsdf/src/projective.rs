@@ -30,6 +30,7 @@ use crate::integrate::{
 };
 use crate::layer::{Block, Layer, VOXELS_PER_BLOCK};
 use crate::map::VolumetricMap;
+use crate::rays::RayCache;
 use crate::semantic::{SemanticBlock, SemanticLayer, log_likelihood_units};
 use crate::voxel::{FusableVoxel, Measurement};
 use crate::{BlockIndex, FreeSpace, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
@@ -46,33 +47,18 @@ pub const CARVE_STRIDE: usize = 4;
 /// its corner; the tests bound what this loses against the every-pixel reference.
 pub const DEFAULT_ALLOCATION_STRIDE: usize = 4;
 
-/// Cached per-pixel rays of one camera: unit direction (camera frame) and |r| for r = (x, y, 1).
-#[derive(Debug, Default)]
-struct Rays {
-    camera: Option<PinholeCamera>,
-    /// `[ux, uy, uz, |r|]`; NaN where the model cannot unproject.
-    rays: Vec<[f32; 4]>,
-}
+/// Largest value [`floor_small`] takes (2²²).
+const SMALL_MAX: f32 = 4_194_304.0;
 
-impl Rays {
-    fn update(&mut self, camera: &PinholeCamera) {
-        if self.camera.as_ref() == Some(camera) {
-            return;
-        }
-        let (w, h) = (camera.width as usize, camera.height as usize);
-        self.rays.clear();
-        self.rays.reserve(w * h);
-        for y in 0..h {
-            for x in 0..w {
-                let r = camera.unproject(&nalgebra::Point2::new(x as f64, y as f64));
-                self.rays.push(r.map_or([f32::NAN; 4], |r| {
-                    let n = r.norm();
-                    [(r.x / n) as f32, (r.y / n) as f32, (r.z / n) as f32, n as f32]
-                }));
-            }
-        }
-        self.camera = Some(*camera);
-    }
+/// `⌊x⌋` for `x` in `[0, 2²²)`, by the 2²³ magic number (adding it rounds to an integer).
+/// Unlike `x as i32`, whose saturation the baseline x86-64 target has no vector instruction for,
+/// this compiles to SIMD (add, compare, integer subtract).
+#[inline(always)]
+fn floor_small(x: f32) -> i32 {
+    const MAGIC: f32 = 8_388_608.0;
+    let t = x + MAGIC;
+    let rounded = t - MAGIC;
+    (t.to_bits() as i32 - MAGIC.to_bits() as i32) - i32::from(rounded > x)
 }
 
 /// Per-frame constants every block task reads.
@@ -155,6 +141,11 @@ impl Ctx<'_> {
     }
 
     /// Fuses the frame into one block's voxels; returns the voxels updated.
+    ///
+    /// The voxels are walked a row of [`VOXELS_PER_SIDE`] (along the block's x) at a time in
+    /// fixed-size lane arrays, so that the projection, the depth test and the distance of a row
+    /// compile to SIMD on the baseline targets (SSE2, NEON); only the voxels that pass the depth
+    /// test go through the scalar fusion.
     #[inline(never)]
     fn integrate_block<V: FusableVoxel>(
         &self,
@@ -164,95 +155,140 @@ impl Ctx<'_> {
         kind: u8,
         free_here: bool,
     ) -> usize {
+        const L: usize = VOXELS_PER_SIDE;
         let (base, [ex, ey, ez]) = self.block_frame(index);
         let tau = self.tau;
         let free_limit_m = tau * (1.0 - 1e-4);
         let with_semantics = self.classes > 0 && kind == KIND_STATIC;
         let reject_m = tau + self.vs;
-        let (cx, cy) = (self.camera.cx as f32, self.camera.cy as f32);
-        let (inv_fx, inv_fy) = ((1.0 / self.camera.fx) as f32, (1.0 / self.camera.fy) as f32);
+        let cam = self.camera;
+        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+        let (inv_fx, inv_fy) = ((1.0 / cam.fx) as f32, (1.0 / cam.fy) as f32);
+        // floor_small needs coordinates under 2²²: wider images are cut there (no camera has them).
+        let (w_f, h_f) = ((self.width as f32).min(SMALL_MAX), (self.height as f32).min(SMALL_MAX));
+        let width = i32::try_from(self.width).unwrap_or(i32::MAX);
+        // An index past the depth buffer: its lookup reads "no depth".
+        let outside = u32::try_from(self.zbuf.len()).unwrap_or(u32::MAX);
+        let lane: [f32; L] = std::array::from_fn(|i| i as f32);
         let mut updated = 0;
-        let mut lin = 0usize;
-        let mut pz = base;
-        for _z in 0..VOXELS_PER_SIDE {
-            let mut py = pz;
-            for _y in 0..VOXELS_PER_SIDE {
-                let mut pc = py;
-                for _x in 0..VOXELS_PER_SIDE {
-                    let here = lin;
-                    let p = pc;
-                    lin += 1;
-                    pc = [pc[0] + ex[0], pc[1] + ex[1], pc[2] + ex[2]];
-                    let Some((u, v)) = self.pixel(p) else { continue };
-                    let pix = v * self.width + u;
-                    let z_m = self.zbuf.get(pix).copied().unwrap_or(0.0);
-                    if z_m.is_nan() || z_m <= 0.0 {
-                        continue;
-                    }
-                    // Cheap rejection by the projective distance z − p_z: the distance along the
-                    // ray differs from it by the factor |r| ≥ 1 and by the half-pixel offset of
-                    // the centre from the pixel's ray (millimetres), far inside the one-voxel margin.
-                    let dz = z_m - p[2];
-                    if dz < -reject_m || (dz > reject_m && !free_here) {
-                        continue;
-                    }
-                    let r = if self.pinhole {
-                        // The pixel's ray, computed rather than loaded (one array less to miss in).
-                        let rx = (u as f32 - cx) * inv_fx;
-                        let ry = (v as f32 - cy) * inv_fy;
-                        let n = (rx * rx + ry * ry + 1.0).sqrt();
-                        let inv_n = 1.0 / n;
-                        [rx * inv_n, ry * inv_n, inv_n, n]
-                    } else {
-                        self.rays.get(pix).copied().unwrap_or([f32::NAN; 4])
-                    };
-                    let sdf = z_m * r[3] - (p[0] * r[0] + p[1] * r[1] + p[2] * r[2]);
-                    if sdf.is_nan() || sdf < -tau || (sdf >= tau && !free_here) {
-                        continue;
-                    }
-                    let Some(vox) = voxels.get_mut(here) else { continue };
-                    let mut weight = if self.inverse_square { 1.0 / (z_m * z_m) } else { 1.0 };
-                    if self.dropoff && sdf < -self.vs {
-                        weight *= (tau + sdf) / (tau - self.vs);
-                    }
-                    if weight.is_nan() || weight <= 0.0 {
-                        continue;
-                    }
-                    let near_surface = sdf < tau;
-                    // Colors are fused only near the surface: read the image only there.
-                    let color = if near_surface {
-                        self.color
-                            .as_ref()
-                            .and_then(|c| c.row_bytes(v as u32))
-                            .and_then(|row| row.get(3 * u..3 * u + 3))
-                            .map_or(GRAY, |c| [c[0], c[1], c[2]])
-                    } else {
-                        GRAY
-                    };
-                    let m = Measurement {
-                        sdf_m: sdf.min(tau),
-                        weight,
-                        color,
-                        near_surface,
-                        free_limit_m,
-                        label: self.labels.get(pix).copied().unwrap_or(0),
-                        stamp_ns: self.stamp_ns,
-                    };
-                    vox.fuse(&m, self.max_weight);
-                    updated += 1;
-                    if let (true, Some(sem), Some(slot)) = (with_semantics, self.sem, semantic.as_deref_mut())
-                        && m.sdf_m.abs() <= self.semantic_band_m
-                    {
-                        let (qx, qy) = sem.pixel(u as u32, v as u32, self.width as u32, self.height as u32);
-                        let at = (qy as usize * sem.probs.width() as usize + qx as usize) * self.classes;
-                        if let Some(l) = self.ll.get(at..at + self.classes) {
-                            slot.get_or_insert_with(|| SemanticBlock::new(self.classes)).fuse(here, l);
-                        }
+        for row in 0..L * L {
+            let (fy_row, fz_row) = ((row % L) as f32, (row / L) as f32);
+            let o = [
+                base[0] + fy_row * ey[0] + fz_row * ez[0],
+                base[1] + fy_row * ey[1] + fz_row * ez[1],
+                base[2] + fy_row * ey[2] + fz_row * ez[2],
+            ];
+            let px: [f32; L] = std::array::from_fn(|i| o[0] + lane[i] * ex[0]);
+            let py: [f32; L] = std::array::from_fn(|i| o[1] + lane[i] * ex[1]);
+            let pz: [f32; L] = std::array::from_fn(|i| o[2] + lane[i] * ex[2]);
+            // Nearest pixel of each voxel centre (`outside` where it is behind the camera or off
+            // the image).
+            let mut ui = [0u32; L];
+            let mut vi = [0u32; L];
+            let mut pix = [outside; L];
+            if self.pinhole {
+                for i in 0..L {
+                    let inv = 1.0 / pz[i];
+                    let u = fx * px[i] * inv + cx + 0.5;
+                    let v = fy * py[i] * inv + cy + 0.5;
+                    let ok = pz[i] > 1e-6 && u >= 0.0 && v >= 0.0 && u < w_f && v < h_f;
+                    let (uu, vv) = if ok { (floor_small(u), floor_small(v)) } else { (0, 0) };
+                    ui[i] = uu as u32;
+                    vi[i] = vv as u32;
+                    pix[i] = if ok { (vv * width + uu) as u32 } else { outside };
+                }
+            } else {
+                for i in 0..L {
+                    if let Some((u, v)) = self.pixel([px[i], py[i], pz[i]]) {
+                        ui[i] = u as u32;
+                        vi[i] = v as u32;
+                        pix[i] = u32::try_from(v * self.width + u).unwrap_or(outside);
                     }
                 }
-                py = [py[0] + ey[0], py[1] + ey[1], py[2] + ey[2]];
             }
-            pz = [pz[0] + ez[0], pz[1] + ez[1], pz[2] + ez[2]];
+            let zm: [f32; L] = std::array::from_fn(|i| self.zbuf.get(pix[i] as usize).copied().unwrap_or(0.0));
+            // Cheap rejection by the projective distance z − p_z: the distance along the ray
+            // differs from it by the factor |r| ≥ 1 and by the half-pixel offset of the centre
+            // from the pixel's ray (millimetres), far inside the one-voxel margin. The buffer
+            // holds no NaN (only depths within the ray limits, 0 elsewhere).
+            let mut keep = 0u32;
+            for i in 0..L {
+                let dz = zm[i] - pz[i];
+                let k = zm[i] > 0.0 && dz >= -reject_m && (free_here || dz <= reject_m);
+                keep |= u32::from(k) << i;
+            }
+            if keep == 0 {
+                continue;
+            }
+            // Distance along the pixel's ray r = ((u − cx)/fx, (v − cy)/fy, 1): the ray is
+            // computed rather than loaded (one array less to miss in).
+            let mut sdf = [0f32; L];
+            if self.pinhole {
+                for i in 0..L {
+                    let rx = (ui[i] as f32 - cx) * inv_fx;
+                    let ry = (vi[i] as f32 - cy) * inv_fy;
+                    let n = (rx * rx + ry * ry + 1.0).sqrt();
+                    let inv_n = 1.0 / n;
+                    sdf[i] = zm[i] * n - (px[i] * (rx * inv_n) + py[i] * (ry * inv_n) + pz[i] * inv_n);
+                }
+            } else {
+                for i in 0..L {
+                    if keep & (1 << i) != 0 {
+                        let r = self.rays.get(pix[i] as usize).copied().unwrap_or([f32::NAN; 4]);
+                        let inv_n = 1.0 / r[3];
+                        sdf[i] = zm[i] * r[3] - (px[i] * r[0] + py[i] * r[1] + pz[i] * r[2]) * inv_n;
+                    }
+                }
+            }
+            while keep != 0 {
+                let i = keep.trailing_zeros() as usize;
+                keep &= keep - 1;
+                let (sdf, z_m, u, v) = (sdf[i], zm[i], ui[i] as usize, vi[i] as usize);
+                if sdf.is_nan() || sdf < -tau || (sdf >= tau && !free_here) {
+                    continue;
+                }
+                let here = row * L + i;
+                let Some(vox) = voxels.get_mut(here) else { continue };
+                let mut weight = if self.inverse_square { 1.0 / (z_m * z_m) } else { 1.0 };
+                if self.dropoff && sdf < -self.vs {
+                    weight *= (tau + sdf) / (tau - self.vs);
+                }
+                if weight.is_nan() || weight <= 0.0 {
+                    continue;
+                }
+                let near_surface = sdf < tau;
+                // Colors are fused only near the surface: read the image only there.
+                let color = if near_surface {
+                    self.color
+                        .as_ref()
+                        .and_then(|c| c.row_bytes(v as u32))
+                        .and_then(|row| row.get(3 * u..3 * u + 3))
+                        .map_or(GRAY, |c| [c[0], c[1], c[2]])
+                } else {
+                    GRAY
+                };
+                let pixel = pix[i] as usize;
+                let m = Measurement {
+                    sdf_m: sdf.min(tau),
+                    weight,
+                    color,
+                    near_surface,
+                    free_limit_m,
+                    label: self.labels.get(pixel).copied().unwrap_or(0),
+                    stamp_ns: self.stamp_ns,
+                };
+                vox.fuse(&m, self.max_weight);
+                updated += 1;
+                if let (true, Some(sem), Some(slot)) = (with_semantics, self.sem, semantic.as_deref_mut())
+                    && m.sdf_m.abs() <= self.semantic_band_m
+                {
+                    let (qx, qy) = sem.pixel(u as u32, v as u32, self.width as u32, self.height as u32);
+                    let at = (qy as usize * sem.probs.width() as usize + qx as usize) * self.classes;
+                    if let Some(l) = self.ll.get(at..at + self.classes) {
+                        slot.get_or_insert_with(|| SemanticBlock::new(self.classes)).fuse(here, l);
+                    }
+                }
+            }
         }
         updated
     }
@@ -261,7 +297,8 @@ impl Ctx<'_> {
 /// A block's share of one frame.
 struct Task<V> {
     index: BlockIndex,
-    block: Block<V>,
+    /// `None` until the task allocates a block that did not exist.
+    block: Option<Block<V>>,
     semantic: Option<SemanticBlock>,
     existed: bool,
     updated: usize,
@@ -272,7 +309,7 @@ struct Task<V> {
 #[derive(Debug)]
 pub struct ProjectiveIntegrator {
     cfg: TsdfConfig,
-    rays: Rays,
+    rays: RayCache,
     /// Class per pixel (with semantics).
     labels: Vec<u8>,
     /// Depth of the time-varying pixels (with semantics).
@@ -288,7 +325,7 @@ impl ProjectiveIntegrator {
     pub fn new(cfg: TsdfConfig) -> Self {
         ProjectiveIntegrator {
             cfg,
-            rays: Rays::default(),
+            rays: RayCache::default(),
             labels: Vec::new(),
             zdyn: Vec::new(),
             keys: Vec::new(),
@@ -347,7 +384,7 @@ impl ProjectiveIntegrator {
             labels: &self.labels,
             color: frame.color,
             inverse_square: self.cfg.weight_mode == WeightMode::InverseSquareDepth,
-            rays: &self.rays.rays,
+            rays: self.rays.rays(),
             camera: &frame.camera,
             width: frame.camera.width as usize,
             height: frame.camera.height as usize,
@@ -395,7 +432,6 @@ impl ProjectiveIntegrator {
     fn samples(&mut self, frame: &DepthFrame, sem: Option<&Semantics>) -> [usize; 4] {
         let (w, h) = (frame.camera.width, frame.camera.height);
         let (min_z, max_z) = (self.cfg.min_ray_length_m as f32, self.cfg.max_ray_length_m as f32);
-        let rays = &self.rays.rays;
         let n = w as usize * h as usize;
         let row_len = w.max(1) as usize;
         // Every element is written below: resizing keeps last frame's buffers without clearing.
@@ -403,43 +439,35 @@ impl ProjectiveIntegrator {
         let m = if sem.is_some() { n } else { 0 };
         self.labels.resize(m, 0);
         self.zdyn.resize(m, 0.0);
-        let per_row = |labels: &mut [u8], zdyn: &mut [f32], zrow: &mut [f32], y: usize, depth_row: &mut Vec<f32>| {
-            let mut counts = [0usize; 4];
+        let check_rays = !self.rays.all_finite();
+        let per_row = |labels: &mut [u8], zdyn: &mut [f32], zrow: &mut [f32], y: usize| {
             let y = y as u32;
-            frame.depth.row_metres(y, depth_row);
-            let ray_row = rays.get(y as usize * w as usize..(y as usize + 1) * w as usize).unwrap_or(&[]);
-            for (x, ((zb, &z), r)) in zrow.iter_mut().zip(depth_row.iter()).zip(ray_row).enumerate() {
-                *zb = 0.0;
-                if let Some(d) = zdyn.get_mut(x) {
-                    *d = 0.0;
-                }
-                if !(z >= min_z && z <= max_z && r[3].is_finite()) {
-                    counts[usize::from(KIND_INVALID)] += 1;
+            let ray_row = check_rays.then(|| self.rays.row(y as usize, w as usize));
+            let valid = frame.depth.row_into(y, min_z, max_z, ray_row, zrow);
+            let mut counts = [0usize; 4];
+            counts[usize::from(KIND_INVALID)] = zrow.len() - valid;
+            counts[usize::from(KIND_STATIC)] = valid;
+            let Some(s) = sem else { return counts };
+            // Time-varying pixels move to their own buffer, sky pixels are dropped.
+            zdyn.fill(0.0);
+            for (x, (zb, (label, zd))) in zrow.iter_mut().zip(labels.iter_mut().zip(zdyn.iter_mut())).enumerate() {
+                if *zb <= 0.0 {
                     continue;
                 }
-                let mut kind = KIND_STATIC;
-                if let Some(s) = sem {
-                    let (px, py) = s.pixel(x as u32, y, w, h);
-                    if let Some((l, _)) = s.probs.argmax(px, py) {
-                        if let Some(dst) = labels.get_mut(x) {
-                            *dst = l.0;
-                        }
-                        match s.roles.get(usize::from(l.0)).copied().flatten() {
-                            Some(role) if role.is_time_varying() => kind = KIND_DYNAMIC,
-                            Some(chiro_types::Role::Sky) => kind = KIND_SKY,
-                            _ => {}
-                        }
+                let (px, py) = s.pixel(x as u32, y, w, h);
+                let Some((l, _)) = s.probs.argmax(px, py) else { continue };
+                *label = l.0;
+                match s.roles.get(usize::from(l.0)).copied().flatten() {
+                    Some(role) if role.is_time_varying() => {
+                        *zd = *zb;
+                        *zb = 0.0;
+                        counts[usize::from(KIND_DYNAMIC)] += 1;
+                        counts[usize::from(KIND_STATIC)] -= 1;
                     }
-                }
-                if let Some(c) = counts.get_mut(usize::from(kind)) {
-                    *c += 1;
-                }
-                match kind {
-                    KIND_STATIC => *zb = z,
-                    KIND_DYNAMIC => {
-                        if let Some(d) = zdyn.get_mut(x) {
-                            *d = z;
-                        }
+                    Some(chiro_types::Role::Sky) => {
+                        *zb = 0.0;
+                        counts[usize::from(KIND_SKY)] += 1;
+                        counts[usize::from(KIND_STATIC)] -= 1;
                     }
                     _ => {}
                 }
@@ -453,16 +481,16 @@ impl ProjectiveIntegrator {
                 .zip(self.labels.par_chunks_mut(row_len))
                 .zip(self.zdyn.par_chunks_mut(row_len))
                 .enumerate()
-                .map_init(Vec::new, |depth_row, (y, ((zrow, labels), zdyn))| {
+                .map(|(y, ((zrow, labels), zdyn))| {
                     labels.fill(0);
-                    per_row(labels, zdyn, zrow, y, depth_row)
+                    per_row(labels, zdyn, zrow, y)
                 })
                 .reduce(|| [0usize; 4], sum)
         } else {
             self.zbuf
                 .par_chunks_mut(row_len)
                 .enumerate()
-                .map_init(Vec::new, |depth_row, (y, zrow)| per_row(&mut [], &mut [], zrow, y, depth_row))
+                .map(|(y, zrow)| per_row(&mut [], &mut [], zrow, y))
                 .reduce(|| [0usize; 4], sum)
         }
     }
@@ -478,6 +506,9 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
     let r = &ctx.rot_cw;
     let tau = ctx.tau;
     let w = ctx.width.max(1);
+    let cam = ctx.camera;
+    let (cx, cy) = (cam.cx as f32, cam.cy as f32);
+    let (inv_fx, inv_fy) = ((1.0 / cam.fx) as f32, (1.0 / cam.fy) as f32);
     let rows: Vec<Vec<u64>> = ctx
         .zbuf
         .par_chunks(w)
@@ -497,15 +528,26 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                     keys.push(k);
                 }
             };
+            let ry = (y as f32 - cy) * inv_fy;
             for (x, (&z_m, ray)) in depths.iter().zip(rays).enumerate().step_by(stride) {
                 if z_m.is_nan() || z_m <= 0.0 {
                     continue;
                 }
-                // World direction: camera_from_world transposed.
+                // The pinhole ray is computed rather than loaded: the table is 4.9 MB at 640×480
+                // and this loop otherwise waits on it.
+                let ray = if ctx.pinhole {
+                    let rx = (x as f32 - cx) * inv_fx;
+                    [rx, ry, 1.0, (rx * rx + ry * ry + 1.0).sqrt()]
+                } else {
+                    *ray
+                };
+                // Unit world direction: camera_from_world transposed.
+                let inv_n = 1.0 / ray[3];
+                let e = [ray[0] * inv_n, ray[1] * inv_n, ray[2] * inv_n];
                 let d = [
-                    r[0][0] * ray[0] + r[1][0] * ray[1] + r[2][0] * ray[2],
-                    r[0][1] * ray[0] + r[1][1] * ray[1] + r[2][1] * ray[2],
-                    r[0][2] * ray[0] + r[1][2] * ray[1] + r[2][2] * ray[2],
+                    r[0][0] * e[0] + r[1][0] * e[1] + r[2][0] * e[2],
+                    r[0][1] * e[0] + r[1][1] * e[1] + r[2][1] * e[2],
+                    r[0][2] * e[0] + r[1][2] * e[1] + r[2][2] * e[2],
                 ];
                 let len = z_m * ray[3];
                 let back = if carve && x % CARVE_STRIDE == 0 && y % CARVE_STRIDE == 0 { len } else { tau.min(len) };
@@ -579,7 +621,11 @@ fn fuse_blocks<V: FusableVoxel>(
     let mut keys: Vec<u64> = band.to_vec();
     if free != FreeSpace::Band {
         let max_depth = cfg.max_ray_length_m as f32;
-        keys.extend(layer.keys().filter(|&k| in_frustum(ctx, k, max_depth)).map(block_key));
+        // Every allocated block is tested: in parallel, as the map grows with the scene.
+        let existing: Vec<BlockIndex> = layer.keys().collect();
+        let seen: Vec<u64> =
+            existing.par_iter().filter(|&&k| in_frustum(ctx, k, max_depth)).map(|&k| block_key(k)).collect();
+        keys.extend_from_slice(&seen);
         keys.par_sort_unstable();
         keys.dedup();
     }
@@ -587,10 +633,9 @@ fn fuse_blocks<V: FusableVoxel>(
         .iter()
         .map(|&k| {
             let index = block_of_key(k);
-            let (block, existed) = match layer.take_block(index) {
-                Some(b) => (b, true),
-                None => (Block::new(generation), false),
-            };
+            // New blocks are allocated by their task, in parallel (zeroing, page faults).
+            let block = layer.take_block(index);
+            let existed = block.is_some();
             let sem_block = semantic.as_deref_mut().and_then(|s| s.take_block(index));
             Task { index, block, semantic: sem_block, existed, updated: 0 }
         })
@@ -603,17 +648,18 @@ fn fuse_blocks<V: FusableVoxel>(
             FreeSpace::Carve => true,
         };
         let sem_slot = if with_semantics { Some(&mut task.semantic) } else { None };
-        task.updated = ctx.integrate_block(task.index, task.block.voxels_mut(), sem_slot, kind, free_here);
+        let block = task.block.get_or_insert_with(|| Block::new(generation));
+        task.updated = ctx.integrate_block(task.index, block.voxels_mut(), sem_slot, kind, free_here);
         if task.updated > 0 {
-            task.block.touch(generation);
+            block.touch(generation);
         }
     });
     let (mut written, mut voxels) = (0, 0);
     for task in tasks {
         written += usize::from(task.updated > 0);
         voxels += task.updated;
-        if task.updated > 0 || task.existed {
-            layer.put_block(task.index, task.block);
+        if let (true, Some(block)) = (task.updated > 0 || task.existed, task.block) {
+            layer.put_block(task.index, block);
         }
         if let (Some(s), Some(sb)) = (semantic.as_deref_mut(), task.semantic) {
             s.put_block(task.index, sb);
