@@ -72,7 +72,7 @@ use chiro_types::{Role, Stamp};
 use nalgebra::Point3;
 
 use crate::volume::{SemanticVolume, Voxel, block_of, voxel_center};
-use crate::{Aabb, Attributes, Common, EdgeKind, HsgError, LayerId, NodeId, RoomKind, SceneGraph};
+use crate::{Aabb, Attributes, Common, EdgeKey, EdgeKind, HsgError, LayerId, NodeId, RoomKind, SceneGraph};
 
 /// A fast hasher for small integer keys (voxel and cell indices, ids): the builder's maps are
 /// keyed by data it computed, not by input an adversary chooses.
@@ -161,6 +161,15 @@ pub struct BuilderConfig {
     /// A track not seen for longer than this before an update is discarded, its vertex and
     /// mesh blocks with it, s (30).
     pub track_max_age_s: f64,
+    /// Two static entities of one room whose boxes overlap in height and are at most this far
+    /// apart in x and y are "next to" each other, m (0.5).
+    pub next_to_m: f64,
+    /// An entity whose box comes this close to a side of its room's box stands against that
+    /// wall; an entity next to it on the side away from the wall is "in front of" it, m (0.4).
+    pub against_wall_m: f64,
+    /// Time-varying clusters of one role whose boxes come this close in x and y are one agent
+    /// (a person seen in pieces, or in two frames of the window), m (0.4).
+    pub agent_merge_m: f64,
 }
 
 impl Default for BuilderConfig {
@@ -187,6 +196,9 @@ impl Default for BuilderConfig {
             max_speed_mps: 2.0,
             dynamic_window_s: 1.0,
             track_max_age_s: 30.0,
+            next_to_m: 0.5,
+            against_wall_m: 0.4,
+            agent_merge_m: 0.4,
         }
     }
 }
@@ -212,6 +224,9 @@ impl BuilderConfig {
             ("max_speed_mps", self.max_speed_mps),
             ("dynamic_window_s", self.dynamic_window_s),
             ("track_max_age_s", self.track_max_age_s),
+            ("next_to_m", self.next_to_m),
+            ("against_wall_m", self.against_wall_m),
+            ("agent_merge_m", self.agent_merge_m),
         ];
         for (field, v) in pos {
             if !(v > 0.0 && v.is_finite()) {
@@ -1541,6 +1556,7 @@ impl Builder {
         }
         self.entity_voxels.clear();
         let mut boxes: Vec<(NodeId, Aabb)> = Vec::with_capacity(clusters.len());
+        let mut moved: BTreeSet<NodeId> = BTreeSet::new();
         for (k, c) in clusters.iter().enumerate() {
             let (role, label, conf, centroid) = meta[k];
             let (bbox, blocks) = bbox_and_blocks(c, s);
@@ -1553,6 +1569,11 @@ impl Builder {
                 Some(&id) => {
                     graph.update_vertex(id, |a| {
                         let cm = a.common_mut();
+                        if cm.bbox != Some(bbox) {
+                            // Seen again with new geometry: stamped, and its relations with it.
+                            cm.last_seen = cm.last_seen.max(now);
+                            moved.insert(id);
+                        }
                         cm.bbox = Some(bbox);
                         cm.position = centroid;
                         cm.mesh_blocks = blocks.clone();
@@ -1583,32 +1604,94 @@ impl Builder {
             self.entity_meta.insert(id, (role, label, centroid));
             boxes.push((id, bbox));
         }
-        // "on": a resting entity's bottom is within two voxels of the other's top, boxes overlap in x, y.
-        let mut on: BTreeSet<(NodeId, NodeId)> = BTreeSet::new();
-        for (a, ba) in &boxes {
-            for (b, bb) in &boxes {
-                let overlap = ba.min.x < bb.max.x && bb.min.x < ba.max.x && ba.min.y < bb.max.y && bb.min.y < ba.max.y;
-                if a != b && overlap && (ba.min.z - bb.max.z).abs() <= 2.0 * s + 1e-9 && ba.max.z > bb.max.z {
-                    on.insert((*a, *b));
-                }
-            }
-        }
+        let rooms: Vec<Option<NodeId>> = boxes.iter().map(|(id, _)| graph.parent(*id)).collect();
+        let relations = self.relations(graph, &boxes, &rooms, s);
+        // Drop relations that no longer hold; add new ones; refresh the time of one whose end
+        // moved or changed shape (seen again with new geometry), as static vertices are stamped.
         for (a, _) in &boxes {
             let siblings: Vec<NodeId> =
                 graph.vertex(*a).map(|v| v.siblings().iter().copied().collect()).unwrap_or_default();
             for o in siblings {
-                let keep = on.contains(&(*a, o)) || on.contains(&(o, *a));
-                if !keep && graph.edge(*a, o).is_some_and(|e| e.kind == EdgeKind::On) {
+                let kind = graph.edge(*a, o).map(|e| e.kind);
+                let spatial = matches!(kind, Some(EdgeKind::On | EdgeKind::NextTo | EdgeKind::InFrontOf));
+                if spatial && !relations.contains_key(&EdgeKey::new(*a, o)) {
                     graph.remove_edge(*a, o)?;
                 }
             }
         }
-        for (a, b) in on {
-            if graph.edge(a, b).is_none_or(|e| e.kind != EdgeKind::On || e.source != a) {
-                graph.add_relation(a, b, EdgeKind::On, None, now)?;
+        for (key, (source, kind)) in relations {
+            let target = if source == key.first() { key.second() } else { key.first() };
+            let same = graph.edge(source, target).is_some_and(|e| e.kind == kind && e.source == source);
+            if !same || moved.contains(&source) || moved.contains(&target) {
+                graph.add_relation(source, target, kind, None, now)?;
             }
         }
         Ok(())
+    }
+
+    /// The spatial relations between static entities, one per pair (on, else in front of, else
+    /// next to), keyed by the pair, with the source and kind:
+    /// - **on**: the source's bottom is within two voxels of the target's top, their boxes
+    ///   overlap in x and y, and the source reaches higher;
+    /// - **next to**: both in the same room, boxes overlapping in height and at most
+    ///   `next_to_m` apart in x and y;
+    /// - **in front of**: next to, where the target stands against a side of the room's box
+    ///   (within `against_wall_m`) and the source lies beyond the target's opposite side, the
+    ///   two overlapping along the wall.
+    fn relations(
+        &self,
+        graph: &SceneGraph,
+        boxes: &[(NodeId, Aabb)],
+        rooms: &[Option<NodeId>],
+        s: f64,
+    ) -> BTreeMap<EdgeKey, (NodeId, EdgeKind)> {
+        let mut out: BTreeMap<EdgeKey, (NodeId, EdgeKind)> = BTreeMap::new();
+        let room_box = |r: Option<NodeId>| r.and_then(|r| graph.attributes(r)).and_then(|a| a.common().bbox);
+        for (i, (a, ba)) in boxes.iter().enumerate() {
+            for (j, (b, bb)) in boxes.iter().enumerate() {
+                if a == b {
+                    continue;
+                }
+                let overlap_xy =
+                    ba.min.x < bb.max.x && bb.min.x < ba.max.x && ba.min.y < bb.max.y && bb.min.y < ba.max.y;
+                if overlap_xy && (ba.min.z - bb.max.z).abs() <= 2.0 * s + 1e-9 && ba.max.z > bb.max.z {
+                    out.insert(EdgeKey::new(*a, *b), (*a, EdgeKind::On));
+                }
+                let (ra, rb) = (rooms.get(i).copied().flatten(), rooms.get(j).copied().flatten());
+                if ra.is_none() || ra != rb || out.get(&EdgeKey::new(*a, *b)).is_some_and(|r| r.1 == EdgeKind::On) {
+                    continue;
+                }
+                let gap_x = (ba.min.x - bb.max.x).max(bb.min.x - ba.max.x).max(0.0);
+                let gap_y = (ba.min.y - bb.max.y).max(bb.min.y - ba.max.y).max(0.0);
+                let overlap_z = ba.min.z < bb.max.z && bb.min.z < ba.max.z;
+                if !(overlap_z && gap_x <= self.cfg.next_to_m && gap_y <= self.cfg.next_to_m) {
+                    continue;
+                }
+                // a in front of b: b against a side of the room, a beyond b's other side.
+                let front = room_box(rb).is_some_and(|rbox| {
+                    (0..2).any(|ax| {
+                        let other = 1 - ax;
+                        let along = ba.min[other] < bb.max[other] && bb.min[other] < ba.max[other];
+                        let (ca, w) = (ba.center()[ax], self.cfg.against_wall_m);
+                        along
+                            && ((rbox.max[ax] - bb.max[ax] <= w && ca < bb.min[ax])
+                                || (bb.min[ax] - rbox.min[ax] <= w && ca > bb.max[ax]))
+                    })
+                });
+                let key = EdgeKey::new(*a, *b);
+                match out.get(&key) {
+                    Some((_, EdgeKind::On | EdgeKind::InFrontOf)) => {}
+                    _ if front => {
+                        out.insert(key, (*a, EdgeKind::InFrontOf));
+                    }
+                    Some(_) => {}
+                    None => {
+                        out.insert(key, (key.first(), EdgeKind::NextTo));
+                    }
+                }
+            }
+        }
+        out
     }
 
     fn track_dynamic(
@@ -1629,7 +1712,8 @@ impl Builder {
         });
         let mut sorted: Vec<Voxel> = dynamic.keys().copied().collect();
         sorted.sort_unstable();
-        let clusters = cluster_26(&sorted, |a, b| dynamic.get(&a).map(|x| x.0) == dynamic.get(&b).map(|x| x.0));
+        let pieces = cluster_26(&sorted, |a, b| dynamic.get(&a).map(|x| x.0) == dynamic.get(&b).map(|x| x.0));
+        let clusters = self.merge_agent_pieces(pieces, &dynamic, s);
         self.tracked.retain(|id, _| graph.vertex(*id).is_some());
         // Tracks unseen for longer than the max age: gone, with their mesh blocks.
         let max_age_ns = (self.cfg.track_max_age_s * 1e9) as i64;
@@ -1651,7 +1735,13 @@ impl Builder {
         for c in clusters.into_iter().filter(|c| c.len() >= self.cfg.min_dynamic_voxels) {
             let Some(&(role, _)) = c.first().and_then(|v| dynamic.get(v)) else { continue };
             let stamp = c.iter().filter_map(|v| dynamic.get(v)).map(|x| x.1).max().unwrap_or(Stamp::ZERO);
-            let centroid = c.iter().fold(Point3::origin(), |acc, &v| acc + voxel_center(v, s).coords) / c.len() as f64;
+            // Where it is now: the voxels of its latest frame, where there are enough of them
+            // (the window also holds where it was a moment ago).
+            let latest: Vec<Voxel> =
+                c.iter().filter(|v| dynamic.get(*v).is_some_and(|x| x.1 == stamp)).copied().collect();
+            let at = if latest.len() >= self.cfg.min_dynamic_voxels { &latest } else { &c };
+            let centroid =
+                at.iter().fold(Point3::origin(), |acc, &v| acc + voxel_center(v, s).coords) / at.len().max(1) as f64;
             let (bbox, blocks) = bbox_and_blocks(&c, s);
             let best = self
                 .tracked
@@ -1727,6 +1817,61 @@ impl Builder {
             }
         }
         Ok(())
+    }
+}
+
+impl Builder {
+    /// Joins time-varying clusters of one role whose boxes come within `agent_merge_m` in x and
+    /// y (transitively), each result sorted.
+    fn merge_agent_pieces(
+        &self,
+        pieces: Vec<Vec<Voxel>>,
+        dynamic: &FastMap<Voxel, (Role, Stamp)>,
+        s: f64,
+    ) -> Vec<Vec<Voxel>> {
+        let info: Vec<(Option<Role>, Aabb)> = pieces
+            .iter()
+            .map(|c| (c.first().and_then(|v| dynamic.get(v)).map(|x| x.0), bbox_and_blocks(c, s).0))
+            .collect();
+        let mut parent: Vec<usize> = (0..pieces.len()).collect();
+        fn root(p: &mut [usize], mut i: usize) -> usize {
+            while let Some(&q) = p.get(i) {
+                if q == i {
+                    break;
+                }
+                let up = p.get(q).copied().unwrap_or(q);
+                if let Some(x) = p.get_mut(i) {
+                    *x = up;
+                }
+                i = q;
+            }
+            i
+        }
+        let d = self.cfg.agent_merge_m;
+        for (i, (ri, bi)) in info.iter().enumerate() {
+            for (j, (rj, bj)) in info.iter().enumerate().skip(i + 1) {
+                let gap_x = (bi.min.x - bj.max.x).max(bj.min.x - bi.max.x);
+                let gap_y = (bi.min.y - bj.max.y).max(bj.min.y - bi.max.y);
+                if ri == rj && gap_x <= d && gap_y <= d {
+                    let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                    if let Some(x) = parent.get_mut(a.max(b)) {
+                        *x = a.min(b);
+                    }
+                }
+            }
+        }
+        let mut groups: BTreeMap<usize, Vec<Voxel>> = BTreeMap::new();
+        for (i, c) in pieces.into_iter().enumerate() {
+            let r = root(&mut parent, i);
+            groups.entry(r).or_default().extend(c);
+        }
+        groups
+            .into_values()
+            .map(|mut c| {
+                c.sort_unstable();
+                c
+            })
+            .collect()
     }
 }
 

@@ -184,6 +184,188 @@ fn mp3d_house_imports_building_levels_rooms_objects() {
     }
 }
 
+/// The records of one kind in a `.house` text, by their index, as tokens.
+fn house_records(text: &str, kind: &str) -> BTreeMap<i64, Vec<String>> {
+    text.lines()
+        .filter(|l| l.split_whitespace().next() == Some(kind))
+        .map(|l| {
+            let t: Vec<String> = l.split_whitespace().map(str::to_owned).collect();
+            (t[1].parse().unwrap_or(0), t)
+        })
+        .collect()
+}
+
+/// Two records' tokens equal, numbers compared as numbers (`-0` = `0`, `1e-5` = `0.00001`).
+fn same_tokens(a: &[String], b: &[String]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| match (x.parse::<f64>(), y.parse::<f64>()) {
+            (Ok(p), Ok(q)) => p == q,
+            _ => x == y,
+        })
+}
+
+/// Levels, rooms (name, kind, box, story) and objects (class, role, box, room) of a graph, by id.
+fn house_view(g: &SceneGraph) -> Vec<String> {
+    let mut out = Vec::new();
+    for l in [LayerId::BUILDING, LayerId::STORIES, LayerId::ROOMS, LayerId::ENTITIES] {
+        for v in g.layer_vertices(l) {
+            let c = v.attributes.common();
+            let kind = match &v.attributes {
+                Attributes::Room { room_kind, .. } => format!("{room_kind:?}"),
+                Attributes::Story { floor_z_m, ceiling_z_m, .. } => format!("{floor_z_m} {ceiling_z_m}"),
+                _ => String::new(),
+            };
+            out.push(format!(
+                "{} parent={:?} name={} class={} role={:?} kind={kind} pos={:?} bbox={:?}",
+                v.id(),
+                g.parent(v.id()),
+                c.name,
+                c.class,
+                c.role,
+                c.position,
+                c.bbox
+            ));
+        }
+    }
+    out
+}
+
+#[test]
+fn mp3d_house_round_trips_through_chiro() {
+    let Some(dir) = data_dir() else { return };
+    let path = dir.join("example_mp3d_scene.house");
+    let original = std::fs::read_to_string(&path).unwrap();
+    let (g1, _) = io::read_file(&path, None).unwrap();
+    // .house -> chiro -> .house -> chiro: the same levels, rooms, objects and room assignments.
+    let house1 = io::to_string(&g1, Format::Mp3dHouse).unwrap();
+    let g2 = io::from_str(&house1, Format::Mp3dHouse, "out.house").unwrap();
+    g2.check_invariants().unwrap();
+    assert_eq!(g2.layer_vertices(LayerId::STORIES).count(), 1);
+    assert_eq!(g2.layer_vertices(LayerId::ROOMS).count(), 10);
+    assert_eq!(g2.layer_vertices(LayerId::ENTITIES).count(), 187);
+    assert_eq!(house_view(&g2), house_view(&g1));
+    assert_eq!(g2.num_edges(), g1.num_edges());
+    for (obj, region) in house_truth(&original) {
+        let want = (region >= 0).then(|| NodeId::new(LayerId::ROOMS, region as u32));
+        assert_eq!(g2.parent(NodeId::new(LayerId::ENTITIES, obj)), want, "object {obj}");
+    }
+    // Through chiro JSON in between, too.
+    let via_json = io::chiro::from_str(&io::chiro::to_string(&g1), "mem.json").unwrap();
+    assert_eq!(io::to_string(&via_json, Format::Mp3dHouse).unwrap(), house1);
+    // Writing again gives the same bytes.
+    assert_eq!(io::to_string(&g2, Format::Mp3dHouse).unwrap(), house1);
+    // Against the file itself: every L, R and O record, and the C record of every category in
+    // use, is the original's, field for field.
+    // (The file's level record says 0 regions although all 10 are on it; chiro writes the count.)
+    for kind in ["L", "R", "O"] {
+        let (a, b) = (house_records(&original, kind), house_records(&house1, kind));
+        assert_eq!(a.len(), b.len(), "{kind}");
+        for (i, rec) in &a {
+            let (mut rec, mut w) = (rec.clone(), b[i].clone());
+            if kind == "L" {
+                assert_eq!((rec[2].as_str(), w[2].as_str()), ("0", "10"));
+                rec.remove(2);
+                w.remove(2);
+            }
+            assert!(same_tokens(&rec, &w), "{kind} {i}:\n  file    {rec:?}\n  written {w:?}");
+        }
+    }
+    let (cats, written) = (house_records(&original, "C"), house_records(&house1, "C"));
+    let used: BTreeSet<i64> = house_records(&original, "O").values().map(|t| t[3].parse().unwrap()).collect();
+    assert_eq!(written.keys().copied().collect::<BTreeSet<_>>(), used.iter().copied().filter(|c| *c >= 0).collect());
+    for (i, rec) in &written {
+        assert!(same_tokens(rec, &cats[i]), "C {i}: {rec:?} vs {:?}", cats[i]);
+    }
+    let (h0, h1) = (house_records(&original, "H"), house_records(&house1, "H"));
+    let (h0, h1) = (h0.values().next().unwrap(), h1.values().next().unwrap());
+    assert!(same_tokens(&h0[18..24], &h1[18..24]), "building box");
+    let n_used = used.iter().filter(|c| **c >= 0).count().to_string();
+    assert_eq!(&h1[8..13], &["187", n_used.as_str(), "10", "0", "1"].map(String::from)[..]);
+}
+
+#[test]
+fn a_built_graph_exports_to_house_with_documented_defaults() {
+    // A chiro graph with what a .house lacks (corridor kind, a construction with two rooms, a
+    // person with a track, a story's floor and ceiling) and what it keeps.
+    let mut g = SceneGraph::new();
+    let t = Stamp::from_nanos(5);
+    let bx = |a: [f64; 3], b: [f64; 3]| chiro_hsg::Aabb::from_corners(a.into(), b.into());
+    let b = g.add_vertex(LayerId::BUILDING, Attributes::building(Common::default().named("office"))).unwrap();
+    let s0 = g
+        .add_vertex(
+            LayerId::STORIES,
+            Attributes::story(Common::default().with_bbox(bx([0.0; 3], [10.0, 6.0, 3.0])), 0.1, 2.9),
+        )
+        .unwrap();
+    g.add_parent(b, s0, t).unwrap();
+    let mut kitchen = Common::at([2.0, 2.0, 1.0].into()).with_bbox(bx([0.0, 0.0, 0.1], [4.0, 4.0, 2.9]));
+    kitchen.class = "kitchen".into();
+    let r0 = g.add_vertex(LayerId::ROOMS, Attributes::room(kitchen, RoomKind::Room)).unwrap();
+    let hall = Common::at([7.0, 2.0, 1.0].into()).with_bbox(bx([4.0, 0.0, 0.1], [10.0, 2.0, 2.9]));
+    let r1 = g.add_vertex(LayerId::ROOMS, Attributes::room(hall, RoomKind::Corridor)).unwrap();
+    for r in [r0, r1] {
+        g.add_parent(s0, r, t).unwrap();
+    }
+    g.add_relation(r0, r1, EdgeKind::Connected, None, t).unwrap();
+    let mut table = Common::at([1.0, 1.0, 0.5].into()).with_bbox(bx([0.5, 0.5, 0.1], [1.5, 2.0, 0.8]));
+    table.class = "table".into();
+    table.role = Some(chiro_types::Role::Furniture);
+    let o0 = g.add_vertex(LayerId::ENTITIES, Attributes::entity(table)).unwrap();
+    g.add_parent(r0, o0, t).unwrap();
+    let person = Common::at([8.0, 1.0, 0.9].into()).with_role(chiro_types::Role::Person);
+    let p = g.add_vertex(LayerId::ENTITIES, Attributes::entity(person)).unwrap();
+    g.add_parent(r1, p, t).unwrap();
+    let wall = Common::at([4.0, 1.0, 1.5].into())
+        .with_role(chiro_types::Role::Wall)
+        .with_bbox(bx([3.9, 0.0, 0.1], [4.1, 2.0, 2.9]));
+    let w = g.add_vertex(LayerId::CONSTRUCTIONS, Attributes::construction(wall)).unwrap();
+    g.add_parent(r1, w, t).unwrap();
+    g.add_parent(r0, w, t).unwrap();
+    g.check_invariants().unwrap();
+
+    let text = io::to_string(&g, Format::Mp3dHouse).unwrap();
+    let back = io::from_str(&text, Format::Mp3dHouse, "out.house").unwrap();
+    back.check_invariants().unwrap();
+    let id = |l, i| NodeId::new(l, i);
+    // Story: floor and ceiling kept through the level's box.
+    match back.attributes(id(LayerId::STORIES, 0)).unwrap() {
+        Attributes::Story { floor_z_m, ceiling_z_m, .. } => assert_eq!((*floor_z_m, *ceiling_z_m), (0.1, 2.9)),
+        other => panic!("{other:?}"),
+    }
+    // Rooms: the kitchen by its class's label code, the corridor as `h`; boxes and story kept.
+    let rk = back.attributes(id(LayerId::ROOMS, 0)).unwrap();
+    assert_eq!(rk.common().name, "kitchen");
+    assert_eq!(rk.common().bbox, g.attributes(r0).unwrap().common().bbox);
+    assert!(matches!(
+        back.attributes(id(LayerId::ROOMS, 1)),
+        Some(Attributes::Room { room_kind: RoomKind::Corridor, .. })
+    ));
+    for r in 0..2 {
+        assert_eq!(back.parent(id(LayerId::ROOMS, r)), Some(id(LayerId::STORIES, 0)));
+    }
+    // The door between them, as a portal.
+    assert_eq!(back.edge(id(LayerId::ROOMS, 0), id(LayerId::ROOMS, 1)).unwrap().kind, EdgeKind::Connected);
+    // Objects: entities first (table, person), then the wall; each in its room, boxes kept.
+    let o = |i| back.attributes(id(LayerId::ENTITIES, i)).unwrap().common().clone();
+    assert_eq!(back.layer_vertices(LayerId::ENTITIES).count(), 3);
+    // Boxes come back to within rounding (a .house stores centre and radii).
+    let near = |a: Option<chiro_hsg::Aabb>, b: Option<chiro_hsg::Aabb>| {
+        let (a, b) = (a.unwrap(), b.unwrap());
+        (a.min - b.min).norm() < 1e-12 && (a.max - b.max).norm() < 1e-12
+    };
+    assert_eq!((o(0).class.as_str(), o(0).role), ("table", Some(chiro_types::Role::Furniture)));
+    assert!(near(o(0).bbox, g.attributes(o0).unwrap().common().bbox));
+    assert_eq!(back.parent(id(LayerId::ENTITIES, 0)), Some(id(LayerId::ROOMS, 0)));
+    assert_eq!(back.parent(id(LayerId::ENTITIES, 1)), Some(id(LayerId::ROOMS, 1)));
+    assert_eq!(o(1).position, [8.0, 1.0, 0.9].into(), "a point without a box stays a point");
+    assert_eq!(o(2).role, Some(chiro_types::Role::Wall));
+    assert!(near(o(2).bbox, g.attributes(w).unwrap().common().bbox));
+    assert_eq!(back.parent(id(LayerId::ENTITIES, 2)), Some(id(LayerId::ROOMS, 0)), "the lowest-numbered room");
+    assert_eq!(back.layer_vertices(LayerId::CONSTRUCTIONS).count(), 0);
+    // Its text is stable: writing the read-back graph gives the same bytes.
+    assert_eq!(io::to_string(&back, Format::Mp3dHouse).unwrap(), text);
+}
+
 fn expect_parse_error(r: Result<SceneGraph, HsgError>) -> (usize, String, String) {
     match r {
         Err(HsgError::Parse { line, field, why, .. }) => (line, field, why),
@@ -482,6 +664,55 @@ mod builder {
         assert_eq!(correct, truth.objects.len(), "object-to-room assignment accuracy");
         assert_eq!(g.on(ids["table"]), vec![ids["laptop"]], "the laptop is on the table");
         assert_eq!(g.room_path(ids["laptop"], ids["chair"]).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn relations_on_next_to_in_front_of_with_last_seen() {
+        let (mut g, mut b, mut vol) = built();
+        let p = nalgebra::Point3::new;
+        // Upstairs in D: a coffee table in front of the sofa (which stands against the wall at
+        // y = 5.8), a lamp beside the sofa, a box far from both.
+        vol.fill(p(6.5, 3.7, 3.2), p(7.5, 4.2, 3.6), Role::Furniture, 6);
+        vol.fill(p(8.2, 4.8, 3.2), p(8.5, 5.1, 4.5), Role::Furniture, 7);
+        vol.fill(p(4.0, 1.0, 3.2), p(4.4, 1.4, 3.6), Role::Furniture, 8);
+        vol.update_esdf(2.0);
+        b.update(&mut g, &vol, s(4)).unwrap();
+        g.check_invariants().unwrap();
+        let by_class =
+            |c: &str| g.layer_vertices(LayerId::ENTITIES).find(|v| v.attributes.common().class == c).unwrap().id();
+        let (table, laptop, sofa, coffee, lamp, bx) =
+            (by_class("1"), by_class("2"), by_class("4"), by_class("6"), by_class("7"), by_class("8"));
+        fn rel(g: &SceneGraph, a: NodeId, b: NodeId) -> Option<(NodeId, EdgeKind, Stamp)> {
+            g.edge(a, b).map(|e| (e.source, e.kind, e.last_seen))
+        }
+        assert_eq!(rel(&g, laptop, table).map(|r| (r.0, r.1)), Some((laptop, EdgeKind::On)));
+        assert_eq!(g.on(table), vec![laptop], "what is on the table");
+        assert_eq!(
+            rel(&g, coffee, sofa),
+            Some((coffee, EdgeKind::InFrontOf, s(4))),
+            "the coffee table is in front of the sofa"
+        );
+        assert_eq!(rel(&g, lamp, sofa).map(|r| r.1), Some(EdgeKind::NextTo), "the lamp is next to the sofa");
+        assert!(rel(&g, bx, sofa).is_none() && rel(&g, bx, coffee).is_none() && rel(&g, coffee, lamp).is_none());
+        // Entities in other rooms are never next to each other.
+        let chair = by_class("3");
+        assert!(g.vertex(chair).unwrap().siblings().is_empty(), "{:?}", g.vertex(chair).unwrap().siblings());
+        // The lamp moves away: the relation goes; the coffee table grows: its relation is seen again.
+        vol.clear(p(8.2, 4.8, 3.2), p(8.5, 5.1, 4.5));
+        vol.fill(p(8.9, 1.0, 3.2), p(9.2, 1.3, 4.5), Role::Furniture, 7);
+        vol.fill(p(7.5, 3.7, 3.2), p(7.7, 4.2, 3.6), Role::Furniture, 6);
+        vol.update_esdf(2.0);
+        g.drain_changes();
+        b.update(&mut g, &vol, s(5)).unwrap();
+        let c = g.drain_changes();
+        assert!(rel(&g, lamp, sofa).is_none(), "moved away");
+        assert!(c.edges_removed.contains(&chiro_hsg::EdgeKey::new(lamp, sofa)));
+        assert_eq!(rel(&g, coffee, sofa), Some((coffee, EdgeKind::InFrontOf, s(5))));
+        assert!(c.edges_updated.contains(&chiro_hsg::EdgeKey::new(coffee, sofa)));
+        assert_eq!(g.attributes(coffee).unwrap().common().last_seen, s(5));
+        // The laptop and table did not change: their relation keeps its time.
+        assert_eq!(rel(&g, laptop, table).map(|r| r.2), Some(s(0)));
+        g.check_invariants().unwrap();
     }
 
     #[test]

@@ -19,13 +19,16 @@ use chiro_types::{ProbabilityView, Role, Stamp, Transform};
 use nalgebra::Point3;
 
 const VOXEL_M: f64 = 0.1;
-/// The builder runs after every this many frames (5 s of flight).
-const UPDATE_EVERY: u64 = 10;
+/// The builder runs after every this many frames (2 s of flight).
+const UPDATE_EVERY: u64 = 4;
 
 /// Updates the ESDF within sensor range of the camera, as a robot would.
 fn esdf_near(esdf: &mut Esdf, map: &VolumetricMap, camera: &Point3<f64>) {
     esdf.update(map.tsdf(), camera, 6.0);
 }
+
+/// A time-varying vertex's latest track sample: its id, stamp and position.
+type TrackSampleAt = (NodeId, Stamp, Point3<f64>);
 
 struct Flight {
     sim: Simulation,
@@ -38,6 +41,10 @@ struct Flight {
     /// Blocks of the time-varying layer's surface voxels at each update that saw some.
     dynamic_blocks: BTreeSet<BlockIndex>,
     last_stamp: Stamp,
+    /// Per frame: its stamp and the pixels each agent (by instance id) covers.
+    visible: Vec<(Stamp, BTreeMap<u32, usize>)>,
+    /// Per update: its stamp and the time-varying vertices sampled at it (id, position).
+    tracked: Vec<(Stamp, Vec<TrackSampleAt>)>,
 }
 
 /// Flies the office at true poses with true labels, running the builder as the map grows.
@@ -67,8 +74,17 @@ fn fly() -> Flight {
     let mut dynamic_blocks = BTreeSet::new();
     let mut last_stamp = Stamp::ZERO;
     let mut esdf = Esdf::new(EsdfConfig::default(), VOXEL_M);
+    let agent_ids: BTreeSet<u32> = sim.scene().truth.agents.iter().map(|a| a.instance).collect();
+    let (mut visible, mut tracked) = (Vec::new(), Vec::new());
     for i in 0..n_frames {
         let frame = sim.render_frame(i);
+        let mut seen: BTreeMap<u32, usize> = BTreeMap::new();
+        for &inst in &frame.instances {
+            if agent_ids.contains(&u32::from(inst)) {
+                *seen.entry(u32::from(inst)).or_default() += 1;
+            }
+        }
+        visible.push((frame.stamp, seen));
         let plane = frame.labels.len();
         probs.clear();
         probs.resize(classes * plane, 0.01 / classes as f32);
@@ -100,9 +116,19 @@ fn fly() -> Flight {
             let stats = builder.update(&mut graph, &vol, frame.stamp).unwrap();
             updates.push((stats, t.elapsed().as_secs_f64() * 1e3, builder.last_work().clone()));
             graph.check_invariants().unwrap();
+            // Tracks with a sample from this update's window of time-varying voxels.
+            let window_s = BuilderConfig::default().dynamic_window_s;
+            let now: Vec<TrackSampleAt> = graph
+                .layer_vertices(LayerId::ENTITIES)
+                .filter_map(|v| {
+                    let last = v.attributes.track()?.samples().last()?;
+                    (frame.stamp.secs_since(last.stamp) < window_s).then_some((v.id(), last.stamp, last.position))
+                })
+                .collect();
+            tracked.push((frame.stamp, now));
         }
     }
-    Flight { sim, map, esdf, graph, builder, updates, dynamic_blocks, last_stamp }
+    Flight { sim, map, esdf, graph, builder, updates, dynamic_blocks, last_stamp, visible, tracked }
 }
 
 /// Overlap area of two footprints (x, y), m².
@@ -426,12 +452,148 @@ fn two_story_office_against_the_simulators_truth() {
         f.dynamic_blocks.len()
     );
     assert!(!persons.is_empty(), "the corridor's person is tracked");
+
+    // ---- the tracks against the simulator's walking persons and pet ----
+    // An agent is observable at an update when some frame of the update's time-varying window
+    // shows at least MIN_PX of its pixels (any); a track sample matches the agent whose true position
+    // (feet, x and y) at the sample's time is nearest, within MATCH_M.
+    const MIN_PX: usize = 1;
+    const MATCH_M: f64 = 1.0;
+    let cfg = BuilderConfig::default();
+    let start = f.sim.start_stamp();
+    let agents = f.sim.scene().agents.clone();
+    let true_xy = |a: &chiro_sim::scene::Agent, t: Stamp| {
+        let (p, _) = a.pose_at(t.secs_since(start));
+        [p.x, p.y]
+    };
+    let mut ids_of: BTreeMap<u32, BTreeSet<NodeId>> = BTreeMap::new();
+    let mut matched_ids: BTreeSet<NodeId> = BTreeSet::new();
+    let mut all_ids: BTreeSet<NodeId> = BTreeSet::new();
+    let (mut samples_total, mut samples_unmatched, mut errors) = (0usize, 0usize, Vec::new());
+    // Per agent, per update: (observable, the track ids matched to it then).
+    let mut per_update: BTreeMap<u32, Vec<(Stamp, bool, BTreeSet<NodeId>)>> = BTreeMap::new();
+    for (t, samples) in &f.tracked {
+        let observable: BTreeSet<u32> = f
+            .visible
+            .iter()
+            .filter(|(ft, _)| ft <= t && t.secs_since(*ft) < cfg.dynamic_window_s)
+            .flat_map(|(_, m)| m.iter().filter(|(_, n)| **n >= MIN_PX).map(|(k, _)| *k))
+            .collect();
+        let mut now: BTreeMap<u32, BTreeSet<NodeId>> = BTreeMap::new();
+        for (id, st, p) in samples {
+            samples_total += 1;
+            all_ids.insert(*id);
+            let best = agents
+                .iter()
+                .map(|a| {
+                    let q = true_xy(a, *st);
+                    (a.instance, ((p.x - q[0]).powi(2) + (p.y - q[1]).powi(2)).sqrt())
+                })
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            match best {
+                Some((inst, d)) if d <= MATCH_M => {
+                    errors.push(d);
+                    matched_ids.insert(*id);
+                    ids_of.entry(inst).or_default().insert(*id);
+                    now.entry(inst).or_default().insert(*id);
+                }
+                _ => samples_unmatched += 1,
+            }
+        }
+        for a in &agents {
+            per_update.entry(a.instance).or_default().push((
+                *t,
+                observable.contains(&a.instance),
+                now.remove(&a.instance).unwrap_or_default(),
+            ));
+        }
+    }
+    errors.sort_by(f64::total_cmp);
+    // Detection: of the (agent, update) pairs where the agent was observable, how many had a
+    // matching track. Occlusion: an agent observable, then out of sight for one or more updates,
+    // then observable again within track_max_age_s: did it come back under the same id?
+    let (mut observable_n, mut detected_n) = (0, 0);
+    let (mut reacquired_same, mut reacquired_new) = (0, 0);
+    for ups in per_update.values() {
+        let mut last: Option<(Stamp, BTreeSet<NodeId>)> = None;
+        let mut gap = false;
+        for (t, obs, ids) in ups {
+            if *obs {
+                observable_n += 1;
+                if !ids.is_empty() {
+                    detected_n += 1;
+                }
+            }
+            if ids.is_empty() {
+                gap |= last.is_some();
+                continue;
+            }
+            if let Some((lt, lids)) = &last
+                && gap
+                && t.secs_since(*lt) <= cfg.track_max_age_s
+            {
+                if ids.iter().any(|i| lids.contains(i)) {
+                    reacquired_same += 1;
+                } else {
+                    reacquired_new += 1;
+                }
+            }
+            last = Some((*t, ids.clone()));
+            gap = false;
+        }
+    }
+    for (inst, ups) in &per_update {
+        let line: Vec<String> = ups
+            .iter()
+            .filter(|u| u.1 || !u.2.is_empty())
+            .map(|(t, obs, ids)| format!("{:.1}s{}{:?}", t.secs_since(start), if *obs { "*" } else { "" }, ids))
+            .collect();
+        eprintln!("  agent {inst}: updates with it observable (*) or tracked: {}", line.join(" "));
+    }
+    let seen_agents: Vec<u32> = per_update.iter().filter(|(_, u)| u.iter().any(|x| x.1)).map(|(k, _)| *k).collect();
+    let tracked_agents = ids_of.len();
+    let roles: BTreeMap<u32, Role> = truth.agents.iter().map(|a| (a.instance, a.role)).collect();
+    eprintln!(
+        "agents: {} in the sim ({:?}), {} observable at some update, {} tracked; tracks: {} time-varying \
+         vertices over the flight, {} matched to an agent, ids per agent {:?}; observable (agent, update) \
+         pairs {observable_n}, with a matching track {detected_n}; re-acquired after an occlusion: \
+         {reacquired_same} under the same id, {reacquired_new} under a new one; track samples {samples_total}, \
+         {samples_unmatched} unmatched; position error (x, y) median {:.2} m, max {:.2} m",
+        agents.len(),
+        roles,
+        seen_agents.len(),
+        tracked_agents,
+        all_ids.len(),
+        matched_ids.len(),
+        ids_of.iter().map(|(k, v)| (*k, v.len())).collect::<BTreeMap<_, _>>(),
+        errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN),
+        errors.last().copied().unwrap_or(f64::NAN),
+    );
+    // Every agent seen is tracked, under one id for the whole flight (through its occlusions);
+    // every track is a true agent; most observable moments have their track (an agent at the
+    // edge of the image can leave fewer than `min_dynamic_voxels` voxels).
+    assert_eq!(seen_agents.len(), agents.len(), "{seen_agents:?}");
+    for a in &seen_agents {
+        assert_eq!(ids_of.get(a).map(BTreeSet::len), Some(1), "agent {a}: {:?}", ids_of.get(a));
+    }
+    assert_eq!(matched_ids, all_ids, "no track without a true agent");
+    assert_eq!(samples_unmatched, 0);
+    assert!(detected_n as f64 >= 0.8 * observable_n as f64, "{detected_n} of {observable_n}");
+    assert!(reacquired_same >= 1 && reacquired_new == 0, "{reacquired_same} {reacquired_new}");
+    assert!(errors[errors.len() / 2] <= 0.5, "{errors:?}");
     let static_before: BTreeMap<NodeId, BTreeSet<BlockIndex>> = g
         .vertices()
         .filter(|v| !v.attributes.is_time_varying())
         .map(|v| (v.id(), v.attributes.common().mesh_blocks.clone()))
         .collect();
     let (n_v, n_e) = (g.num_vertices(), g.num_edges());
+    let static_edges = |g: &SceneGraph| -> Vec<String> {
+        g.edges()
+            .filter(|e| [e.source, e.target].iter().all(|v| static_before.contains_key(v)))
+            .map(|e| format!("{e:?}"))
+            .collect()
+    };
+    let (edges_before, walls_before) = (static_edges(g), g.layer_vertices(LayerId::CONSTRUCTIONS).count());
     let d = g.discard_time_varying().unwrap();
     assert_eq!(d.vertices, persons);
     assert!(!d.mesh_blocks.is_empty());
@@ -442,6 +604,9 @@ fn two_story_office_against_the_simulators_truth() {
     let static_after: BTreeMap<NodeId, BTreeSet<BlockIndex>> =
         g.vertices().map(|v| (v.id(), v.attributes.common().mesh_blocks.clone())).collect();
     assert_eq!(static_after, static_before, "the static vertices keep their blocks");
+    assert_eq!(static_edges(g), edges_before, "the edges between static vertices are untouched");
+    assert_eq!(g.layer_vertices(LayerId::CONSTRUCTIONS).count(), walls_before, "walls intact");
+    assert!(g.edges().all(|e| g.vertex(e.source).is_some() && g.vertex(e.target).is_some()), "no dangling edge");
     eprintln!(
         "discarded {} vertices and {} mesh blocks (of the {} blocks the time-varying layer ever held); {} edges left",
         persons.len(),

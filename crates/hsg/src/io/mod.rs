@@ -1,5 +1,6 @@
 //! Scene-graph files: chiro JSON ([`chiro`]), Spark-DSG JSON ([`spark`], what Hydra writes)
-//! and Matterport3D `.house` ([`mp3d`], import only).
+//! and Matterport3D `.house` ([`mp3d`]; levels, regions, portals, categories and objects, not
+//! the mesh records), each read and written.
 //!
 //! A graph read from a file lists everything in its change set as added, so a consumer that
 //! drains it publishes the whole graph once.
@@ -19,7 +20,8 @@ pub enum Format {
     Chiro,
     /// Spark-DSG JSON (Hydra).
     SparkDsg,
-    /// Matterport3D `.house` (read only).
+    /// Matterport3D `.house` (levels, regions, portals, categories and objects; see
+    /// [`mp3d::to_string`] for what a chiro graph writes as).
     Mp3dHouse,
 }
 
@@ -93,12 +95,7 @@ pub fn to_string(g: &SceneGraph, format: Format) -> Result<String, HsgError> {
     match format {
         Format::Chiro => Ok(chiro::to_string(g)),
         Format::SparkDsg => spark::to_string(g),
-        Format::Mp3dHouse => Err(HsgError::Parse {
-            file: "<output>".into(),
-            line: 0,
-            field: "format".into(),
-            why: "writing Matterport3D .house files is not supported (import only)".into(),
-        }),
+        Format::Mp3dHouse => Ok(mp3d::to_string(g)),
     }
 }
 
