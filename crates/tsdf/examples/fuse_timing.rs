@@ -84,6 +84,18 @@ fn main() {
             }
             let ms = t0.elapsed().as_secs_f64() * 1e3 / (n * repeat) as f64;
             let cpu_ms = (cpu_ns() - c0) as f64 * 1e-6 / (n * repeat) as f64;
+            if std::env::var_os("STATS").is_some() {
+                // A checksum of the whole volume: changes that must not alter results are checked with it.
+                let mut h = 0xcbf2_9ce4_8422_2325u64;
+                for (k, b) in map.tsdf().sorted_blocks() {
+                    for v in b.voxels().iter() {
+                        for x in [k.x as u32, k.y as u32, k.z as u32, v.sdf_m.to_bits(), v.weight.to_bits()] {
+                            h = (h ^ u64::from(x)).wrapping_mul(0x100_0000_01b3);
+                        }
+                    }
+                }
+                eprintln!("volume checksum {h:016x}");
+            }
             println!(
                 "{name:9} {which:10}: {ms:7.1} ms/frame wall, {cpu_ms:7.1} ms/frame CPU, {} rays/frame, {} blocks",
                 rays / (n * repeat),

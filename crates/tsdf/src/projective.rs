@@ -70,6 +70,7 @@ struct Ctx<'a> {
     labels: &'a [u8],
     color: Option<ImageView<'a, Rgb8>>,
     inverse_square: bool,
+    /// The camera's ray table ([`RayCache`]); empty for a pinhole camera, whose rays are computed.
     rays: &'a [[f32; 4]],
     camera: &'a PinholeCamera,
     width: usize,
@@ -351,7 +352,11 @@ impl ProjectiveIntegrator {
     ) -> Result<IntegrationStats, TsdfError> {
         frame.validate()?;
         let sem = check_semantics(map, frame, probabilities)?;
-        self.rays.update(&frame.camera);
+        let pinhole = frame.camera.distortion == chiro_types::Distortion::None;
+        // Pinhole rays are computed where they are needed; only a distortion model needs the table.
+        if !pinhole {
+            self.rays.update(&frame.camera);
+        }
         let counts = self.samples(frame, sem.as_ref());
         let mut stats = IntegrationStats {
             pixels_integrated: counts[usize::from(KIND_STATIC)],
@@ -384,11 +389,11 @@ impl ProjectiveIntegrator {
             labels: &self.labels,
             color: frame.color,
             inverse_square: self.cfg.weight_mode == WeightMode::InverseSquareDepth,
-            rays: self.rays.rays(),
+            rays: if pinhole { &[] } else { self.rays.rays() },
             camera: &frame.camera,
             width: frame.camera.width as usize,
             height: frame.camera.height as usize,
-            pinhole: frame.camera.distortion == chiro_types::Distortion::None,
+            pinhole,
             // camera_from_world = transpose.
             rot_cw: [
                 [m[(0, 0)] as f32, m[(1, 0)] as f32, m[(2, 0)] as f32],
@@ -439,7 +444,7 @@ impl ProjectiveIntegrator {
         let m = if sem.is_some() { n } else { 0 };
         self.labels.resize(m, 0);
         self.zdyn.resize(m, 0.0);
-        let check_rays = !self.rays.all_finite();
+        let check_rays = frame.camera.distortion != chiro_types::Distortion::None && !self.rays.all_finite();
         let per_row = |labels: &mut [u8], zdyn: &mut [f32], zrow: &mut [f32], y: usize| {
             let y = y as u32;
             let ray_row = check_rays.then(|| self.rays.row(y as usize, w as usize));
@@ -509,13 +514,13 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
     let cam = ctx.camera;
     let (cx, cy) = (cam.cx as f32, cam.cy as f32);
     let (inv_fx, inv_fy) = ((1.0 / cam.fx) as f32, (1.0 / cam.fy) as f32);
-    let rows: Vec<Vec<u64>> = ctx
-        .zbuf
-        .par_chunks(w)
-        .zip(ctx.rays.par_chunks(w))
-        .enumerate()
-        .filter(|(y, _)| y % stride == 0)
-        .map(|(y, (depths, rays))| {
+    let h = ctx.height;
+    let rows: Vec<Vec<u64>> = (0..h)
+        .into_par_iter()
+        .step_by(stride)
+        .map(|y| {
+            let depths = ctx.zbuf.get(y * w..(y + 1) * w).unwrap_or(&[]);
+            let rays = ctx.rays.get(y * w..(y + 1) * w).unwrap_or(&[]);
             let mut keys = Vec::new();
             // The last few keys pushed: neighbouring pixels cross the same one to three blocks.
             let mut recent = [u64::MAX; 4];
@@ -529,7 +534,7 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                 }
             };
             let ry = (y as f32 - cy) * inv_fy;
-            for (x, (&z_m, ray)) in depths.iter().zip(rays).enumerate().step_by(stride) {
+            for (x, &z_m) in depths.iter().enumerate().step_by(stride) {
                 if z_m.is_nan() || z_m <= 0.0 {
                     continue;
                 }
@@ -539,7 +544,7 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                     let rx = (x as f32 - cx) * inv_fx;
                     [rx, ry, 1.0, (rx * rx + ry * ry + 1.0).sqrt()]
                 } else {
-                    *ray
+                    rays.get(x).copied().unwrap_or([f32::NAN; 4])
                 };
                 // Unit world direction: camera_from_world transposed.
                 let inv_n = 1.0 / ray[3];
