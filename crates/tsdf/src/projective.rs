@@ -534,43 +534,66 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                 }
             };
             let ry = (y as f32 - cy) * inv_fy;
-            for (x, &z_m) in depths.iter().enumerate().step_by(stride) {
-                if z_m.is_nan() || z_m <= 0.0 {
+            // Sampled pixels in chunks of C lanes: the rays and band ends are computed for a
+            // chunk at once (SIMD), the block walk per pixel.
+            const C: usize = 8;
+            let stride_f = stride as f32;
+            let carve_row = carve && y % CARVE_STRIDE == 0;
+            let mut x0 = 0usize;
+            while x0 < w {
+                let xs: [usize; C] = std::array::from_fn(|j| x0 + j * stride);
+                x0 += C * stride;
+                let z: [f32; C] = std::array::from_fn(|j| depths.get(xs[j]).copied().unwrap_or(0.0));
+                if !z.iter().any(|&z| z > 0.0) {
                     continue;
                 }
                 // The pinhole ray is computed rather than loaded: the table is 4.9 MB at 640×480
                 // and this loop otherwise waits on it.
-                let ray = if ctx.pinhole {
-                    let rx = (x as f32 - cx) * inv_fx;
-                    [rx, ry, 1.0, (rx * rx + ry * ry + 1.0).sqrt()]
+                let ray: [[f32; 4]; C] = if ctx.pinhole {
+                    std::array::from_fn(|j| {
+                        let rx = ((xs[0] as f32 + j as f32 * stride_f) - cx) * inv_fx;
+                        [rx, ry, 1.0, (rx * rx + ry * ry + 1.0).sqrt()]
+                    })
                 } else {
-                    rays.get(x).copied().unwrap_or([f32::NAN; 4])
+                    std::array::from_fn(|j| rays.get(xs[j]).copied().unwrap_or([f32::NAN; 4]))
                 };
-                // Unit world direction: camera_from_world transposed.
-                let inv_n = 1.0 / ray[3];
-                let e = [ray[0] * inv_n, ray[1] * inv_n, ray[2] * inv_n];
-                let d = [
-                    r[0][0] * e[0] + r[1][0] * e[1] + r[2][0] * e[2],
-                    r[0][1] * e[0] + r[1][1] * e[1] + r[2][1] * e[2],
-                    r[0][2] * e[0] + r[1][2] * e[1] + r[2][2] * e[2],
-                ];
-                let len = z_m * ray[3];
-                let back = if carve && x % CARVE_STRIDE == 0 && y % CARVE_STRIDE == 0 { len } else { tau.min(len) };
-                let a = [
-                    (o[0] + d[0] * (len - back)) * inv_block,
-                    (o[1] + d[1] * (len - back)) * inv_block,
-                    (o[2] + d[2] * (len - back)) * inv_block,
-                ];
-                let b = [
-                    (o[0] + d[0] * (len + tau)) * inv_block,
-                    (o[1] + d[1] * (len + tau)) * inv_block,
-                    (o[2] + d[2] * (len + tau)) * inv_block,
-                ];
-                let (fa, fb) = (a.map(floor_i32), b.map(floor_i32));
-                if fa == fb && a.iter().all(|c| c.abs() < 1.0e8) {
-                    push(fa, &mut keys);
-                } else {
-                    traverse(a, b, |v| push(v, &mut keys));
+                let mut a = [[0f32; 3]; C];
+                let mut b = [[0f32; 3]; C];
+                for j in 0..C {
+                    let ray = ray[j];
+                    // Unit world direction: camera_from_world transposed.
+                    let inv_n = 1.0 / ray[3];
+                    let e = [ray[0] * inv_n, ray[1] * inv_n, ray[2] * inv_n];
+                    let d = [
+                        r[0][0] * e[0] + r[1][0] * e[1] + r[2][0] * e[2],
+                        r[0][1] * e[0] + r[1][1] * e[1] + r[2][1] * e[2],
+                        r[0][2] * e[0] + r[1][2] * e[1] + r[2][2] * e[2],
+                    ];
+                    let len = z[j] * ray[3];
+                    let back = if carve_row && xs[j] % CARVE_STRIDE == 0 { len } else { tau.min(len) };
+                    a[j] = [
+                        (o[0] + d[0] * (len - back)) * inv_block,
+                        (o[1] + d[1] * (len - back)) * inv_block,
+                        (o[2] + d[2] * (len - back)) * inv_block,
+                    ];
+                    b[j] = [
+                        (o[0] + d[0] * (len + tau)) * inv_block,
+                        (o[1] + d[1] * (len + tau)) * inv_block,
+                        (o[2] + d[2] * (len + tau)) * inv_block,
+                    ];
+                }
+                for j in 0..C {
+                    // Depths are 0 where there is none (and past the row's end), never NaN.
+                    if !(z[j] > 0.0) {
+                        continue;
+                    }
+                    let (a, b) = (a[j], b[j]);
+                    let (fa, fb) = (a.map(floor_i32), b.map(floor_i32));
+                    if fa == fb && a.iter().all(|c| c.abs() < 1.0e8) {
+                        push(fa, &mut keys);
+                    } else {
+                        traverse(a, b, |v| push(v, &mut keys));
+                    }
                 }
             }
             // Neighbouring pixels share blocks: deduplicate per row before the global sort.
