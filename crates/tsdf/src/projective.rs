@@ -538,7 +538,7 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
             // chunk at once (SIMD), the block walk per pixel.
             const C: usize = 8;
             let stride_f = stride as f32;
-            let carve_row = carve && y % CARVE_STRIDE == 0;
+            let carve_row = carve && y.is_multiple_of(CARVE_STRIDE);
             let mut x0 = 0usize;
             while x0 < w {
                 let xs: [usize; C] = std::array::from_fn(|j| x0 + j * stride);
@@ -570,7 +570,7 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                         r[0][2] * e[0] + r[1][2] * e[1] + r[2][2] * e[2],
                     ];
                     let len = z[j] * ray[3];
-                    let back = if carve_row && xs[j] % CARVE_STRIDE == 0 { len } else { tau.min(len) };
+                    let back = if carve_row && xs[j].is_multiple_of(CARVE_STRIDE) { len } else { tau.min(len) };
                     a[j] = [
                         (o[0] + d[0] * (len - back)) * inv_block,
                         (o[1] + d[1] * (len - back)) * inv_block,
@@ -584,7 +584,7 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                 }
                 for j in 0..C {
                     // Depths are 0 where there is none (and past the row's end), never NaN.
-                    if !(z[j] > 0.0) {
+                    if z[j] <= 0.0 {
                         continue;
                     }
                     let (a, b) = (a[j], b[j]);

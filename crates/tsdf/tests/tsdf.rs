@@ -428,6 +428,52 @@ fn ply_files_round_trip_their_counts() {
     }
 }
 
+/// The issue's check that Open3D reads the PLY files (binary and ASCII, with the label property):
+/// `<repo>/.venv/bin/python` with `open3d` loads each and reports its counts, first vertex and
+/// first color; skipped (with a message) when that Python or open3d is missing.
+#[test]
+fn ply_files_binary_and_ascii_are_read_by_open3d() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = repo.join(".venv/bin/python");
+    let has_open3d =
+        std::process::Command::new(&python).args(["-c", "import open3d"]).output().is_ok_and(|o| o.status.success());
+    if !has_open3d {
+        println!("SKIPPED: {} cannot import open3d", python.display());
+        return;
+    }
+    let s = sphere();
+    let c = cfg(0.05, 0.2, false);
+    let mut map = VolumetricMap::new(c.clone()).unwrap();
+    let p = sphere_poses()[0];
+    let d = render(&s, &p);
+    MergedIntegrator::new(c).integrate(&mut map, &frame(&d, p, 0.0), None).unwrap();
+    let mut mesher = Mesher::default();
+    mesher.update(map.tsdf(), None);
+    let mesh = mesher.combined();
+    assert!(mesh.triangles.len() > 100, "{}", mesh.triangles.len());
+    let tmp = tempfile::tempdir().unwrap();
+    let script = "import json, sys, numpy as np, open3d as o3d\n\
+                  m = o3d.io.read_triangle_mesh(sys.argv[1])\n\
+                  v, t, c = np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_colors)\n\
+                  print(json.dumps({'vertices': len(v), 'triangles': len(t), 'v0': v[0].tolist(), \
+                  'c0': (c[0] * 255).round().tolist(), 't0': t[0].tolist()}))";
+    for format in [PlyFormat::BinaryLittleEndian, PlyFormat::Ascii] {
+        let path = tmp.path().join(format!("{format:?}.ply"));
+        write_ply(std::fs::File::create(&path).unwrap(), &mesh, format, true).unwrap();
+        let out = std::process::Command::new(&python).args(["-c", script]).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{format:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["vertices"].as_u64(), Some(mesh.positions.len() as u64), "{format:?}: {v}");
+        assert_eq!(v["triangles"].as_u64(), Some(mesh.triangles.len() as u64), "{format:?}: {v}");
+        for k in 0..3 {
+            let x = v["v0"][k].as_f64().unwrap();
+            assert!((x - f64::from(mesh.positions[0][k])).abs() < 1e-5, "{format:?}: {v}");
+            assert_eq!(v["c0"][k].as_f64(), Some(f64::from(mesh.colors[0][k])), "{format:?}: {v}");
+            assert_eq!(v["t0"][k].as_u64(), Some(u64::from(mesh.triangles[0][k])), "{format:?}: {v}");
+        }
+    }
+}
+
 #[test]
 fn semantic_labels_follow_the_probabilities_and_live_near_the_surface() {
     let plane = Plane { point: Point3::new(0.0, 0.0, 0.0), normal: Vector3::z() };
