@@ -5,6 +5,7 @@
 //! crates, which know nothing of clap or the logger.
 
 mod commands;
+mod render;
 
 use std::process::ExitCode;
 

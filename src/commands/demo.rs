@@ -83,6 +83,10 @@ const MAX_ACCURACY_VERTICES: usize = 60_000;
 
 /// SPP refuses a solution whose PDOP exceeds this.
 const SPP_MAX_PDOP: f64 = 8.0;
+/// Largest side of one story panel of `plan.png`, pixels.
+const PLAN_PANEL_PX: u32 = 900;
+/// Width of `trajectory.png`, pixels.
+const TRAJECTORY_PX: u32 = 900;
 /// SPP refuses a solution whose post-fit residual RMS exceeds this, m.
 const SPP_MAX_RESIDUAL_RMS_M: f64 = 15.0;
 
@@ -508,6 +512,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut instance_pixels: HashMap<u16, u64> = HashMap::new();
     let mut epochs: Vec<(ObservationEpoch, Stamp, Vector3<f64>, bool)> = Vec::new();
     let mut truth_rows: Vec<String> = Vec::new();
+    let mut truth_xyz: Vec<(f64, Vector3<f64>)> = Vec::new();
     let mut rooms_visited: BTreeSet<u32> = BTreeSet::new();
     let (mut truth_ticks, mut ticks_indoors) = (0usize, 0usize);
     let mut imu: Vec<(f64, Vector3<f64>, Vector3<f64>)> = Vec::new();
@@ -527,6 +532,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     initial_state = gps_s(t.stamp).map(|s| (s, t.body.world_from_body, t.body.velocity));
                 }
                 if truth_ticks % TRUTH_DECIMATION == 0 {
+                    truth_xyz.push((t.stamp.secs_since(sim.start_stamp()), p));
                     let q = t.body.world_from_body.quaternion();
                     truth_rows.push(format!(
                         "{} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
@@ -979,6 +985,47 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let hsg_path = out.join("scene_graph.json");
     chiro_hsg::io::write_file(&graph, &hsg_path, chiro_hsg::io::Format::Chiro)
         .with_context(|| format!("writing {}", hsg_path.display()))?;
+    // Pictures: the semantic mesh from above with the room graph over it, and the trajectories.
+    let plan_path = out.join("plan.png");
+    let (plan, plan_stats) = crate::render::plan_view(
+        crate::render::MeshRef {
+            positions: &sem_mesh.positions,
+            colors: &sem_mesh.colors,
+            triangles: &sem_mesh.triangles,
+        },
+        &graph,
+        PLAN_PANEL_PX,
+    );
+    plan.save(&plan_path).with_context(|| format!("writing {}", plan_path.display()))?;
+    let start = sim.start_stamp();
+    let traj_path = out.join("trajectory.png");
+    let series = [
+        crate::render::Series {
+            name: "truth".into(),
+            color: [30, 30, 30],
+            style: crate::render::Style::Line,
+            points: truth_xyz.clone(),
+        },
+        crate::render::Series {
+            name: "GPS SPP".into(),
+            color: [240, 140, 0],
+            style: crate::render::Style::Dots,
+            points: spp_rows.iter().filter_map(|r| r.fix.map(|f| (r.stamp.secs_since(start), f.0))).collect(),
+        },
+        crate::render::Series {
+            name: "LDMF window".into(),
+            color: [0, 90, 220],
+            style: crate::render::Style::Line,
+            points: ldmf
+                .poses
+                .iter()
+                .filter_map(|(k, p, _)| epochs.get(*k).map(|e| (e.1.secs_since(start), *p)))
+                .collect(),
+        },
+    ];
+    crate::render::trajectory_view(&series, TRAJECTORY_PX)
+        .save(&traj_path)
+        .with_context(|| format!("writing {}", traj_path.display()))?;
     let scene_path = out.join("scene_truth.json");
     std::fs::write(&scene_path, sim.scene().to_json()).with_context(|| format!("writing {}", scene_path.display()))?;
     times.write = t_write.elapsed();
@@ -1253,6 +1300,18 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             );
         }
     }
+    let _ = writeln!(r, "\n### Pictures\n");
+    let _ = writeln!(
+        r,
+        "![plan](plan.png)\n\n`plan.png`: {} story panel(s), {} mesh triangles, {} rooms, {} door connections, {} objects \
+         drawn (ceilings cut away; walls as outlines).\n\n![trajectory](trajectory.png)\n\n`trajectory.png`: truth \
+         (black), GPS SPP fixes (orange), LDMF keyframes (blue), from above and height over time.",
+        plan_stats.panels,
+        plan_stats.triangles_drawn,
+        plan_stats.rooms_drawn,
+        plan_stats.connections_drawn,
+        plan_stats.objects_drawn
+    );
     let _ = writeln!(r, "\n### Time per stage (this machine)\n");
     let _ = writeln!(r, "| stage | s |\n|---|---|");
     for (name, d) in [
@@ -1292,6 +1351,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&truth_path, "true trajectory (TUM, world ENU)"),
         (&hsg_path, "scene graph (chiro HSG JSON)"),
         (&scene_path, "simulator scene truth (JSON)"),
+        (&plan_path, "top-down plan per story: semantic mesh with the room graph over it (PNG)"),
+        (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF (PNG)"),
     ];
     for (p, what) in &files {
         let _ = writeln!(r, "- `{}`: {what}", p.display());
