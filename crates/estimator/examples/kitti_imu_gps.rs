@@ -30,6 +30,27 @@ fn main() -> ExitCode {
                 }
             },
             "--errors" => print_errors = true,
+            "--relative-tolerance" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(t) => config.relative_tolerance = t,
+                None => {
+                    eprintln!("--relative-tolerance needs a number");
+                    return ExitCode::FAILURE;
+                }
+            },
+            "--gradient-tolerance" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(t) => config.gradient_tolerance = t,
+                None => {
+                    eprintln!("--gradient-tolerance needs a number");
+                    return ExitCode::FAILURE;
+                }
+            },
+            "--max-iterations" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(n) if n >= 1 => config.max_iterations = n,
+                _ => {
+                    eprintln!("--max-iterations needs a positive integer");
+                    return ExitCode::FAILURE;
+                }
+            },
             "--per-interval-bias-sigma" => config.cumulative_bias_sigma = false,
             "--window" => match args.next().and_then(|v| v.parse().ok()) {
                 Some(n) if n >= 2 => config.window = n,

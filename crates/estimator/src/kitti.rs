@@ -12,7 +12,9 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Rotation3, Vector3};
 
 use crate::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
-use crate::window::{InitialPrior, PositionFactor, RobustKernel, SlidingWindow, WindowConfig, WindowError};
+use crate::window::{
+    InitialPrior, PositionFactor, RobustKernel, SlidingWindow, SolverConfig, WindowConfig, WindowError,
+};
 
 /// One IMU row.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -155,6 +157,12 @@ pub struct KittiConfig {
     pub cumulative_bias_sigma: bool,
     /// The window's Levenberg–Marquardt relative tolerance.
     pub relative_tolerance: f64,
+    /// Most Levenberg–Marquardt iterations per solve.
+    pub max_iterations: usize,
+    /// No iteration when ‖Jᵀr‖∞ is at or below this (whitened units): after a keyframe that
+    /// only an IMU factor joined, the window is still at its optimum (‖Jᵀr‖∞ about 5e-6 there,
+    /// against 10–40 when a GPS fix joins). 0: always iterate.
+    pub gradient_tolerance: f64,
 }
 
 impl Default for KittiConfig {
@@ -166,7 +174,9 @@ impl Default for KittiConfig {
             window: 50,
             gravity_mps2: 9.8,
             cumulative_bias_sigma: true,
-            relative_tolerance: 1e-6,
+            relative_tolerance: 1e-4,
+            max_iterations: 20,
+            gradient_tolerance: 1e-3,
         }
     }
 }
@@ -214,7 +224,7 @@ pub fn run(
         max_keyframes: config.window,
         imu_noise: window_noise,
         gravity_mps2: config.gravity_mps2,
-        max_iterations: 20,
+        max_iterations: config.max_iterations,
         relative_tolerance: config.relative_tolerance,
         ..WindowConfig::default()
     };
@@ -283,7 +293,15 @@ pub fn run(
             solving = true;
         }
         if solving {
-            w.solve()?;
+            // The window's own solve also rejects GNSS outliers and manages landmarks; there
+            // are none here, so the solver runs directly with the example's settings.
+            let solver = SolverConfig {
+                max_iterations: config.max_iterations,
+                relative_tolerance: config.relative_tolerance,
+                gradient_tolerance: config.gradient_tolerance,
+                ..SolverConfig::default()
+            };
+            crate::window::solver::solve(&mut w.graph, &solver)?;
             while let Some((kf, nav, _)) = w.marginalize_if_full()? {
                 states.push((kf.stamp_s, nav));
             }

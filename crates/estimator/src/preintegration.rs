@@ -108,6 +108,39 @@ pub enum PreintegrationError {
     },
 }
 
+/// The lower 3×3 blocks of the symmetric 9×9 covariance of (δφ, δv, δp).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct CovBlocks {
+    rr: Matrix3<f64>,
+    vr: Matrix3<f64>,
+    vv: Matrix3<f64>,
+    pr: Matrix3<f64>,
+    pv: Matrix3<f64>,
+    pp: Matrix3<f64>,
+}
+
+impl CovBlocks {
+    fn zeros() -> Self {
+        let z = Matrix3::zeros();
+        CovBlocks { rr: z, vr: z, vv: z, pr: z, pv: z, pp: z }
+    }
+
+    /// The full matrix; the diagonal blocks are symmetrized (each step updates them whole, so
+    /// they carry rounding-level asymmetry).
+    fn full(&self) -> Matrix9 {
+        let mut c = Matrix9::zeros();
+        let sym = |m: &Matrix3<f64>| (m + m.transpose()) * 0.5;
+        c.fixed_view_mut::<3, 3>(0, 0).copy_from(&sym(&self.rr));
+        c.fixed_view_mut::<3, 3>(3, 3).copy_from(&sym(&self.vv));
+        c.fixed_view_mut::<3, 3>(6, 6).copy_from(&sym(&self.pp));
+        for (r, col, b) in [(3, 0, &self.vr), (6, 0, &self.pr), (6, 3, &self.pv)] {
+            c.fixed_view_mut::<3, 3>(r, col).copy_from(b);
+            c.fixed_view_mut::<3, 3>(col, r).copy_from(&b.transpose());
+        }
+        c
+    }
+}
+
 /// One stored sample (kept for re-integration when the bias moves far).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Sample {
@@ -125,7 +158,7 @@ pub struct Preintegrated {
     delta_r: Matrix3<f64>,
     delta_v: Vector3<f64>,
     delta_p: Vector3<f64>,
-    cov: Matrix9,
+    cov: CovBlocks,
     d_r_d_bg: Matrix3<f64>,
     d_v_d_ba: Matrix3<f64>,
     d_v_d_bg: Matrix3<f64>,
@@ -173,7 +206,7 @@ impl Preintegrated {
             delta_r: Matrix3::identity(),
             delta_v: Vector3::zeros(),
             delta_p: Vector3::zeros(),
-            cov: Matrix9::zeros(),
+            cov: CovBlocks::zeros(),
             d_r_d_bg: Matrix3::zeros(),
             d_v_d_ba: Matrix3::zeros(),
             d_v_d_bg: Matrix3::zeros(),
@@ -214,68 +247,61 @@ impl Preintegrated {
     fn step(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>, dt: f64) {
         let a = accel - self.bias.accel;
         let w = gyro - self.bias.gyro;
-        let phi = w * dt;
-        let d_r = so3::exp(&phi);
-        let d_rt = d_r.matrix().transpose();
-        let jr = so3::right_jacobian(&phi);
+        let (d_r, jr, jr_jrt) = so3::exp_and_right_jacobian(&(w * dt));
+        let d_rt = d_r.transpose();
         let r = self.delta_r;
-        let a_hat = so3::hat(&a);
-        let r_ahat = r * a_hat;
+        // R·[â]×, column by column: R·(a × e_k).
+        let (c0, c1, c2) = (r.column(0), r.column(1), r.column(2));
+        let r_ahat = Matrix3::from_columns(&[c1 * a.z - c2 * a.y, c2 * a.x - c0 * a.z, c0 * a.y - c1 * a.x]);
         let dt2 = dt * dt;
+        let half_dt = 0.5 * dt;
 
-        // Covariance, eq. 63: Σ ← A Σ Aᵀ + B Σ_g Bᵀ + C Σ_a Cᵀ, written blockwise on the
-        // sparse A = [[dRᵀ, 0, 0], [−R[â]×dt, I, 0], [−½R[â]×dt², I dt, I]].
-        let a_vr = -r_ahat * dt;
-        let a_pr = -r_ahat * (0.5 * dt2);
-        let s = &self.cov;
-        let blk = |i: usize, j: usize| s.fixed_view::<3, 3>(3 * i, 3 * j).into_owned();
-        let (s00, s01, s02) = (blk(0, 0), blk(0, 1), blk(0, 2));
-        let (s11, s12, s22) = (blk(1, 1), blk(1, 2), blk(2, 2));
-        let (s10, s20, s21) = (s01.transpose(), s02.transpose(), s12.transpose());
-        // Rows of A Σ.
-        let m0 = [d_rt * s00, d_rt * s01, d_rt * s02];
-        let m1 = [a_vr * s00 + s10, a_vr * s01 + s11, a_vr * s02 + s12];
-        let m2 = [a_pr * s00 + s10 * dt + s20, a_pr * s01 + s11 * dt + s21, a_pr * s02 + s12 * dt + s22];
-        // (A Σ) Aᵀ.
-        let n00 = m0[0] * d_r.matrix();
-        let n10 = m1[0] * d_r.matrix();
-        let n20 = m2[0] * d_r.matrix();
-        let n11 = m1[0] * a_vr.transpose() + m1[1];
-        let n21 = m2[0] * a_vr.transpose() + m2[1];
-        let n22 = m2[0] * a_pr.transpose() + m2[1] * dt + m2[2];
+        // Covariance, eq. 63: Σ ← A Σ Aᵀ + B Σ_g Bᵀ + C Σ_a Cᵀ, on the lower blocks only, with
+        // A = [[dRᵀ, 0, 0], [M, I, 0], [½dt·M, dt·I, I]] and M = −R[â]×dt. Nine 3×3 products.
+        let m = r_ahat * (-dt);
+        let CovBlocks { rr: s00, vr: s10, vv: s11, pr: s20, pv: s21, pp: s22 } = self.cov;
+        let t0 = m * s00;
+        let t1 = m * s10.transpose();
+        let t2 = m * s20.transpose();
+        // Rows of A Σ (the blocks the lower triangle of (A Σ) Aᵀ needs).
+        let m00 = d_rt * s00;
+        let m10 = t0 + s10;
+        let m11 = t1 + s11;
+        let m20 = t0 * half_dt + s10 * dt + s20;
+        let m21 = t1 * half_dt + s11 * dt + s21;
+        let m22 = t2 * half_dt + s21.transpose() * dt + s22;
+        let u2 = m20 * m.transpose();
         let gyro_var = self.noise.gyro_sigma * self.noise.gyro_sigma / dt;
         let accel_var = self.noise.accel_sigma * self.noise.accel_sigma / dt;
         let int_var = self.noise.integration_sigma * self.noise.integration_sigma * dt;
-        let jrdt = jr * dt;
-        let rrt = r * r.transpose();
-        let q00 = jrdt * jrdt.transpose() * gyro_var;
-        let q11 = rrt * (accel_var * dt2);
-        let q21 = rrt * (accel_var * 0.5 * dt2 * dt);
-        let q22 = rrt * (accel_var * 0.25 * dt2 * dt2) + Matrix3::identity() * int_var;
-        let mut c = Matrix9::zeros();
-        c.fixed_view_mut::<3, 3>(0, 0).copy_from(&(n00 + q00));
-        c.fixed_view_mut::<3, 3>(3, 3).copy_from(&(n11 + q11));
-        c.fixed_view_mut::<3, 3>(6, 6).copy_from(&(n22 + q22));
-        c.fixed_view_mut::<3, 3>(3, 0).copy_from(&n10);
-        c.fixed_view_mut::<3, 3>(0, 3).copy_from(&n10.transpose());
-        c.fixed_view_mut::<3, 3>(6, 0).copy_from(&n20);
-        c.fixed_view_mut::<3, 3>(0, 6).copy_from(&n20.transpose());
-        c.fixed_view_mut::<3, 3>(6, 3).copy_from(&(n21 + q21));
-        c.fixed_view_mut::<3, 3>(3, 6).copy_from(&(n21 + q21).transpose());
-        self.cov = c;
+        // B Σ_g Bᵀ = Jr Jrᵀ σ²dt²; the accel noise is isotropic, so R Σ_a Rᵀ = σ² I.
+        let q11 = accel_var * dt2;
+        let q21 = accel_var * 0.5 * dt2 * dt;
+        let q22 = accel_var * 0.25 * dt2 * dt2 + int_var;
+        let rr = m00 * d_r + jr_jrt * (gyro_var * dt2);
+        let mut vv = m10 * m.transpose() + m11;
+        let mut pp = u2 * half_dt + m21 * dt + m22;
+        let mut pv = u2 + m21;
+        for k in 0..3 {
+            vv[(k, k)] += q11;
+            pv[(k, k)] += q21;
+            pp[(k, k)] += q22;
+        }
+        self.cov = CovBlocks { rr, vr: m10 * d_r, vv, pr: m20 * d_r, pv, pp };
 
         // Bias Jacobians (Forster Appendix B), using the values before this step.
+        let x = r_ahat * self.d_r_d_bg;
         self.d_p_d_ba += self.d_v_d_ba * dt - r * (0.5 * dt2);
-        self.d_p_d_bg += self.d_v_d_bg * dt - r_ahat * self.d_r_d_bg * (0.5 * dt2);
+        self.d_p_d_bg += self.d_v_d_bg * dt - x * (0.5 * dt2);
         self.d_v_d_ba -= r * dt;
-        self.d_v_d_bg -= r_ahat * self.d_r_d_bg * dt;
-        self.d_r_d_bg = d_rt * self.d_r_d_bg - jrdt;
+        self.d_v_d_bg -= x * dt;
+        self.d_r_d_bg = d_rt * self.d_r_d_bg - jr * dt;
 
         // Deltas, eqs. 35–37 (position first: it uses the old Δv and ΔR).
         let ra = r * a;
         self.delta_p += self.delta_v * dt + ra * (0.5 * dt2);
         self.delta_v += ra * dt;
-        self.delta_r = r * d_r.matrix();
+        self.delta_r = r * d_r;
         self.dt_s += dt;
     }
 
@@ -322,13 +348,14 @@ impl Preintegrated {
         self.delta_p
     }
     /// Covariance of (δφ, δv, δp).
-    pub fn covariance(&self) -> &Matrix9 {
-        &self.cov
+    pub fn covariance(&self) -> Matrix9 {
+        self.cov.full()
     }
     /// Covariance in GTSAM's order (rotation, position, velocity).
     pub fn covariance_gtsam_order(&self) -> Matrix9 {
         const PERM: [usize; 9] = [0, 1, 2, 6, 7, 8, 3, 4, 5];
-        Matrix9::from_fn(|r, c| self.cov[(PERM[r], PERM[c])])
+        let cov = self.cov.full();
+        Matrix9::from_fn(|r, c| cov[(PERM[r], PERM[c])])
     }
     /// The bias Jacobians.
     pub fn bias_jacobians(&self) -> BiasJacobians {
@@ -361,6 +388,27 @@ impl Preintegrated {
             velocity: state_i.velocity + gravity * t + state_i.rotation * dv,
             position: state_i.position + state_i.velocity * t + gravity * (0.5 * t * t) + state_i.rotation * dp,
         }
+    }
+
+    /// The IMU factor's residual (eq. 45) alone (what a cost evaluation needs).
+    pub fn residual_only(
+        &self,
+        state_i: &NavState,
+        state_j: &NavState,
+        bias_i: &ImuBias,
+        gravity: &Vector3<f64>,
+    ) -> Vector9 {
+        let t = self.dt_s;
+        let (dr, dv, dp) = self.corrected_deltas(bias_i);
+        let ri_t = state_i.rotation.matrix().transpose();
+        let e_r = dr.inverse() * state_i.rotation.inverse() * state_j.rotation;
+        let v_term = ri_t * (state_j.velocity - state_i.velocity - gravity * t);
+        let p_term = ri_t * (state_j.position - state_i.position - state_i.velocity * t - gravity * (0.5 * t * t));
+        let mut residual = Vector9::zeros();
+        residual.fixed_rows_mut::<3>(0).copy_from(&so3::log(&e_r));
+        residual.fixed_rows_mut::<3>(3).copy_from(&(v_term - dv));
+        residual.fixed_rows_mut::<3>(6).copy_from(&(p_term - dp));
+        residual
     }
 
     /// The IMU factor's residual (eq. 45) and its analytic Jacobians.
@@ -554,7 +602,7 @@ mod tests {
             }
         }
         let got = p.covariance();
-        assert_relative_eq!(*got, expected, epsilon = 1e-12, max_relative = 1e-4);
+        assert_relative_eq!(got, expected, epsilon = 1e-12, max_relative = 1e-4);
         assert!(got.trace() > 0.0);
         // GTSAM order moves velocity after position.
         let g = p.covariance_gtsam_order();
@@ -579,6 +627,7 @@ mod tests {
         sj.velocity += Vector3::new(0.1, 0.2, -0.1);
         sj.position += Vector3::new(-0.3, 0.1, 0.2);
         let r0 = p.residual(&si, &sj, &bias, &GRAVITY);
+        assert_eq!(r0.residual, p.residual_only(&si, &sj, &bias, &GRAVITY));
         const EPS: f64 = 1e-6;
         let perturb = |which: usize, d: Vector3<f64>| {
             let (mut a, mut b, mut bb) = (si, sj, bias);

@@ -73,6 +73,29 @@ pub fn right_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::identity() - k * ((1.0 - theta.cos()) / theta2) + k * k * ((theta - theta.sin()) / (theta2 * theta))
 }
 
+/// `Exp(φ)`, `Jr(φ)` and `Jr(φ)·Jr(φ)ᵀ` together, sharing one sine, one cosine and `[φ]×²`
+/// (the preintegration's per-sample step needs all three).
+///
+/// With `Jr = I − a[φ]× + b[φ]×²` and `[φ]×³ = −θ²[φ]×`: `Jr Jrᵀ = I + (2b − a² − b²θ²)[φ]×²`.
+pub fn exp_and_right_jacobian(phi: &Vector3<f64>) -> (Matrix3<f64>, Matrix3<f64>, Matrix3<f64>) {
+    let theta2 = phi.norm_squared();
+    let k = hat(phi);
+    // [φ]×² = φφᵀ − θ² I.
+    let k2 = phi * phi.transpose() - Matrix3::from_diagonal_element(theta2);
+    let (s, a, b) = if theta2 < SMALL_ANGLE * SMALL_ANGLE {
+        (1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0)
+    } else {
+        let theta = theta2.sqrt();
+        let (sin, cos) = theta.sin_cos();
+        (sin / theta, (1.0 - cos) / theta2, (theta - sin) / (theta2 * theta))
+    };
+    let i = Matrix3::identity();
+    let r = i + k * s + k2 * a;
+    let jr = i - k * a + k2 * b;
+    let jjt = i + k2 * (2.0 * b - a * a - b * b * theta2);
+    (r, jr, jjt)
+}
+
 /// The inverse of the right Jacobian.
 pub fn right_jacobian_inverse(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta2 = phi.norm_squared();
@@ -133,6 +156,10 @@ mod tests {
             let rhs = exp(phi) * exp(&(right_jacobian(phi) * d));
             assert_relative_eq!(log(&(lhs.inverse() * rhs)), Vector3::zeros(), epsilon = 1e-10);
             assert_relative_eq!(right_jacobian(phi) * right_jacobian_inverse(phi), Matrix3::identity(), epsilon = 1e-8);
+            let (r, jr, jjt) = exp_and_right_jacobian(phi);
+            assert_relative_eq!(r, *exp(phi).matrix(), epsilon = 1e-14);
+            assert_relative_eq!(jr, right_jacobian(phi), epsilon = 1e-14);
+            assert_relative_eq!(jjt, jr * jr.transpose(), epsilon = 1e-13);
         }
     }
 }

@@ -164,6 +164,43 @@ mod ublox_walk {
         }
     }
 
+    /// Where the walk's (6.4 E, 5.3 N) m offset and 21 m height offset come from: the `.pos`
+    /// "RTK reference" is the receiver's own real-time RTK fix. Its latitude and longitude equal
+    /// NAV-PVT's at every one of the 536 epochs, and its height column is NAV-PVT's `hMSL`
+    /// (above the geoid), not the ellipsoidal height SPP gives: the receiver's geoid separation
+    /// here is −21.39 m (its NMEA GGA sentences in the same log say the same, with fix quality
+    /// 4/5 = RTK fixed/float and a correction age of 0.3–1.3 s). An RTK fix is relative to its
+    /// base station's coordinates, so an error in those shifts the whole track by a constant:
+    /// SPP (broadcast orbits, absolute; 1.09 m against GEONET 0759's surveyed position) and the
+    /// IMU+GNSS window both sit 8.3 m from it with 1.2 m and 0.5 m of scatter about that
+    /// constant (the noisier ionosphere-free SPP, 3.8 m of scatter, agrees within its noise);
+    /// a timing error would flip sign with the walking direction (the walk goes back and forth),
+    /// and datum (ITRF vs NAD83, about 1.5 m here) or antenna offsets are far smaller. The
+    /// horizontal offset is the reference's (its base position), the height offset its datum.
+    #[test]
+    fn rtk_reference_is_the_receivers_own_fix_with_msl_heights() {
+        let Some(dir) = data_dir("gnss-imu-ublox-walk") else { return };
+        let log = ubx::read_file(&dir.join("gnss_1730.ubx")).unwrap();
+        let text = std::fs::read_to_string(dir.join("gnss_1730_sf.pos")).unwrap();
+        let mut matched = 0;
+        for line in text.lines().filter(|l| !l.starts_with('%')) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let d: Vec<u32> = f[0].split('/').map(|x| x.parse().unwrap()).collect();
+            let hms: Vec<f64> = f[1].split(':').map(|x| x.parse().unwrap()).collect();
+            let t = rinex::gps_time_from_civil(d[0] as i32, d[1], d[2], hms[0] as u32, hms[1] as u32, hms[2]).unwrap();
+            // The .pos stamps are NAV-PVT's iTOW less 1 ms of rounding.
+            let itow = ((t.tow_s * 1e3 / 250.0).round() * 250.0) as u32;
+            let Some(pvt) = log.pvt.iter().find(|p| p.itow_ms == itow) else { continue };
+            let (lat, lon, h): (f64, f64, f64) = (f[2].parse().unwrap(), f[3].parse().unwrap(), f[4].parse().unwrap());
+            assert!((lat - pvt.lat_deg).abs() < 1.5e-7 && (lon - pvt.lon_deg).abs() < 1.5e-7, "{line}");
+            assert!((h - pvt.height_msl_m).abs() < 2e-3, "{line}: height {h} vs hMSL {}", pvt.height_msl_m);
+            assert!((pvt.height_m - pvt.height_msl_m + 21.387).abs() < 0.01, "geoid separation");
+            matched += 1;
+        }
+        eprintln!("RTK reference = NAV-PVT at {matched} epochs (lat/lon to 1e-7 deg, height = hMSL)");
+        assert_eq!(matched, 536);
+    }
+
     /// The RTK reference track: (GPS time, ECEF).
     /// The `.pos` heights are above the geoid: the receiver's NAV-PVT gives the undulation
     /// (ellipsoidal − MSL height, 21.4 m here), applied to every fix.

@@ -10,7 +10,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, RowVector3, SMatrix, Vector3};
 
 use super::WindowError;
 use super::values::{ClockState, Values, VarId, Variable};
-use crate::preintegration::{ImuBias, ImuNoise, NavState, Preintegrated};
+use crate::preintegration::{ImuBias, ImuNoise, Matrix9, NavState, Preintegrated, Vector9};
 use crate::so3;
 
 /// A robust loss ρ(s) on the squared whitened residual norm s.
@@ -120,6 +120,37 @@ pub trait Factor: std::fmt::Debug + Send + Sync {
         }
         Ok(())
     }
+    /// The factor's normal-equation blocks at `values`: `JᵀJ` into `hessian` (`width × width`,
+    /// column-major, `width` the sum of the key dims, columns in key order) and `Jᵀr` into
+    /// `gradient` (`width`), of the whitened residual and Jacobians (no robust kernel); returns
+    /// ‖r‖². `residual` and `jacobian` are scratch buffers as for [`Self::linearize_into`]. The
+    /// default linearizes into them and multiplies; factors with structured Jacobians (the IMU
+    /// factor) override it with fixed-size products.
+    fn normal_into(
+        &self,
+        values: &Values,
+        width: usize,
+        scratch: (&mut [f64], &mut [f64]),
+        hessian: &mut [f64],
+        gradient: &mut [f64],
+    ) -> Result<f64, WindowError> {
+        let m = self.dim();
+        let (residual, jacobian) = scratch;
+        let (Some(r), Some(j), Some(h), Some(g)) = (
+            residual.get_mut(..m),
+            jacobian.get_mut(..m * width),
+            hessian.get_mut(..width * width),
+            gradient.get_mut(..width),
+        ) else {
+            return Err(WindowError::BadCovariance { factor: "normal equations (buffer size)" });
+        };
+        self.linearize_into(values, r, j)?;
+        let jm = nalgebra::DMatrixView::from_slice(j, m, width);
+        let rv = nalgebra::DVectorView::from_slice(r, m);
+        nalgebra::DMatrixViewMut::from_slice(h, width, width).gemm_tr(1.0, &jm, &jm, 0.0);
+        nalgebra::DVectorViewMut::from_slice(g, width).gemv_tr(1.0, &jm, &rv, 0.0);
+        Ok(rv.norm_squared())
+    }
     /// Called before each solver iteration with the current estimate (IMU factors re-integrate
     /// here when the bias estimate has moved too far). Returns `true` when the factor changed.
     fn update(&mut self, _values: &Values) -> bool {
@@ -189,7 +220,9 @@ pub struct ImuFactor {
     preintegrated: Preintegrated,
     noise: ImuNoise,
     gravity: Vector3<f64>,
-    whiten: DMatrix<f64>,
+    /// The square-root information is block diagonal: `L⁻¹` of the 9×9 preintegration
+    /// covariance (lower triangular), and one weight per bias-walk axis.
+    whiten: Whitener,
     /// Re-integrate when the gyro bias estimate moves more than this from the linearization
     /// bias, rad/s.
     pub max_gyro_bias_change: f64,
@@ -239,23 +272,33 @@ impl ImuFactor {
         p: &Preintegrated,
         noise: &ImuNoise,
         bias_walk_sigmas: Option<[f64; 2]>,
-    ) -> Result<DMatrix<f64>, WindowError> {
-        let mut cov = DMatrix::<f64>::zeros(15, 15);
-        cov.view_mut((0, 0), (9, 9)).copy_from(p.covariance());
+    ) -> Result<Whitener, WindowError> {
+        let bad = || WindowError::BadCovariance { factor: "IMU" };
+        // A tiny floor keeps noise-free (zero-covariance) setups factorizable.
+        let cov = p.covariance() + Matrix9::from_diagonal_element(1e-18);
+        let l = cov.cholesky().ok_or_else(bad)?.l();
+        let nav = l.solve_lower_triangular(&Matrix9::identity()).ok_or_else(bad)?;
         let dt = p.dt_s();
         let [va, vg] = match bias_walk_sigmas {
             Some([a, g]) => [a * a, g * g],
             None => [noise.accel_bias_sigma.powi(2) * dt, noise.gyro_bias_sigma.powi(2) * dt],
         };
-        for k in 0..3 {
-            cov[(9 + k, 9 + k)] = va;
-            cov[(12 + k, 12 + k)] = vg;
+        let (wa, wg) = (1.0 / (va + 1e-18).sqrt(), 1.0 / (vg + 1e-18).sqrt());
+        let bias = [wa, wa, wa, wg, wg, wg];
+        if !(nav.iter().all(|v| v.is_finite()) && bias.iter().all(|v| v.is_finite())) {
+            return Err(bad());
         }
-        // A tiny floor keeps noise-free (zero-covariance) setups factorizable.
-        for k in 0..15 {
-            cov[(k, k)] += 1e-18;
-        }
-        whitener(&cov).ok_or(WindowError::BadCovariance { factor: "IMU" })
+        Ok(Whitener { nav, bias })
+    }
+
+    /// The unwhitened residual (preintegration, then bias walk).
+    fn raw_residual(&self, values: &Values) -> Result<(Vector9, [f64; 6]), WindowError> {
+        let [ni, bi, nj, bj] = self.keys;
+        let (xi, xj) = (nav_of(values, ni)?, nav_of(values, nj)?);
+        let (b_i, b_j) = (bias_of(values, bi)?, bias_of(values, bj)?);
+        let r = self.preintegrated.residual_only(xi, xj, b_i, &self.gravity);
+        let (da, dg) = (b_j.accel - b_i.accel, b_j.gyro - b_i.gyro);
+        Ok((r, [da.x, da.y, da.z, dg.x, dg.y, dg.z]))
     }
 
     /// The preintegrated measurement.
@@ -291,36 +334,117 @@ impl Factor for ImuFactor {
         }
         false
     }
-    fn linearize(&self, values: &Values) -> Result<Linearization, WindowError> {
+    fn residual_norm_squared(&self, values: &Values) -> Result<f64, WindowError> {
+        let (r, rb) = self.raw_residual(values)?;
+        let w = &self.whiten;
+        Ok((w.nav * r).norm_squared() + rb.iter().zip(&w.bias).map(|(x, s)| (x * s).powi(2)).sum::<f64>())
+    }
+    /// Blocks (15×9, 15×6, 15×9, 15×6), column-major one after another: 450 values.
+    fn linearize_into(&self, values: &Values, residual: &mut [f64], jacobian: &mut [f64]) -> Result<(), WindowError> {
         let [ni, bi, nj, bj] = self.keys;
         let (xi, xj) = (nav_of(values, ni)?, nav_of(values, nj)?);
         let (b_i, b_j) = (bias_of(values, bi)?, bias_of(values, bj)?);
         let res = self.preintegrated.residual(xi, xj, b_i, &self.gravity);
-        let mut r = DVector::<f64>::zeros(15);
-        r.rows_mut(0, 9).copy_from(&res.residual);
-        r.fixed_rows_mut::<3>(9).copy_from(&(b_j.accel - b_i.accel));
-        r.fixed_rows_mut::<3>(12).copy_from(&(b_j.gyro - b_i.gyro));
-        let mut j_ni = DMatrix::<f64>::zeros(15, 9);
-        let mut j_nj = DMatrix::<f64>::zeros(15, 9);
-        for k in 0..3 {
-            j_ni.view_mut((0, 3 * k), (9, 3)).copy_from(&res.d_state[k]);
-            j_nj.view_mut((0, 3 * k), (9, 3)).copy_from(&res.d_state[3 + k]);
-        }
-        let mut j_bi = DMatrix::<f64>::zeros(15, 6);
-        j_bi.view_mut((0, 0), (9, 3)).copy_from(&res.d_bias[0]);
-        j_bi.view_mut((0, 3), (9, 3)).copy_from(&res.d_bias[1]);
-        let mut j_bj = DMatrix::<f64>::zeros(15, 6);
-        for k in 0..6 {
-            j_bi[(9 + k, k)] = -1.0;
-            j_bj[(9 + k, k)] = 1.0;
-        }
+        let (Some(residual), Some(jacobian)) = (residual.get_mut(..15), jacobian.get_mut(..450)) else {
+            return Err(WindowError::BadCovariance { factor: "IMU (buffer size)" });
+        };
         let w = &self.whiten;
-        let residual = mul(w, &DMatrix::from_column_slice(15, 1, r.as_slice()));
+        let r9 = w.nav * res.residual;
+        residual[..9].copy_from_slice(r9.as_slice());
+        let (da, dg) = (b_j.accel - b_i.accel, b_j.gyro - b_i.gyro);
+        for (k, v) in [da.x, da.y, da.z, dg.x, dg.y, dg.z].into_iter().enumerate() {
+            residual[9 + k] = v * w.bias[k];
+        }
+        // The preintegration rows depend on (nav_i, bias_i, nav_j): 24 columns.
+        let mut j9 = SMatrix::<f64, 9, 24>::zeros();
+        for (k, b) in res.d_state[..3].iter().chain(&res.d_bias).chain(&res.d_state[3..]).enumerate() {
+            j9.fixed_view_mut::<9, 3>(0, 3 * k).copy_from(b);
+        }
+        let wj = w.nav * j9;
+        jacobian.fill(0.0);
+        // Global column c (0..30) of the 15-row Jacobian starts at 15·c.
+        for c in 0..24 {
+            jacobian[15 * c..15 * c + 9].copy_from_slice(wj.column(c).as_slice());
+        }
+        for k in 0..6 {
+            jacobian[15 * (9 + k) + 9 + k] = -w.bias[k];
+            jacobian[15 * (24 + k) + 9 + k] = w.bias[k];
+        }
+        Ok(())
+    }
+    /// `JᵀJ` from the 9×24 whitened preintegration block (fixed size) plus the bias walk's
+    /// diagonal terms; the zero blocks of the 15×30 Jacobian are never multiplied.
+    fn normal_into(
+        &self,
+        values: &Values,
+        width: usize,
+        _scratch: (&mut [f64], &mut [f64]),
+        hessian: &mut [f64],
+        gradient: &mut [f64],
+    ) -> Result<f64, WindowError> {
+        let (Some(h), Some(g)) = (hessian.get_mut(..900), gradient.get_mut(..30)) else {
+            return Err(WindowError::BadCovariance { factor: "IMU (buffer size)" });
+        };
+        if width != 30 {
+            return Err(WindowError::BadCovariance { factor: "IMU (width)" });
+        }
+        let [ni, bi, nj, bj] = self.keys;
+        let (xi, xj) = (nav_of(values, ni)?, nav_of(values, nj)?);
+        let (b_i, b_j) = (bias_of(values, bi)?, bias_of(values, bj)?);
+        let res = self.preintegrated.residual(xi, xj, b_i, &self.gravity);
+        let w = &self.whiten;
+        let r9 = w.nav * res.residual;
+        let mut j9 = SMatrix::<f64, 9, 24>::zeros();
+        for (k, b) in res.d_state[..3].iter().chain(&res.d_bias).chain(&res.d_state[3..]).enumerate() {
+            j9.fixed_view_mut::<9, 3>(0, 3 * k).copy_from(b);
+        }
+        let wj = w.nav * j9;
+        let h24 = wj.transpose() * wj;
+        let g24 = wj.transpose() * r9;
+        h.fill(0.0);
+        for c in 0..24 {
+            h[30 * c..30 * c + 24].copy_from_slice(h24.column(c).as_slice());
+        }
+        g[..24].copy_from_slice(g24.as_slice());
+        g[24..].fill(0.0);
+        let (da, dg) = (b_j.accel - b_i.accel, b_j.gyro - b_i.gyro);
+        let mut s2 = r9.norm_squared();
+        for (k, d) in [da.x, da.y, da.z, dg.x, dg.y, dg.z].into_iter().enumerate() {
+            let wk = w.bias[k];
+            let (a, b) = (9 + k, 24 + k);
+            let w2 = wk * wk;
+            h[30 * a + a] += w2;
+            h[30 * b + b] += w2;
+            h[30 * a + b] -= w2;
+            h[30 * b + a] -= w2;
+            let rk = wk * d;
+            g[a] -= wk * rk;
+            g[b] += wk * rk;
+            s2 += rk * rk;
+        }
+        Ok(s2)
+    }
+    fn linearize(&self, values: &Values) -> Result<Linearization, WindowError> {
+        let (mut r, mut j) = ([0.0; 15], [0.0; 450]);
+        self.linearize_into(values, &mut r, &mut j)?;
+        let (a, b, c) = (15 * 9, 15 * 15, 15 * 24);
         Ok(Linearization {
-            residual: DVector::from_column_slice(residual.as_slice()),
-            jacobians: vec![mul(w, &j_ni), mul(w, &j_bi), mul(w, &j_nj), mul(w, &j_bj)],
+            residual: DVector::from_column_slice(&r),
+            jacobians: vec![
+                DMatrix::from_column_slice(15, 9, &j[..a]),
+                DMatrix::from_column_slice(15, 6, &j[a..b]),
+                DMatrix::from_column_slice(15, 9, &j[b..c]),
+                DMatrix::from_column_slice(15, 6, &j[c..]),
+            ],
         })
     }
+}
+
+/// The IMU factor's square-root information.
+#[derive(Debug, Clone)]
+struct Whitener {
+    nav: Matrix9,
+    bias: [f64; 6],
 }
 
 /// The bias random walk alone (GTSAM's `BetweenFactor<ConstantBias>` with a zero mean):

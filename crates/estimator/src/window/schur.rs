@@ -24,13 +24,13 @@ use std::collections::{BTreeSet, HashMap, HashSet};
 
 use faer::Side;
 use faer::linalg::solvers::Solve;
+use faer::sparse::SparseColMat;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
-use faer::sparse::{SparseColMat, Triplet};
 use nalgebra::{DMatrix, DVector};
 
 use super::WindowError;
 use super::factors::Factor;
-use super::solver::{Graph, LinearSolver, Ordering, SolveReport, SolverConfig, retract_all};
+use super::solver::{Graph, LinearSolver, Ordering, SolveReport, SolverConfig, SymbolicCache, retract_all};
 use super::values::{VarId, Variable};
 
 /// Where a factor's key goes.
@@ -71,6 +71,16 @@ struct Structure {
     max_dim: usize,
     max_jac: usize,
     max_width: usize,
+    /// The reduced matrix's lower-triangle pattern (CSC, rows sorted within each column) and
+    /// the position of each diagonal entry in it.
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    diag_pos: Vec<usize>,
+    /// Per factor (`pair_pos[pair_start[f]..pair_start[f + 1]]`): for each pair of its reduced
+    /// keys (a, b) with b's offset ≤ a's, in key order, and each column of b, the CSC position
+    /// where that column of the block starts.
+    pair_start: Vec<usize>,
+    pair_pos: Vec<usize>,
 }
 
 fn missing(id: VarId) -> WindowError {
@@ -173,7 +183,7 @@ impl Structure {
                 }
             }
         }
-        Ok(Structure {
+        let mut st = Structure {
             ordering,
             n_r,
             n_e,
@@ -186,23 +196,78 @@ impl Structure {
             max_dim,
             max_jac,
             max_width,
-        })
+            col_ptr: Vec::new(),
+            row_idx: Vec::new(),
+            diag_pos: Vec::new(),
+            pair_start: Vec::new(),
+            pair_pos: Vec::new(),
+        };
+        st.build_pattern();
+        let mut pair_start = Vec::with_capacity(st.dims.len() + 1);
+        let mut pair_pos = Vec::new();
+        for f in 0..st.dims.len() {
+            pair_start.push(pair_pos.len());
+            let ks = &st.slots[st.slot_start[f]..st.slot_start[f + 1]];
+            for a in ks {
+                let Slot::Reduced(oa, _) = a.slot else { continue };
+                for b in ks {
+                    let Slot::Reduced(ob, db) = b.slot else { continue };
+                    if ob > oa {
+                        continue;
+                    }
+                    for jj in 0..db {
+                        let i0 = if oa == ob { jj } else { 0 };
+                        pair_pos.push(st.pos(oa + i0, ob + jj));
+                    }
+                }
+            }
+        }
+        pair_start.push(pair_pos.len());
+        st.pair_start = pair_start;
+        st.pair_pos = pair_pos;
+        Ok(st)
+    }
+
+    /// Position in the CSC values of entry (`row`, `col`), `row ≥ col`, which the pattern holds.
+    fn pos(&self, row: usize, col: usize) -> usize {
+        let (a, b) = (self.col_ptr[col], self.col_ptr[col + 1]);
+        a + self.row_idx[a..b].partition_point(|&r| r < row)
+    }
+
+    /// Adds block (`oa`, `da`) × (`ob`, `db`) (`ob ≤ oa`) into the CSC `values`, entry (i, j) as
+    /// `f(i, j)`, lower triangle only. The pattern holds every such block whole, so the rows of a
+    /// block are contiguous within each column.
+    #[inline]
+    fn add_block(
+        &self,
+        values: &mut [f64],
+        (oa, da): (usize, usize),
+        (ob, db): (usize, usize),
+        mut f: impl FnMut(usize, usize) -> f64,
+    ) {
+        for jj in 0..db {
+            let c = ob + jj;
+            let i0 = if oa == ob { jj } else { 0 };
+            let k0 = self.pos(oa + i0, c);
+            for i in i0..da {
+                values[k0 + i - i0] += f(i, jj);
+            }
+        }
     }
 
     /// The lower-triangle sparsity pattern of the reduced matrix (blocks that share a factor
-    /// or an eliminated variable), as a zero-valued CSC matrix.
-    fn pattern(&self) -> Result<SparseColMat<usize, f64>, WindowError> {
-        let mut pairs: BTreeSet<(usize, usize, usize, usize)> = BTreeSet::new();
-        let mut add = |(oa, da): (usize, usize), (ob, db): (usize, usize)| {
-            if oa >= ob {
-                pairs.insert((oa, da, ob, db));
-            } else {
-                pairs.insert((ob, db, oa, da));
-            }
-        };
+    /// or an eliminated variable, and the whole diagonal), as sorted CSC.
+    fn build_pattern(&mut self) {
+        // Per reduced block column: the row blocks below (or at) it.
+        let mut below: Vec<(usize, usize, usize)> = Vec::new();
         let reduced = |s: &KeySlot| match s.slot {
             Slot::Reduced(o, d) => Some((o, d)),
             Slot::Eliminated(_) => None,
+        };
+        let mut add = |(oa, da): (usize, usize), (ob, _): (usize, usize)| {
+            if oa >= ob {
+                below.push((ob, oa, da));
+            }
         };
         for f in 0..self.dims.len() {
             let ks = &self.slots[self.slot_start[f]..self.slot_start[f + 1]];
@@ -220,36 +285,80 @@ impl Structure {
                 }
             }
         }
-        let mut triplets = Vec::new();
-        for (oa, da, ob, db) in pairs {
-            for c in ob..ob + db {
-                for r in oa..oa + da {
-                    if r >= c {
-                        triplets.push(Triplet::new(r, c, 0.0));
+        // Every reduced block's diagonal block (a variable no reduced pair touches still gets
+        // its diagonal entries).
+        for (_, off, dim) in &self.ordering.blocks {
+            if *off < self.n_r {
+                below.push((*off, *off, *dim));
+            }
+        }
+        below.sort_unstable();
+        below.dedup();
+        // Block columns in order; within one, row blocks in order.
+        let mut col_ptr = Vec::with_capacity(self.n_r + 1);
+        let mut row_idx = Vec::new();
+        let mut diag_pos = vec![0; self.n_r];
+        let mut by_col: Vec<Vec<(usize, usize)>> = vec![Vec::new(); self.n_r];
+        for (ob, oa, da) in below {
+            if ob < self.n_r {
+                by_col[ob].push((oa, da));
+            }
+        }
+        let dim_at: HashMap<usize, usize> =
+            self.ordering.blocks.iter().filter(|(_, o, _)| *o < self.n_r).map(|(_, o, d)| (*o, *d)).collect();
+        let mut c = 0;
+        while c < self.n_r {
+            let db = dim_at.get(&c).copied().unwrap_or(1);
+            for jj in 0..db {
+                col_ptr.push(row_idx.len());
+                for &(oa, da) in &by_col[c] {
+                    for i in 0..da {
+                        let r = oa + i;
+                        if r >= c + jj {
+                            if r == c + jj {
+                                diag_pos[r] = row_idx.len();
+                            }
+                            row_idx.push(r);
+                        }
                     }
                 }
             }
+            c += db;
         }
-        for k in 0..self.n_r {
-            triplets.push(Triplet::new(k, k, 0.0));
-        }
-        SparseColMat::<usize, f64>::try_new_from_triplets(self.n_r, self.n_r, &triplets)
-            .map_err(|_| WindowError::Singular)
+        col_ptr.push(row_idx.len());
+        self.col_ptr = col_ptr;
+        self.row_idx = row_idx;
+        self.diag_pos = diag_pos;
+    }
+
+    /// The pattern as a zero-valued faer matrix.
+    fn pattern(&self) -> Result<SparseColMat<usize, f64>, WindowError> {
+        let symbolic = faer::sparse::SymbolicSparseColMat::new_checked(
+            self.n_r,
+            self.n_r,
+            self.col_ptr.clone(),
+            None,
+            self.row_idx.clone(),
+        );
+        Ok(SparseColMat::new(symbolic, vec![0.0; self.row_idx.len()]))
     }
 }
 
 /// The preallocated numeric buffers.
 struct Buffers {
-    /// Reduced matrix, dense column-major (lower triangle filled; small: the keyframe states).
-    h: DMatrix<f64>,
+    /// Reduced matrix: the values of the lower-triangle CSC pattern of [`Structure`].
+    h: Vec<f64>,
+    /// The damped, Schur-complemented copy of `h` that is factorized.
+    s: Vec<f64>,
     g: DVector<f64>,
     /// Eliminated diagonal, gradient, and `H_re` segments.
     d_e: Vec<f64>,
     hre: Vec<f64>,
     residual: Vec<f64>,
     jacobian: Vec<f64>,
-    /// Per Jacobian column of the factor being assembled: not all zero.
-    nonzero: Vec<bool>,
+    /// The factor being assembled: its JᵀJ (column-major) and Jᵀr.
+    local_h: Vec<f64>,
+    local_g: Vec<f64>,
 }
 
 /// The robustly reweighted normal equations at the current estimate: fills `buf` (undamped)
@@ -257,58 +366,52 @@ struct Buffers {
 fn assemble(graph: &Graph, factors: &[&dyn Factor], st: &Structure, buf: &mut Buffers) -> Result<(), WindowError> {
     let n_r = st.n_r;
     buf.h.fill(0.0);
+    let h = buf.h.as_mut_slice();
     buf.g.fill(0.0);
     buf.d_e.fill(0.0);
     buf.hre.fill(0.0);
-    let h = buf.h.as_mut_slice();
     let g = buf.g.as_mut_slice();
     for (f, factor) in factors.iter().enumerate() {
-        let m = st.dims[f];
         let ks = &st.slots[st.slot_start[f]..st.slot_start[f + 1]];
         let width = ks.last().map_or(0, |k| k.column + slot_dim(k.slot));
-        let (r, j) = (&mut buf.residual[..m], &mut buf.jacobian[..m * width]);
-        factor.linearize_into(&graph.values, r, j)?;
-        let s2: f64 = r.iter().map(|x| x * x).sum();
+        let s2 = factor.normal_into(
+            &graph.values,
+            width,
+            (&mut buf.residual, &mut buf.jacobian),
+            &mut buf.local_h,
+            &mut buf.local_g,
+        )?;
         let (_, drho) = factor.kernel().evaluate(s2);
         if drho != 1.0 {
-            let w = drho.max(0.0).sqrt();
-            r.iter_mut().for_each(|x| *x *= w);
-            j.iter_mut().for_each(|x| *x *= w);
+            // (√ρ′J)ᵀ(√ρ′J) = ρ′JᵀJ, (√ρ′J)ᵀ(√ρ′r) = ρ′Jᵀr.
+            let w = drho.max(0.0);
+            buf.local_h[..width * width].iter_mut().for_each(|x| *x *= w);
+            buf.local_g[..width].iter_mut().for_each(|x| *x *= w);
         }
-        let col = |c: usize| &j[c * m..(c + 1) * m];
-        // Columns that are exactly zero (a reprojection does not depend on velocity) add nothing.
-        let nz = &mut buf.nonzero[..width];
-        for (c, flag) in nz.iter_mut().enumerate() {
-            *flag = col(c).iter().any(|x| *x != 0.0);
-        }
-        let nz = &*nz;
-        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let (hl, gl) = (&buf.local_h[..width * width], &buf.local_g[..width]);
+        let hl_at = |row: usize, col: usize| hl[col * width + row];
+        let mut pairs = st.pair_pos[st.pair_start[f]..st.pair_start[f + 1]].iter();
         for a in ks {
             match a.slot {
                 Slot::Reduced(oa, da) => {
                     for i in 0..da {
-                        g[oa + i] += dot(col(a.column + i), r);
+                        g[oa + i] += gl[a.column + i];
                     }
                     for b in ks {
                         match b.slot {
                             Slot::Reduced(ob, db) if ob <= oa => {
                                 for jj in 0..db {
-                                    if !nz[b.column + jj] {
-                                        continue;
-                                    }
-                                    let cb = col(b.column + jj);
-                                    let base = (ob + jj) * n_r + oa;
-                                    for i in 0..da {
-                                        if nz[a.column + i] {
-                                            h[base + i] += dot(col(a.column + i), cb);
-                                        }
+                                    let i0 = if oa == ob { jj } else { 0 };
+                                    let Some(&k0) = pairs.next() else { return Err(WindowError::Singular) };
+                                    let c = b.column + jj;
+                                    for (dst, i) in h[k0..k0 + da - i0].iter_mut().zip(i0..da) {
+                                        *dst += hl_at(a.column + i, c);
                                     }
                                 }
                             }
                             Slot::Eliminated(_) if a.hre_at != usize::MAX => {
-                                let ce = col(b.column);
                                 for i in 0..da {
-                                    buf.hre[a.hre_at + i] += dot(col(a.column + i), ce);
+                                    buf.hre[a.hre_at + i] += hl_at(a.column + i, b.column);
                                 }
                             }
                             _ => {}
@@ -316,9 +419,8 @@ fn assemble(graph: &Graph, factors: &[&dyn Factor], st: &Structure, buf: &mut Bu
                     }
                 }
                 Slot::Eliminated(e) => {
-                    let ce = col(a.column);
-                    g[n_r + e] += dot(ce, r);
-                    buf.d_e[e] += dot(ce, ce);
+                    g[n_r + e] += gl[a.column];
+                    buf.d_e[e] += hl_at(a.column, a.column);
                 }
             }
         }
@@ -343,20 +445,21 @@ enum Reduced {
 /// structure's ordering and the predicted decrease of the quadratic model.
 fn damped_step(
     st: &Structure,
-    buf: &Buffers,
+    buf: &mut Buffers,
     lambda: f64,
     solver: &mut Reduced,
 ) -> Result<(DVector<f64>, f64), WindowError> {
     let (n_r, n_e) = (st.n_r, st.n_e);
     let damp = |d: f64| d + lambda * d.clamp(1e-6, 1e32) + 1e-12;
-    let mut s = buf.h.clone();
+    buf.s.copy_from_slice(&buf.h);
     let mut rhs = DVector::from_fn(n_r, |i, _| -buf.g[i]);
     for k in 0..n_r {
-        s[(k, k)] = damp(buf.h[(k, k)]);
+        let p = st.diag_pos[k];
+        buf.s[p] = damp(buf.h[p]);
     }
     let de: Vec<f64> = buf.d_e.iter().map(|d| damp(*d)).collect();
     {
-        let sv = s.as_mut_slice();
+        let sv = buf.s.as_mut_slice();
         for e in 0..n_e {
             let inv = 1.0 / de[e];
             if !inv.is_finite() {
@@ -374,39 +477,25 @@ fn damped_step(
                         continue;
                     }
                     let hb = &buf.hre[pb..pb + db];
-                    for jj in 0..db {
-                        if hb[jj] == 0.0 {
-                            continue;
-                        }
-                        let w = hb[jj] * inv;
-                        let base = (ob + jj) * n_r + oa;
-                        for i in 0..da {
-                            sv[base + i] -= ha[i] * w;
-                        }
-                    }
+                    st.add_block(sv, (oa, da), (ob, db), |i, jj| -ha[i] * hb[jj] * inv);
                 }
             }
         }
     }
     let delta_r: DVector<f64> = match solver {
         Reduced::Dense => {
+            let mut s = DMatrix::<f64>::zeros(n_r, n_r);
             for c in 0..n_r {
-                for r in (c + 1)..n_r {
-                    s[(c, r)] = s[(r, c)];
+                for k in st.col_ptr[c]..st.col_ptr[c + 1] {
+                    let r = st.row_idx[k];
+                    s[(r, c)] = buf.s[k];
+                    s[(c, r)] = buf.s[k];
                 }
             }
             s.cholesky().ok_or(WindowError::Singular)?.solve(&rhs)
         }
         Reduced::Sparse { matrix, symbolic } => {
-            {
-                let (sym, val) = matrix.parts_mut();
-                let (cp, ri) = (sym.col_ptr(), sym.row_idx());
-                for c in 0..n_r {
-                    for k in cp[c]..cp[c + 1] {
-                        val[k] = s[(ri[k], c)];
-                    }
-                }
-            }
+            matrix.val_mut().copy_from_slice(&buf.s);
             let llt = Llt::try_new_with_symbolic(symbolic.clone(), matrix.as_ref(), Side::Lower)
                 .map_err(|_| WindowError::Singular)?;
             let mut x = faer::Mat::<f64>::from_fn(n_r, 1, |r, _| rhs[r]);
@@ -429,12 +518,13 @@ fn damped_step(
     // Predicted decrease of the quadratic model: ½(−gᵀδ + λ δᵀDδ), D the undamped diagonal.
     let mut dd = 0.0;
     for k in 0..n_r {
-        dd += delta[k] * delta[k] * lambda * buf.h[(k, k)].clamp(1e-6, 1e32);
+        dd += delta[k] * delta[k] * lambda * buf.h[st.diag_pos[k]].clamp(1e-6, 1e32);
     }
     for e in 0..n_e {
         dd += delta[n_r + e] * delta[n_r + e] * lambda * buf.d_e[e].clamp(1e-6, 1e32);
     }
-    Ok((delta.clone(), 0.5 * (dd - buf.g.dot(&delta))))
+    let predicted = 0.5 * (dd - buf.g.dot(&delta));
+    Ok((delta, predicted))
 }
 
 /// One damped step of the reduced system at the current estimate (for the tests: equal to the
@@ -444,30 +534,49 @@ pub fn step(graph: &Graph, lambda: f64, linear_solver: LinearSolver) -> Result<(
     let factors: Vec<&dyn Factor> = graph.factors().map(|(_, f)| f).collect();
     let st = Structure::new(graph, &factors)?;
     let mut buf = buffers(&st);
-    let mut reduced = reduced_solver(&st, linear_solver)?;
+    let mut reduced = reduced_solver(&st, linear_solver, &mut SymbolicCache::default())?;
     assemble(graph, &factors, &st, &mut buf)?;
-    let (delta, _) = damped_step(&st, &buf, lambda, &mut reduced)?;
+    let (delta, _) = damped_step(&st, &mut buf, lambda, &mut reduced)?;
     Ok((st.ordering, delta))
 }
 
 fn buffers(st: &Structure) -> Buffers {
     Buffers {
-        h: DMatrix::zeros(st.n_r, st.n_r),
+        h: vec![0.0; st.row_idx.len()],
+        s: vec![0.0; st.row_idx.len()],
         g: DVector::zeros(st.n_r + st.n_e),
         d_e: vec![0.0; st.n_e],
         hre: vec![0.0; st.hre_len],
         residual: vec![0.0; st.max_dim],
         jacobian: vec![0.0; st.max_jac],
-        nonzero: vec![false; st.max_width],
+        local_h: vec![0.0; st.max_width * st.max_width],
+        local_g: vec![0.0; st.max_width],
     }
 }
 
-fn reduced_solver(st: &Structure, linear_solver: LinearSolver) -> Result<Reduced, WindowError> {
+fn reduced_solver(
+    st: &Structure,
+    linear_solver: LinearSolver,
+    cache: &mut SymbolicCache,
+) -> Result<Reduced, WindowError> {
     Ok(match linear_solver {
         LinearSolver::DenseCholesky => Reduced::Dense,
         LinearSolver::SparseCholesky => {
             let matrix = st.pattern()?;
-            let symbolic = SymbolicLlt::try_new(matrix.symbolic(), Side::Lower).map_err(|_| WindowError::Singular)?;
+            let symbolic = match &cache.symbolic {
+                Some(s) if cache.col_ptr == st.col_ptr && cache.row_idx == st.row_idx => {
+                    cache.hits += 1;
+                    s.clone()
+                }
+                _ => {
+                    let s = SymbolicLlt::try_new(matrix.symbolic(), Side::Lower).map_err(|_| WindowError::Singular)?;
+                    cache.col_ptr.clone_from(&st.col_ptr);
+                    cache.row_idx.clone_from(&st.row_idx);
+                    cache.symbolic = Some(s.clone());
+                    cache.misses += 1;
+                    s
+                }
+            };
             Reduced::Sparse { matrix, symbolic }
         }
     })
@@ -482,7 +591,7 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
         Structure::new(graph, &factors)?
     };
     let mut buf = buffers(&st);
-    let mut reduced = reduced_solver(&st, config.linear_solver)?;
+    let mut reduced = reduced_solver(&st, config.linear_solver, &mut graph.symbolic_cache)?;
     let initial_cost = graph.cost()?;
     let mut cost = initial_cost;
     let mut lambda = config.initial_lambda;
@@ -496,8 +605,11 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
             let factors: Vec<&dyn Factor> = graph.factors().map(|(_, f)| f).collect();
             assemble(graph, &factors, &st, &mut buf)?;
             stale = false;
+            if config.gradient_tolerance > 0.0 && buf.g.iter().all(|g| g.abs() <= config.gradient_tolerance) {
+                break;
+            }
         }
-        let (delta, predicted) = match damped_step(&st, &buf, lambda, &mut reduced) {
+        let (delta, predicted) = match damped_step(&st, &mut buf, lambda, &mut reduced) {
             Ok(s) => s,
             Err(WindowError::Singular) if lambda < 1e8 => {
                 lambda = (lambda * 10.0).max(1e-6);

@@ -20,6 +20,31 @@ pub struct Graph {
     /// The current estimate.
     pub values: Values,
     factors: Vec<Option<Box<dyn Factor>>>,
+    /// The last solve's reduced-system pattern and its symbolic Cholesky factorization, reused
+    /// by the next solve when the pattern is the same (a sliding window in steady state).
+    pub(super) symbolic_cache: SymbolicCache,
+}
+
+/// A sparsity pattern (CSC, lower triangle) and its symbolic Cholesky factorization.
+#[derive(Default)]
+pub(super) struct SymbolicCache {
+    pub(super) col_ptr: Vec<usize>,
+    pub(super) row_idx: Vec<usize>,
+    pub(super) symbolic: Option<SymbolicLlt<usize>>,
+    /// Solves that reused it, and that had to factorize anew.
+    pub(super) hits: usize,
+    pub(super) misses: usize,
+}
+
+impl std::fmt::Debug for SymbolicCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SymbolicCache")
+            .field("n", &self.col_ptr.len().saturating_sub(1))
+            .field("nnz", &self.row_idx.len())
+            .field("hits", &self.hits)
+            .field("misses", &self.misses)
+            .finish()
+    }
 }
 
 /// Index of a factor in a [`Graph`].
@@ -114,6 +139,10 @@ pub struct SolverConfig {
     pub absolute_tolerance: f64,
     /// Stop when the step norm falls below this.
     pub step_tolerance: f64,
+    /// Stop, before factorizing, when the largest gradient entry ‖Jᵀr‖∞ (whitened units) is at
+    /// or below this: the estimate is already a stationary point (a sliding window after a new
+    /// keyframe that only an IMU factor joined, at its prediction). 0 turns the check off.
+    pub gradient_tolerance: f64,
     /// The linear solver.
     pub linear_solver: LinearSolver,
     /// Eliminate the scalar variables that no factor shares (the inverse depths λ) in closed
@@ -132,6 +161,7 @@ impl Default for SolverConfig {
             relative_tolerance: 1e-9,
             absolute_tolerance: 1e-12,
             step_tolerance: 1e-10,
+            gradient_tolerance: 0.0,
             linear_solver: LinearSolver::SparseCholesky,
             schur_complement: true,
         }
