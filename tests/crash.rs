@@ -352,6 +352,7 @@ fn a_killed_stage_process_is_reported_by_the_recorder() {
         .iter()
         .filter(|m| m.topic == topics::DIAGNOSTICS)
         .map(|m| String::from_utf8_lossy(&m.data).into_owned())
+        .filter(|d| d.contains("\"event\":\"stage_died\""))
         .collect();
     assert_eq!(diag.len(), 1, "{diag:?}");
     for field in ["\"event\":\"stage_died\"", "\"stage\":\"pose\"", "\"dead_stages\":1", &format!("\"pid\":{pid}")] {
@@ -359,4 +360,64 @@ fn a_killed_stage_process_is_reported_by_the_recorder() {
     }
     assert_eq!(msgs.iter().filter(|m| m.topic == topics::GROUND_TRUTH_POSE).count(), 100);
     assert!(msgs.iter().any(|m| m.topic == topics::POSE), "no poses from the restarted node");
+}
+
+/// `chiro node tsdf` killed with -9 in the middle of a replayed simulated flight and started
+/// again: the recorder (which kept running) reports the death and both starts on
+/// `/chiro/diagnostics`, has every input, and mesh blocks from the first process and from the
+/// restarted one (made from frames after the restart).
+#[test]
+fn a_killed_tsdf_process_restarts_and_its_mesh_continues() {
+    let d = tmp();
+    let (input, out) = (d.path().join("sim.mcap"), d.path().join("rec.mcap"));
+    let sim = chiro()
+        .args(["sim", "--scenario", "apartment", "--duration", "4", "--resolution", "80x60", "-o"])
+        .arg(&input)
+        .output()
+        .unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let first_ns = chiro_runtime::log::read_messages(&input).unwrap().iter().map(|m| m.log_time_ns).min().unwrap();
+    let prefix = format!("chiro-tsdf-restart-{}", std::process::id());
+    let mut rec = Watched::spawn(chiro().args(["-v", "record", "--prefix", &prefix, "-o"]).arg(&out));
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    let mut node = Watched::spawn(chiro().args(["-v", "node", "tsdf", "--prefix", &prefix]));
+    node.wait_line(&["chiro-node-tsdf@", "dead node(s) cleaned"]);
+    std::thread::sleep(Duration::from_millis(500));
+    let t0 = Instant::now();
+    let mut replay = chiro().args(["replay", "--prefix", &prefix]).arg(&input).stdout(Stdio::null()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    node.child.kill().unwrap(); // SIGKILL
+    let pid = node.child.id();
+    node.child.wait().unwrap();
+    rec.wait_line(&["stage tsdf", "died", &format!("process {pid}")]);
+    let mut node = Watched::spawn(chiro().args(["-v", "node", "tsdf", "--prefix", &prefix]));
+    node.wait_line(&["chiro-node-tsdf@", "dead node(s) cleaned"]);
+    let restarted_s = t0.elapsed().as_secs_f64();
+    assert!(replay.wait().unwrap().success());
+    assert!(restarted_s < 3.5, "the restart took until {restarted_s:.1} s of the 4 s replay");
+    sigterm(&node.child);
+    assert!(wait_exit(&mut node.child).success(), "the restarted node did not end cleanly");
+    sigterm(&rec.child);
+    assert!(wait_exit(&mut rec.child).success());
+
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let inputs = chiro_runtime::log::read_messages(&input).unwrap();
+    let count = |m: &[chiro_runtime::log::LogMessage], t: &str| m.iter().filter(|m| m.topic == t).count();
+    assert_eq!(count(&msgs, topics::DEPTH), count(&inputs, topics::DEPTH), "the recorder lost inputs");
+    let mesh: Vec<f64> = msgs
+        .iter()
+        .filter(|m| m.topic == chiro_runtime::tsdf_stage::MESH_TOPIC)
+        .map(|m| (m.log_time_ns - first_ns) as f64 * 1e-9)
+        .collect();
+    assert!(mesh.iter().any(|&t| t < 1.5), "no mesh from the first process: {mesh:?}");
+    assert!(mesh.iter().any(|&t| t > restarted_s), "no mesh after the restart at {restarted_s:.1} s: {mesh:?}");
+    let events: Vec<serde_json::Value> = msgs
+        .iter()
+        .filter(|m| m.topic == topics::DIAGNOSTICS)
+        .filter_map(|m| serde_json::from_slice(&m.data).ok())
+        .filter(|v: &serde_json::Value| v["stage"] == "tsdf")
+        .collect();
+    let died = events.iter().filter(|v| v["event"] == "stage_died" && v["pid"] == pid).count();
+    let started = events.iter().filter(|v| v["event"] == "stage_started").count();
+    assert_eq!((died, started), (1, 2), "{events:?}");
 }

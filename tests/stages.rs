@@ -1,9 +1,14 @@
-//! `chiro run`'s segnet and scene-graph stages on short simulated logs: what `chiro export`
-//! takes out of the output, and byte-identical lock-step output across two runs.
+//! `chiro run`'s segnet, TSDF and scene-graph stages on short simulated logs: what `chiro
+//! export` takes out of the output, byte-identical lock-step output across two runs, the scene
+//! graph's deltas, the TSDF block budget; and the TSDF and HSG stages as their own processes
+//! (`chiro node`) between `chiro replay` and `chiro record`.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use chiro_runtime::import::topics;
 
 fn chiro(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_chiro")).args(args).output().expect("the chiro binary runs")
@@ -45,10 +50,12 @@ fn hsg_stage_publishes_a_scene_graph_with_a_story() {
     let log = sim_log(tmp.path(), "apartment");
     // The simulator's true labels are fused as semantics (floors give stories); a 1 s flight
     // sees little floor, so the floor area a story needs is lowered.
+    // The merged integrator: with the projective one (the default) this 1 s flight's map has
+    // too little floor for a story (0 stories at allocation stride 4 and 1 alike).
     let (out, _) = run_twice(
         tmp.path(),
         &log,
-        "[runtime]\nlabels_source = \"/camera/labels/image_raw\"\n\
+        "[runtime]\nlabels_source = \"/camera/labels/image_raw\"\n[tsdf]\nintegrator = \"merged\"\n\
          [hsg]\nenabled = true\nperiod_s = 0.5\n[hsg.builder]\nmin_floor_area_m2 = 0.2\nmin_slab_floor_area_m2 = 0.05\n",
     );
     let json = tmp.path().join("graph.json");
@@ -56,6 +63,14 @@ fn hsg_stage_publishes_a_scene_graph_with_a_story() {
     // Every 0.5 s of the 1 s log plus the final one.
     assert!(text.contains("of 3 scene graphs"), "{text}");
     let (graph, _) = chiro_hsg::io::read_file(&json, Some(chiro_hsg::io::Format::Chiro)).unwrap();
+    // The deltas, applied in order from an empty graph, give the same final graph.
+    let (from_deltas, n) = chiro_runtime::tsdf_stage::graph_from_deltas(&out).unwrap();
+    assert_eq!(n, 3, "one delta per scene graph");
+    assert_eq!(
+        chiro_hsg::io::to_string(&from_deltas, chiro_hsg::io::Format::Chiro).unwrap(),
+        std::fs::read_to_string(&json).unwrap(),
+        "the deltas do not give the exported graph"
+    );
     let stories = graph.layer_vertices(chiro_hsg::LayerId::STORIES).count();
     let rooms = graph.layer_vertices(chiro_hsg::LayerId::ROOMS).count();
     assert!(stories >= 1, "no story in the scene graph ({rooms} rooms)");
@@ -107,4 +122,159 @@ fn segnet_stage_publishes_label_images() {
     let e = chiro(&["run", s(&log), "-o", s(&tmp.path().join("c.mcap")), "-c", s(&bad)]);
     assert_eq!(e.status.code(), Some(1), "{}", String::from_utf8_lossy(&e.stderr));
     assert!(String::from_utf8_lossy(&e.stderr).contains("segnet"));
+}
+
+/// The last `/chiro/diagnostics` entry of `stage` in `out`: its JSON.
+fn final_stage_diagnostics(out: &Path, stage: &str) -> serde_json::Value {
+    let msgs = chiro_runtime::log::read_messages(out).unwrap();
+    msgs.iter()
+        .filter(|m| m.topic == topics::DIAGNOSTICS)
+        .filter_map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).ok())
+        .flat_map(|v| v["stages"].as_array().cloned().unwrap_or_default())
+        .rfind(|st| st["stage"] == stage)
+        .unwrap_or_else(|| panic!("no diagnostics of stage {stage} in {}", out.display()))
+}
+
+/// `[tsdf] max_blocks` bounds the map: blocks beyond the budget are dropped (farthest first)
+/// and counted in the stage's diagnostics; the default is the projective integrator, `merged`
+/// picks the paper's.
+#[test]
+fn tsdf_block_budget_is_kept_and_counted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = sim_log(tmp.path(), "apartment");
+    let free = tmp.path().join("free.mcap");
+    ok(&["run", s(&log), "-o", s(&free), "--pace", "lockstep"]);
+    let c = final_stage_diagnostics(&free, "tsdf")["counters"].clone();
+    let peak = c["peak_blocks"].as_u64().unwrap();
+    assert_eq!(c["frames_integrated"], 11, "{c}");
+    assert_eq!((c["dropped_over_budget"].as_u64(), c["blocks"].as_u64()), (Some(0), Some(peak)), "{c}");
+    let budget = peak / 2;
+    let (bounded, _) = run_twice(tmp.path(), &log, &format!("[tsdf]\nmax_blocks = {budget}\n"));
+    let c = final_stage_diagnostics(&bounded, "tsdf")["counters"].clone();
+    assert!(c["blocks"].as_u64().unwrap() <= budget, "{c}");
+    assert!(c["dropped_over_budget"].as_u64().unwrap() > 0, "{c}");
+    assert_eq!(c["dropped_beyond_radius"], 0, "{c}");
+    let radius = tmp.path().join("radius.toml");
+    std::fs::write(&radius, "[tsdf]\nkeep_radius_m = 1.0\nintegrator = \"merged\"\n").unwrap();
+    let r = tmp.path().join("r.mcap");
+    ok(&["run", s(&log), "-o", s(&r), "-c", s(&radius), "--pace", "lockstep"]);
+    let c = final_stage_diagnostics(&r, "tsdf")["counters"].clone();
+    assert!(c["dropped_beyond_radius"].as_u64().unwrap() > 0, "{c}");
+    let printed = ok(&["run", "--print-config", "-c", s(&radius)]);
+    assert!(printed.contains("integrator = \"merged\"") && printed.contains("keep_radius_m = 1.0"), "{printed}");
+}
+
+/// A child whose stderr lines arrive on a channel as they are written.
+struct Watched {
+    child: Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl Watched {
+    fn spawn(args: &[&str]) -> Self {
+        use std::io::BufRead;
+        let mut child = Command::new(env!("CARGO_BIN_EXE_chiro"))
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        Watched { child, lines, seen: Vec::new() }
+    }
+
+    /// Waits (at most 120 s) for a stderr line with every one of `words`.
+    fn wait_line(&mut self, words: &[&str]) {
+        let t0 = Instant::now();
+        loop {
+            if self.seen.iter().any(|l| words.iter().all(|w| l.contains(w))) {
+                return;
+            }
+            let left = Duration::from_secs(120).checked_sub(t0.elapsed());
+            match left.map(|d| self.lines.recv_timeout(d)) {
+                Some(Ok(l)) => self.seen.push(l),
+                _ => panic!("no stderr line with {words:?}; seen:\n{}", self.seen.join("\n")),
+            }
+        }
+    }
+
+    /// SIGTERM, then the exit status (at most 120 s) and stdout.
+    fn terminate(mut self) -> String {
+        let st = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status().unwrap();
+        assert!(st.success());
+        let t0 = Instant::now();
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                let mut out = String::new();
+                std::io::Read::read_to_string(&mut self.child.stdout.take().unwrap(), &mut out).unwrap();
+                assert!(st.success(), "exit {st}: {out}\n{}", self.seen.join("\n"));
+                return out;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(120), "no exit after SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// `chiro replay` + `chiro node tsdf` + `chiro node hsg` + `chiro record` as four processes on
+/// the same iceoryx2 services (`--prefix`): the recording has the inputs, the TSDF stage's mesh,
+/// the HSG stage's graphs and deltas (which give the last graph) and both stages' diagnostics
+/// (processed, dropped, latency, counters).
+#[test]
+fn tsdf_and_hsg_stages_run_as_their_own_processes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = sim_log(tmp.path(), "apartment");
+    let cfg = tmp.path().join("nodes.toml");
+    std::fs::write(
+        &cfg,
+        "[runtime]\nlabels_source = \"/camera/labels/image_raw\"\ndiagnostics_period_s = 0.5\n\
+         [hsg]\nperiod_s = 0.5\n[hsg.builder]\nmin_floor_area_m2 = 0.2\nmin_slab_floor_area_m2 = 0.05\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("rec.mcap");
+    let prefix = format!("chiro-nodes-{}", std::process::id());
+    let common = ["--prefix", &prefix, "-c", s(&cfg)];
+    let mut rec = Watched::spawn(&[&["-v", "record", "-o", s(&out)][..], &common].concat());
+    let mut tsdf = Watched::spawn(&[&["-v", "node", "tsdf"][..], &common].concat());
+    let mut hsg = Watched::spawn(&[&["-v", "node", "hsg"][..], &common].concat());
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    tsdf.wait_line(&["chiro-node-tsdf@", "dead node(s) cleaned"]);
+    hsg.wait_line(&["chiro-node-hsg@", "dead node(s) cleaned"]);
+    // Let the subscribers connect before the source publishes.
+    std::thread::sleep(Duration::from_millis(800));
+    ok(&[&["replay", s(&log)][..], &common].concat());
+    let tsdf_summary = tsdf.terminate();
+    let hsg_summary = hsg.terminate();
+    rec.terminate();
+    assert!(tsdf_summary.contains("stage tsdf:"), "{tsdf_summary}");
+    assert!(hsg_summary.contains("stage hsg:"), "{hsg_summary}");
+
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let count = |t: &str| msgs.iter().filter(|m| m.topic == t).count();
+    let depth: Vec<u64> = msgs.iter().filter(|m| m.topic == topics::DEPTH).map(|m| m.log_time_ns).collect();
+    assert_eq!(depth.len(), 11, "the recorder lost inputs: {depth:?}");
+    assert!(count(chiro_runtime::tsdf_stage::MESH_TOPIC) > 0, "no mesh from the tsdf process");
+    assert!(count(topics::HSG) >= 1 && count(topics::HSG) == count(topics::HSG_DELTA));
+    let t = final_stage_diagnostics(&out, "tsdf");
+    let h = final_stage_diagnostics(&out, "hsg");
+    for d in [&t, &h] {
+        assert!(d["processed"].as_u64().unwrap() > 0 && d["mean_latency_us"].as_f64().is_some(), "{d}");
+        assert!(d["dropped"].as_u64().is_some(), "{d}");
+        assert!(d["counters"]["frames_integrated"].as_u64().unwrap() > 0, "{d}");
+    }
+    assert!(h["counters"]["graphs_published"].as_u64().unwrap() >= 1, "{h}");
+    // The mesh channel is only the tsdf process's.
+    assert_eq!(t["counters"]["graphs_published"], 0, "{t}");
+    let (from_deltas, n) = chiro_runtime::tsdf_stage::graph_from_deltas(&out).unwrap();
+    assert_eq!(n, count(topics::HSG));
+    let last: chiro_runtime::wire::StringMsg =
+        chiro_runtime::wire::decode(&msgs.iter().rev().find(|m| m.topic == topics::HSG).unwrap().data).unwrap();
+    assert_eq!(chiro_hsg::io::to_string(&from_deltas, chiro_hsg::io::Format::Chiro).unwrap(), last.data);
 }

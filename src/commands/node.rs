@@ -42,32 +42,43 @@ pub struct NodeArgs {
 
 pub fn run(args: NodeArgs) -> anyhow::Result<()> {
     use anyhow::Context;
+    use chiro_runtime::stages::StageName;
     let cfg = match &args.config {
         Some(path) => chiro_runtime::config::Config::load(path)?,
         None => chiro_runtime::config::Config::default(),
     };
     let stop = std::sync::atomic::AtomicBool::new(false);
     let e = |e: Box<dyn std::error::Error + Send + Sync>| anyhow::anyhow!(e);
-    match args.stage {
+    let name = match args.stage {
         Stage::Source => {
             let log = args.log.context("the source stage needs --log LOG.mcap")?;
-            let n = chiro_runtime::ipc::replay(&log, &args.prefix, true, 0.0, false, &cfg.runtime.topics, &stop)
-                .map_err(e)?;
+            let opts = chiro_runtime::ipc::ReplayOptions {
+                realtime: true,
+                seek_s: 0.0,
+                looping: false,
+                runtime: &cfg.runtime,
+            };
+            let n = chiro_runtime::ipc::replay(&log, &args.prefix, &opts, &stop).map_err(e)?;
             println!("published {n} messages");
+            return Ok(());
         }
         Stage::Recorder => {
             let out = args.output.context("the recorder stage needs -o OUT.mcap")?;
-            let report = chiro_runtime::ipc::record(&out, &args.prefix, cfg.runtime.chunk_bytes, &stop).map_err(e)?;
+            let services = chiro_runtime::ipc::service_topics(&cfg.runtime);
+            let report =
+                chiro_runtime::ipc::record(&out, &args.prefix, cfg.runtime.chunk_bytes, &services, &stop).map_err(e)?;
             super::record::print_summary(&report, &out);
+            return Ok(());
         }
-        Stage::Pose => {
-            let stage = Box::new(chiro_runtime::pipeline::PoseStage::new(&cfg.runtime.pose_source));
-            let st = chiro_runtime::ipc::run_node(stage, &args.prefix, &stop).map_err(e)?;
-            println!("stage {}: {} processed, {} emitted", st.stage, st.processed, st.emitted);
-        }
-        Stage::Estimator | Stage::Segnet | Stage::Tsdf | Stage::Hsg => {
-            return Err(super::not_built("node", "this stage as a pipeline stage, issue 8"));
-        }
-    }
+        Stage::Pose => StageName::Pose,
+        Stage::Estimator => StageName::Estimator,
+        Stage::Segnet => StageName::Segnet,
+        Stage::Tsdf => StageName::Tsdf,
+        Stage::Hsg => StageName::Hsg,
+    };
+    let stage = chiro_runtime::stages::node_stage(&cfg, name).map_err(|e| anyhow::anyhow!(e))?;
+    let st = chiro_runtime::ipc::run_node(stage, &args.prefix, &cfg.runtime, &stop).map_err(e)?;
+    let failed = if st.failed > 0 { format!(", {} failed", st.failed) } else { String::new() };
+    println!("stage {}: {} processed, {} dropped, {} emitted{failed}", st.stage, st.processed, st.dropped, st.emitted);
     Ok(())
 }

@@ -14,11 +14,20 @@ pub struct RecordArgs {
     /// Service name prefix.
     #[arg(long, default_value = "chiro")]
     pub prefix: String,
+    /// Configuration file (TOML): `[runtime]` `labels_source`, `label_map_source` and
+    /// `pose_source` add their channels to the recorded ones.
+    #[arg(short, long)]
+    pub config: Option<PathBuf>,
 }
 
 pub fn run(args: RecordArgs) -> anyhow::Result<()> {
+    let cfg = match &args.config {
+        Some(path) => chiro_runtime::config::Config::load(path)?,
+        None => chiro_runtime::config::Config::default(),
+    };
     let stop = std::sync::atomic::AtomicBool::new(false);
-    let report = chiro_runtime::ipc::record(&args.output, &args.prefix, args.chunk_bytes, &stop)
+    let services = chiro_runtime::ipc::service_topics(&cfg.runtime);
+    let report = chiro_runtime::ipc::record(&args.output, &args.prefix, args.chunk_bytes, &services, &stop)
         .map_err(|e| anyhow::anyhow!(e))?;
     print_summary(&report, &args.output);
     Ok(())

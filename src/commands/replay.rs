@@ -32,16 +32,13 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     };
     let stop = std::sync::atomic::AtomicBool::new(false);
     let realtime = args.pace == Pace::Realtime;
-    let n = chiro_runtime::ipc::replay(
-        &args.log,
-        &args.prefix,
+    let opts = chiro_runtime::ipc::ReplayOptions {
         realtime,
-        args.seek_s,
-        args.looping,
-        &cfg.runtime.topics,
-        &stop,
-    )
-    .map_err(|e| anyhow::anyhow!(e))?;
+        seek_s: args.seek_s,
+        looping: args.looping,
+        runtime: &cfg.runtime,
+    };
+    let n = chiro_runtime::ipc::replay(&args.log, &args.prefix, &opts, &stop).map_err(|e| anyhow::anyhow!(e))?;
     println!("published {n} messages");
     Ok(())
 }

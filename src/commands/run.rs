@@ -40,7 +40,7 @@ pub struct RunArgs {
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use chiro_runtime::config::Config;
-    use chiro_runtime::pipeline::{self, PoseStage, Stage};
+    use chiro_runtime::pipeline;
     let cfg = match &args.config {
         Some(path) => Config::load(path)?,
         None => Config::default(),
@@ -56,50 +56,31 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         Pace::Fast => pipeline::Pace::Fast,
         Pace::Lockstep => pipeline::Pace::Lockstep,
     };
-    let estimator_runs = cfg.estimator.runs();
-    anyhow::ensure!(
-        estimator_runs || cfg.runtime.pose_source != "estimator",
-        "runtime.pose_source = \"estimator\" needs the estimator stage ([estimator] enabled = true, mode not off)"
-    );
-    let mut tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(cfg.tsdf.clone(), cfg.runtime.pose_topic())
-        .and_then(|t| t.with_hsg(&cfg.hsg))
-        .map_err(|e| anyhow::anyhow!("tsdf stage: {e}"))?;
-    if !cfg.runtime.labels_source.is_empty() {
-        tsdf = tsdf.with_labels(&cfg.runtime.labels_source, &cfg.runtime.label_map_source);
-    } else if cfg.segnet.enabled {
-        use chiro_runtime::import::topics;
-        tsdf = tsdf.with_labels(topics::LABELS, topics::LABEL_MAP);
-    }
-    // With the estimator, `/chiro/pose` and `/tf` are its estimates (and the mapping stages
-    // may take its camera poses); without it, the pose stage republishes the pose source.
-    let mut stages: Vec<Box<dyn Stage>> = Vec::new();
-    if estimator_runs {
-        let estimator = chiro_runtime::estimator_stage::EstimatorStage::new(&cfg.estimator)
-            .map_err(|e| anyhow::anyhow!("estimator stage ([estimator] enabled): {e}"))?;
-        stages.push(Box::new(estimator));
-    } else {
-        stages.push(Box::new(PoseStage::new(cfg.runtime.pose_topic())));
-    }
-    if cfg.segnet.enabled {
-        let segnet = chiro_runtime::segnet_stage::SegnetStage::new(&cfg.segnet)
-            .map_err(|e| anyhow::anyhow!("segnet stage ([segnet] enabled): {e}"))?;
-        stages.push(Box::new(segnet));
-    }
-    stages.push(Box::new(tsdf));
+    let stages = chiro_runtime::stages::run_stages(&cfg).map_err(|e| anyhow::anyhow!(e))?;
     anyhow::ensure!(args.seek.is_finite() && args.seek >= 0.0, "--seek must be a finite number of seconds >= 0");
     // Ctrl-C / SIGTERM stop the input; what is in flight is processed and the log finished.
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    chiro_runtime::ipc::stop_on_termination(stop.clone()).map_err(|e| anyhow::anyhow!(e))?;
+    let _signals = chiro_runtime::ipc::stop_on_termination(stop.clone()).map_err(|e| anyhow::anyhow!(e))?;
     let opts = pipeline::RunOptions { pace, seek_s: args.seek, loops: args.loops, stop: Some(&stop) };
+    let t_start = std::time::Instant::now();
     let report = pipeline::run_with(&log, &output, stages, &opts, &cfg.runtime)?;
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
         println!("stopped by a signal; the output is finished");
     }
-    println!("{} input messages -> {}", report.input_messages, output.display());
+    println!(
+        "{} input messages -> {} in {:.2} s",
+        report.input_messages,
+        output.display(),
+        t_start.elapsed().as_secs_f64()
+    );
     for s in &report.stages {
         let failed = if s.failed > 0 { format!(", {} failed", s.failed) } else { String::new() };
+        let latency = match (s.mean_latency_us, s.max_latency_us) {
+            (Some(mean), Some(max)) => format!(", latency mean {mean:.0} us, max {max:.0} us"),
+            _ => String::new(),
+        };
         println!(
-            "  stage {}: {} processed, {} dropped, {} emitted{failed}",
+            "  stage {}: {} processed, {} dropped, {} emitted{failed}{latency}",
             s.stage, s.processed, s.dropped, s.emitted
         );
     }

@@ -2,12 +2,10 @@
 
 use std::path::Path;
 
-use chiro_tsdf::TsdfConfig;
-
 use crate::estimator_stage::EstimatorStageConfig;
 use crate::pipeline::RuntimeConfig;
 use crate::segnet_stage::SegnetStageConfig;
-use crate::tsdf_stage::HsgStageConfig;
+use crate::tsdf_stage::{HsgStageConfig, TsdfStageConfig};
 
 /// Why a configuration is unusable.
 #[derive(Debug, thiserror::Error)]
@@ -46,8 +44,9 @@ pub struct Config {
     pub runtime: RuntimeConfig,
     /// The estimator stage (chiro-estimator's sliding window on IMU + raw GNSS; off by default).
     pub estimator: EstimatorStageConfig,
-    /// chiro-tsdf.
-    pub tsdf: TsdfConfig,
+    /// The TSDF stage: chiro-tsdf's parameters plus the integrator and the memory bound
+    /// (`integrator`, `allocation_stride`, `max_blocks`, `keep_radius_m`).
+    pub tsdf: TsdfStageConfig,
     /// The segnet stage (chiro-segnet; off by default).
     pub segnet: SegnetStageConfig,
     /// The scene-graph stage (chiro-hsg over the TSDF stage's map; off by default).
@@ -60,9 +59,7 @@ impl Config {
         let cfg: Config =
             toml::from_str(text).map_err(|error| ConfigError::Parse { source_name: source_name.to_owned(), error })?;
         cfg.runtime.validate().map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
-        cfg.tsdf
-            .validate()
-            .map_err(|e| ConfigError::Invalid { source_name: source_name.to_owned(), error: e.to_string() })?;
+        cfg.tsdf.validate().map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
         cfg.estimator
             .validate()
             .map_err(|error| ConfigError::Invalid { source_name: source_name.to_owned(), error })?;
@@ -116,6 +113,34 @@ mod tests {
         assert!(e.contains("min_floor_area"), "{e}");
         let cfg = Config::from_toml_str("[segnet]\nenabled = true\n[hsg]\nenabled = true\n", "t").unwrap();
         assert!(cfg.segnet.enabled && cfg.hsg.enabled && !Config::default().segnet.enabled);
+    }
+
+    #[test]
+    fn tsdf_table_takes_the_integrator_and_the_memory_bound() {
+        use crate::tsdf_stage::IntegratorKind;
+        let d = Config::default();
+        assert_eq!((d.tsdf.integrator, d.tsdf.max_blocks, d.tsdf.keep_radius_m), (IntegratorKind::Projective, 0, 0.0));
+        let text = d.to_toml_string();
+        for key in ["integrator = \"projective\"", "max_blocks = 0", "keep_radius_m = 0.0", "voxel_size_m"] {
+            assert!(text.contains(key), "{key} in {text}");
+        }
+        let cfg = Config::from_toml_str(
+            "[tsdf]\nintegrator = \"merged\"\nmax_blocks = 500\nkeep_radius_m = 4.5\nvoxel_size_m = 0.1\ntruncation_m = 0.3\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            (cfg.tsdf.integrator, cfg.tsdf.max_blocks, cfg.tsdf.keep_radius_m, cfg.tsdf.map.voxel_size_m),
+            (IntegratorKind::Merged, 500, 4.5, 0.1)
+        );
+        assert!(cfg.tsdf.bounded() && !d.tsdf.bounded());
+        assert_eq!(Config::from_toml_str(&cfg.to_toml_string(), "again").unwrap(), cfg);
+        let e = Config::from_toml_str("[tsdf]\nintegrator = \"fast\"\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("fast"), "{e}");
+        let e = Config::from_toml_str("[tsdf]\nkeep_radius_m = -1.0\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("tsdf.keep_radius_m"), "{e}");
+        let e = Config::from_toml_str("[tsdf]\nmax_block = 3\n", "my.toml").unwrap_err().to_string();
+        assert!(e.contains("max_block"), "{e}");
     }
 
     #[test]

@@ -396,8 +396,8 @@ fn json_schema_envelope(topic: &str, name: &str, schema: &str, log_time_ns: u64,
     }
 }
 
-const STATUS_SCHEMA: &str = r#"{"type":"object","title":"chiro.EstimatorStatus","properties":{"stamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"status":{"type":"string","enum":["initializing","ok","degraded"]},"reason":{"type":"string"},"mode":{"type":"string"},"estimates":{"type":"integer"},"skips":{"type":"object","properties":{"imu":{"type":"integer"},"gnss":{"type":"integer"},"nav":{"type":"integer"},"camera":{"type":"integer"},"depth_missing":{"type":"integer"}}},"ephemerides":{"type":"integer"},"images_seen":{"type":"integer"}}}"#;
-const STATE_SCHEMA: &str = r#"{"type":"object","title":"chiro.EstimatorState","properties":{"stamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"status":{"type":"string"},"reason":{"type":"string"},"position_m":{"type":"array","items":{"type":"number"}},"orientation_xyzw":{"type":"array","items":{"type":"number"}},"velocity_mps":{"type":"array","items":{"type":"number"}},"accel_bias_mps2":{"type":"array","items":{"type":"number"}},"gyro_bias_radps":{"type":"array","items":{"type":"number"}},"position_covariance_m2":{"type":["array","null"],"items":{"type":"number"}},"orientation_covariance_rad2":{"type":["array","null"],"items":{"type":"number"}},"gnss_measurements":{"type":"integer"}}}"#;
+pub(crate) const STATUS_SCHEMA: &str = r#"{"type":"object","title":"chiro.EstimatorStatus","properties":{"stamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"status":{"type":"string","enum":["initializing","ok","degraded"]},"reason":{"type":"string"},"mode":{"type":"string"},"estimates":{"type":"integer"},"skips":{"type":"object","properties":{"imu":{"type":"integer"},"gnss":{"type":"integer"},"nav":{"type":"integer"},"camera":{"type":"integer"},"depth_missing":{"type":"integer"}}},"ephemerides":{"type":"integer"},"images_seen":{"type":"integer"}}}"#;
+pub(crate) const STATE_SCHEMA: &str = r#"{"type":"object","title":"chiro.EstimatorState","properties":{"stamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"status":{"type":"string"},"reason":{"type":"string"},"position_m":{"type":"array","items":{"type":"number"}},"orientation_xyzw":{"type":"array","items":{"type":"number"}},"velocity_mps":{"type":"array","items":{"type":"number"}},"accel_bias_mps2":{"type":"array","items":{"type":"number"}},"gyro_bias_radps":{"type":"array","items":{"type":"number"}},"position_covariance_m2":{"type":["array","null"],"items":{"type":"number"}},"orientation_covariance_rad2":{"type":["array","null"],"items":{"type":"number"}},"gnss_measurements":{"type":"integer"}}}"#;
 
 fn stamp_json(h: &Header) -> serde_json::Value {
     serde_json::json!({ "sec": h.sec, "nsec": h.nanosec })
@@ -878,6 +878,11 @@ impl Stage for EstimatorStage {
     }
     fn outputs(&self) -> &[&'static str] {
         &[CAMERA_POSE]
+    }
+    /// IMU, GNSS, navigation data and the static transforms are never dropped by the stage's
+    /// queue in `fast` pacing (images are, oldest first): the window needs every IMU sample.
+    fn lossless(&self, topic: &str) -> bool {
+        [topics::IMU, GNSS_RAW, topics::UBX, topics::RINEX_NAV, TF_STATIC, topics::COLOR_INFO].contains(&topic)
     }
     fn failed(&self) -> u64 {
         self.skips.imu + self.skips.gnss + self.skips.nav + self.skips.camera + self.skips.depth_missing

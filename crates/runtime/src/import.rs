@@ -53,6 +53,10 @@ pub mod topics {
     /// The scene graph as chiro HSG JSON in a `std_msgs/String`, one whole graph per message
     /// (`chiro export hsg` also reads the JSON as a schema-less `json` channel).
     pub const HSG: &str = "/chiro/hsg";
+    /// The scene graph's change set since the previous graph (JSON, `chiro-hsg-delta`, see
+    /// [`crate::tsdf_stage::HsgDelta`]): applied in order from an empty graph they give the
+    /// last [`HSG`] graph.
+    pub const HSG_DELTA: &str = "/chiro/hsg/delta";
     /// `std_msgs/String`: the label map (chiro-types JSON) of the [`LABELS`] class ids, written
     /// once before the first label image.
     pub const LABEL_MAP: &str = "/chiro/label_map";

@@ -280,6 +280,30 @@ impl ChiroNode {
         dead
     }
 
+    /// The live nodes of this node's scope other than itself: (node name, process id).
+    pub fn alive_nodes(&self) -> Vec<(String, i64)> {
+        use iceoryx2::node::NodeView;
+        let mut alive = Vec::new();
+        let me = *self.node.id();
+        let listed = Node::<ipc::Service>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = state
+                && *view.id() != me
+                && let Some(details) = view.details().clone()
+            {
+                let name = details.name().as_str().to_owned();
+                if scope_of(&name) == self.scope {
+                    alive.push((name, i64::from(details.process_id().value())));
+                }
+            }
+            CallbackProgression::Continue
+        });
+        if let Err(e) = listed {
+            tracing::debug!("iceoryx2 node list: {e:?}");
+        }
+        alive.sort();
+        alive
+    }
+
     /// Sleeps `cycle`; `false` once Ctrl-C or SIGTERM arrived.
     pub fn wait(&self, cycle: Duration) -> bool {
         self.node.wait(cycle).is_ok()
@@ -298,7 +322,7 @@ impl ChiroNode {
             .service_builder(&service_name)
             .publish_subscribe::<[u8]>()
             .user_header::<FrameHeader>()
-            .max_publishers(1)
+            .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(sizing.max_subscribers)
             .subscriber_max_buffer_size(sizing.subscriber_buffer)
             .history_size(0)
@@ -328,10 +352,21 @@ impl ChiroNode {
 
     /// A subscriber of frame service `name`.
     pub fn subscriber(&self, name: &str, sizing: ServiceSizing) -> Result<FrameSubscriber, IpcError> {
+        self.subscriber_with_buffer(name, sizing, sizing.subscriber_buffer)
+    }
+
+    /// A subscriber of frame service `name` that holds at most `buffer` samples unread (at
+    /// most the service's `subscriber_buffer`; the oldest is overwritten beyond it).
+    pub fn subscriber_with_buffer(
+        &self,
+        name: &str,
+        sizing: ServiceSizing,
+        buffer: usize,
+    ) -> Result<FrameSubscriber, IpcError> {
         let service = self.service(name, sizing)?;
         let subscriber = service
             .subscriber_builder()
-            .buffer_size(sizing.subscriber_buffer)
+            .buffer_size(buffer.clamp(1, sizing.subscriber_buffer.max(1)))
             .create()
             .map_err(|e| setup("subscriber", name, e))?;
         Ok(FrameSubscriber { name: name.to_owned(), subscriber })
@@ -434,26 +469,118 @@ impl FrameSubscriber {
     }
 }
 
-/// The log topics that travel over iceoryx2, with their ROS 2 types and initial sample size.
-pub const SERVICE_TOPICS: &[(&str, &str, &str, usize)] = {
+/// A channel that travels over iceoryx2 between stage processes: its topic, the message
+/// encoding and schema it has in a log (the same as `chiro run` writes), and the initial
+/// sample size of its service.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceTopic {
+    /// The log topic (the service is named `PREFIX` + topic).
+    pub topic: String,
+    /// The message encoding (`cdr`, `json`, `ubx`, `rinex`).
+    pub encoding: &'static str,
+    /// Schema name, encoding and text, if the channel has one.
+    pub schema: Option<(&'static str, &'static str, &'static str)>,
+    /// Initial slice length of a sample, bytes (grows by powers of two past it).
+    pub initial_bytes: usize,
+}
+
+impl ServiceTopic {
+    fn ros<M: crate::wire::RosMessage<'static>>(topic: &str, initial_bytes: usize) -> Self {
+        ServiceTopic {
+            topic: topic.to_owned(),
+            encoding: crate::wire::CDR_ENCODING,
+            schema: Some((M::TYPE_NAME, crate::wire::ROS2MSG_SCHEMA_ENCODING, M::SCHEMA)),
+            initial_bytes,
+        }
+    }
+
+    fn raw(
+        topic: &str,
+        encoding: &'static str,
+        schema: Option<(&'static str, &'static str, &'static str)>,
+        initial_bytes: usize,
+    ) -> Self {
+        ServiceTopic { topic: topic.to_owned(), encoding, schema, initial_bytes }
+    }
+
+    /// The [`Envelope`](crate::pipeline::Envelope) of a message of this channel.
+    pub fn envelope(&self, log_time_ns: u64, data: &[u8]) -> crate::pipeline::Envelope {
+        crate::pipeline::Envelope {
+            topic: self.topic.as_str().into(),
+            message_encoding: self.encoding.into(),
+            schema: self
+                .schema
+                .map(|(n, e, t)| std::sync::Arc::new((n.to_owned(), e.to_owned(), t.as_bytes().to_vec()))),
+            log_time_ns,
+            data: data.into(),
+        }
+    }
+}
+
+/// The simulator's class-id images (`chiro sim`), a labels source the TSDF stage can fuse.
+pub const SIM_LABELS: &str = "/camera/labels/image_raw";
+
+/// Every channel that travels over iceoryx2 in the pipeline `cfg` configures: the inputs
+/// chiro's stages read (camera, depth, IMU, GNSS, poses, the simulator's labels and the
+/// configured `labels_source` / `label_map_source`) and every stage output (poses, `/tf`,
+/// the estimator's outputs, labels, mesh, scene graph and its deltas, diagnostics).
+pub fn service_topics(cfg: &crate::pipeline::RuntimeConfig) -> Vec<ServiceTopic> {
+    use crate::estimator_stage as est;
     use crate::import::topics as t;
     use crate::wire::{
-        CameraInfoMsg as C, ImageMsg as I, ImuMsg as U, NavSatFixMsg as N, PoseStampedMsg as P, RosMessage,
-        TfMessage as F,
+        CameraInfoMsg as C, GnssEpochMsg as G, ImageMsg as I, ImuMsg as U, NavSatFixMsg as N, PoseStampedMsg as P,
+        StringMsg as S, TfMessage as F,
     };
     const IMG: usize = 1 << 20;
     const SMALL: usize = 4 << 10;
-    &[
-        (t::COLOR, <I<'static> as RosMessage<'static>>::TYPE_NAME, <I<'static> as RosMessage<'static>>::SCHEMA, IMG),
-        (t::DEPTH, <I<'static> as RosMessage<'static>>::TYPE_NAME, <I<'static> as RosMessage<'static>>::SCHEMA, IMG),
-        (t::COLOR_INFO, <C as RosMessage<'static>>::TYPE_NAME, <C as RosMessage<'static>>::SCHEMA, SMALL),
-        (t::IMU, <U as RosMessage<'static>>::TYPE_NAME, <U as RosMessage<'static>>::SCHEMA, SMALL),
-        (t::FIX, <N as RosMessage<'static>>::TYPE_NAME, <N as RosMessage<'static>>::SCHEMA, SMALL),
-        (t::GROUND_TRUTH_POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
-        (t::POSE, <P as RosMessage<'static>>::TYPE_NAME, <P as RosMessage<'static>>::SCHEMA, SMALL),
-        (t::TF, <F as RosMessage<'static>>::TYPE_NAME, <F as RosMessage<'static>>::SCHEMA, SMALL),
-    ]
-};
+    const MID: usize = 64 << 10;
+    let mut v = vec![
+        ServiceTopic::ros::<I<'static>>(t::COLOR, IMG),
+        ServiceTopic::ros::<I<'static>>(t::DEPTH, IMG),
+        ServiceTopic::ros::<C>(t::COLOR_INFO, SMALL),
+        ServiceTopic::ros::<U>(t::IMU, SMALL),
+        ServiceTopic::ros::<N>(t::FIX, SMALL),
+        ServiceTopic::ros::<P>(t::GROUND_TRUTH_POSE, SMALL),
+        ServiceTopic::ros::<P>(t::POSE, SMALL),
+        ServiceTopic::ros::<F>(t::TF, SMALL),
+        ServiceTopic::ros::<F>(est::TF_STATIC, SMALL),
+        ServiceTopic::ros::<G>(est::GNSS_RAW, SMALL),
+        ServiceTopic::raw(t::UBX, crate::import::UBX_ENCODING, None, MID),
+        ServiceTopic::raw(t::RINEX_NAV, crate::import::RINEX_ENCODING, None, MID),
+        ServiceTopic::ros::<I<'static>>(SIM_LABELS, IMG),
+        ServiceTopic::ros::<P>(est::CAMERA_POSE, SMALL),
+        ServiceTopic::ros::<N>(est::FIX, SMALL),
+        ServiceTopic::ros::<N>(t::ENU_ORIGIN, SMALL),
+        ServiceTopic::raw(est::STATE, "json", Some(("chiro.EstimatorState", "jsonschema", est::STATE_SCHEMA)), SMALL),
+        ServiceTopic::raw(
+            est::STATUS,
+            "json",
+            Some(("chiro.EstimatorStatus", "jsonschema", est::STATUS_SCHEMA)),
+            SMALL,
+        ),
+        ServiceTopic::ros::<I<'static>>(t::LABELS, IMG),
+        ServiceTopic::ros::<S>(t::LABEL_MAP, SMALL),
+        ServiceTopic::raw(
+            crate::tsdf_stage::MESH_TOPIC,
+            "json",
+            Some((crate::tsdf_stage::SCENE_UPDATE_SCHEMA, "jsonschema", crate::tsdf_stage::SCENE_UPDATE_SCHEMA_TEXT)),
+            IMG,
+        ),
+        ServiceTopic::ros::<S>(t::HSG, IMG),
+        ServiceTopic::raw(t::HSG_DELTA, "json", None, MID),
+        ServiceTopic::raw(t::DIAGNOSTICS, "json", None, SMALL),
+    ];
+    if !cfg.label_map_source.is_empty() && !v.iter().any(|s| s.topic == cfg.label_map_source) {
+        v.push(ServiceTopic::ros::<S>(&cfg.label_map_source, SMALL));
+    }
+    if !cfg.labels_source.is_empty() && !v.iter().any(|s| s.topic == cfg.labels_source) {
+        v.push(ServiceTopic::ros::<I<'static>>(&cfg.labels_source, IMG));
+    }
+    if !v.iter().any(|s| s.topic == cfg.pose_topic()) {
+        v.push(ServiceTopic::ros::<P>(cfg.pose_topic(), SMALL));
+    }
+    v
+}
 
 /// How long `replay` keeps its publishers after the last message so subscribers drain them.
 pub const REPLAY_LINGER: Duration = Duration::from_millis(500);
@@ -463,35 +590,69 @@ fn service_name(prefix: &str, topic: &str) -> String {
 }
 
 fn sizing_for(initial: usize) -> ServiceSizing {
-    ServiceSizing { max_frame_bytes: initial, max_subscribers: 8, subscriber_buffer: 4, max_loans: 2 }
+    // Small messages (IMU, GNSS, poses) get a deep buffer so a subscriber that is busy with a
+    // frame does not lose them. Frames: the recorder may hold RECORDER_FRAME_BUFFER (it must
+    // not lose inputs when the CPU is busy), a stage STAGE_FRAME_BUFFER (a slow stage drops
+    // the oldest and counts it).
+    let subscriber_buffer = if is_small(initial) { SMALL_MESSAGE_BUFFER } else { RECORDER_FRAME_BUFFER };
+    ServiceSizing { max_frame_bytes: initial, max_subscribers: 8, subscriber_buffer, max_loans: 2 }
 }
 
-/// Publishes the log's messages on the [`SERVICE_TOPICS`] services (the source alone,
+fn is_small(initial: usize) -> bool {
+    initial <= 4 << 10
+}
+
+/// Frames (images, mesh, graphs) the recorder's subscriber may hold unread.
+pub const RECORDER_FRAME_BUFFER: usize = 16;
+/// Frames a stage process's subscriber may hold unread (the oldest is dropped beyond it).
+pub const STAGE_FRAME_BUFFER: usize = 4;
+
+/// Publishers a service admits (every stage process publishes its diagnostics on one).
+pub const MAX_PUBLISHERS: usize = 8;
+
+/// Samples a subscriber of a small-message service (IMU, GNSS, poses) may hold unread.
+pub const SMALL_MESSAGE_BUFFER: usize = 256;
+
+/// How `chiro replay` plays a log into the services.
+#[derive(Debug, Clone, Copy)]
+pub struct ReplayOptions<'a> {
+    /// At the log's rate (else as fast as possible).
+    pub realtime: bool,
+    /// Start this many seconds into the log.
+    pub seek_s: f64,
+    /// Start again at the end.
+    pub looping: bool,
+    /// The pipeline's `[runtime]` table: the input topic names and the channels
+    /// ([`service_topics`]).
+    pub runtime: &'a crate::pipeline::RuntimeConfig,
+}
+
+/// Publishes the log's messages on the [`service_topics`] services (the source alone,
 /// `chiro replay`): paced in real time or as fast as possible, from `seek_s` into the log,
 /// once or in a loop, until the end or `stop` (or Ctrl-C / SIGTERM). The log's topics are
-/// first renamed to chiro's by `input_topics` (the config's `[runtime.topics]`). Returns
-/// messages sent.
+/// first renamed to chiro's by the config's `[runtime.topics]`. Returns messages sent.
 pub fn replay(
     log: &std::path::Path,
     prefix: &str,
-    realtime: bool,
-    seek_s: f64,
-    looping: bool,
-    input_topics: &crate::pipeline::InputTopics,
+    opts: &ReplayOptions<'_>,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<u64, Box<dyn std::error::Error + Send + Sync>> {
+    let services = service_topics(opts.runtime);
     let mut msgs = crate::log::read_messages(log)?;
-    input_topics.apply(&mut msgs);
+    opts.runtime.topics.apply(&mut msgs);
     msgs.sort_by_key(|m| m.log_time_ns);
     let first = msgs.first().map_or(0, |m| m.log_time_ns);
-    let seek_ns = if seek_s.is_finite() && seek_s > 0.0 { (seek_s * 1e9) as u64 } else { 0 };
-    msgs.retain(|m| m.log_time_ns >= first + seek_ns && SERVICE_TOPICS.iter().any(|t| t.0 == m.topic));
+    let seek_ns = if opts.seek_s.is_finite() && opts.seek_s > 0.0 { (opts.seek_s * 1e9) as u64 } else { 0 };
+    msgs.retain(|m| m.log_time_ns >= first + seek_ns && services.iter().any(|t| t.topic == m.topic));
     let node = ChiroNode::for_pipeline("chiro-replay", prefix)?;
     let mut pubs = std::collections::BTreeMap::new();
     // Publishers only for the topics the log has: the others belong to the stages.
-    for (topic, _, _, initial) in SERVICE_TOPICS {
-        if msgs.iter().any(|m| m.topic == *topic) {
-            pubs.insert(*topic, node.publisher(&service_name(prefix, topic), sizing_for(*initial))?);
+    for st in &services {
+        if msgs.iter().any(|m| m.topic == st.topic) {
+            pubs.insert(
+                st.topic.clone(),
+                node.publisher(&service_name(prefix, &st.topic), sizing_for(st.initial_bytes))?,
+            );
         }
     }
     let mut sent = 0;
@@ -502,7 +663,7 @@ pub fn replay(
             if stop.load(std::sync::atomic::Ordering::Relaxed) {
                 return Ok(sent);
             }
-            if realtime {
+            if opts.realtime {
                 let due = Duration::from_nanos(m.log_time_ns - start);
                 while let Some(wait) = due.checked_sub(t0.elapsed()) {
                     if !node.wait(wait.min(Duration::from_millis(50))) {
@@ -522,7 +683,7 @@ pub fn replay(
             p.publish(header, &m.data)?;
             sent += 1;
         }
-        if !looping || msgs.is_empty() {
+        if !opts.looping || msgs.is_empty() {
             // Subscribers connect to a publisher's memory lazily, on their next receive; a
             // publisher that goes away at once takes undelivered samples with it.
             let until = std::time::Instant::now() + REPLAY_LINGER;
@@ -557,12 +718,13 @@ pub fn record(
     output: &std::path::Path,
     prefix: &str,
     chunk_bytes: u64,
+    services: &[ServiceTopic],
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<RecordReport, Box<dyn std::error::Error + Send + Sync>> {
     let node = ChiroNode::for_pipeline("chiro-record", prefix)?;
     let mut subs = Vec::new();
-    for (topic, type_name, schema, initial) in SERVICE_TOPICS {
-        subs.push((*topic, *type_name, *schema, node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?));
+    for st in services {
+        subs.push((st, node.subscriber(&service_name(prefix, &st.topic), sizing_for(st.initial_bytes))?));
     }
     let mut w = crate::log::LogWriter::create_with(output, crate::log::Compression::Zstd, chunk_bytes)?;
     let mut report = RecordReport::default();
@@ -570,6 +732,7 @@ pub fn record(
     let mut last_check = std::time::Instant::now();
     // Stage processes of this pipeline that had died before the recorder started count too.
     let mut found: Vec<DeadStage> = node.dead_at_start().to_vec();
+    let mut alive: std::collections::BTreeMap<String, i64> = std::collections::BTreeMap::new();
     let mut run = true;
     while run {
         run = node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed);
@@ -577,18 +740,14 @@ pub fn record(
         // copied out of shared memory first and compressed after, so a slow disk or
         // compressor does not keep the publishers' samples (and their memory) waiting.
         let mut batch = Vec::new();
-        for (i, (_, _, _, sub)) in subs.iter().enumerate() {
+        for (i, (_, sub)) in subs.iter().enumerate() {
             while let Some(f) = sub.receive()? {
                 batch.push((i, u64::try_from(f.header().stamp_ns).unwrap_or(0), f.bytes().to_vec()));
             }
         }
         for (i, t, data) in batch {
-            let Some((topic, type_name, schema, _)) = subs.get(i) else { continue };
-            let id = w.channel(
-                topic,
-                crate::wire::CDR_ENCODING,
-                Some((type_name, crate::wire::ROS2MSG_SCHEMA_ENCODING, schema.as_bytes())),
-            )?;
+            let Some((st, _)) = subs.get(i) else { continue };
+            let id = w.channel(&st.topic, st.encoding, st.schema.map(|(n, e, text)| (n, e, text.as_bytes())))?;
             w.write(id, t, &data)?;
             last_stamp_ns = last_stamp_ns.max(t);
             report.messages += 1;
@@ -597,6 +756,7 @@ pub fn record(
             last_check = std::time::Instant::now();
             found.extend(node.remove_dead_nodes());
             for d in found.drain(..) {
+                alive.remove(&d.node);
                 report.dead_stages.push(d.clone());
                 tracing::warn!(
                     "{d} died without closing; its stale iceoryx2 resources are removed (restart it with chiro node {}); {} stage process(es) died so far",
@@ -613,6 +773,18 @@ pub fn record(
                 let id = w.channel(crate::import::topics::DIAGNOSTICS, "json", None)?;
                 w.write(id, last_stamp_ns, diag.to_string().as_bytes())?;
             }
+            // Stage processes that (re)started: each new one reported once.
+            for (name, pid) in node.alive_nodes() {
+                if alive.get(&name) == Some(&pid) || name.starts_with("chiro-record@") {
+                    continue;
+                }
+                alive.insert(name.clone(), pid);
+                let stage = stage_of(&name);
+                tracing::info!("stage {stage} (process {pid}, iceoryx2 node {name}) is running");
+                let diag = serde_json::json!({ "event": "stage_started", "stage": stage, "node": name, "pid": pid });
+                let id = w.channel(crate::import::topics::DIAGNOSTICS, "json", None)?;
+                w.write(id, last_stamp_ns, diag.to_string().as_bytes())?;
+            }
         }
     }
     w.finish()?;
@@ -621,14 +793,20 @@ pub fn record(
 
 /// Sets `stop` once Ctrl-C or SIGTERM arrives, from a thread that waits on an iceoryx2 node
 /// (whose signal handler catches both): how `chiro run` finishes its output log on a signal.
-pub fn stop_on_termination(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), IpcError> {
+/// Dropping the returned guard ends the thread and closes its node (so a finished run leaves
+/// no dead node behind).
+pub fn stop_on_termination(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<SignalGuard, IpcError> {
     let name = format!("chiro-run-{}", std::process::id());
     let node = ChiroNode::new(&name)?;
-    std::thread::Builder::new()
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let done_thread = done.clone();
+    let handle = std::thread::Builder::new()
         .name("chiro-signals".to_owned())
         .spawn(move || {
             while node.wait(Duration::from_millis(20)) {
-                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                if stop.load(std::sync::atomic::Ordering::Relaxed)
+                    || done_thread.load(std::sync::atomic::Ordering::Relaxed)
+                {
                     return;
                 }
             }
@@ -636,72 +814,130 @@ pub fn stop_on_termination(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) 
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
         })
         .map_err(|e| setup("signal thread", &name, e))?;
-    Ok(())
+    Ok(SignalGuard { done, handle: Some(handle) })
+}
+
+/// Ends [`stop_on_termination`]'s thread when dropped.
+#[derive(Debug)]
+pub struct SignalGuard {
+    done: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for SignalGuard {
+    fn drop(&mut self) {
+        self.done.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 /// Runs one pipeline stage as its own process (`chiro node`): it subscribes to the
-/// [`SERVICE_TOPICS`] it accepts and publishes its outputs on theirs, until `stop`, Ctrl-C or
-/// SIGTERM. Returns the stage's counters.
+/// [`service_topics`] it accepts and publishes its outputs on theirs, until `stop`, Ctrl-C or
+/// SIGTERM (then [`Stage::stop`](crate::pipeline::Stage::stop)'s final outputs go out too).
+/// Its counters (processed, dropped: samples its subscribers lost to a full buffer, seen as
+/// gaps in the publishers' sequence numbers; emitted, failed, mean and worst processing time)
+/// go on `/chiro/diagnostics` every `diagnostics_period_s` of log time and once at the end.
+/// Returns the stage's counters.
 pub fn run_node(
     mut stage: Box<dyn crate::pipeline::Stage>,
     prefix: &str,
+    runtime: &crate::pipeline::RuntimeConfig,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<crate::pipeline::StageStats, Box<dyn std::error::Error + Send + Sync>> {
-    use crate::pipeline::Envelope;
+    let services = service_topics(runtime);
     let node = ChiroNode::for_pipeline(&format!("chiro-node-{}", stage.name()), prefix)?;
     let mut subs = Vec::new();
-    let mut pubs = std::collections::BTreeMap::new();
-    for (topic, type_name, schema, initial) in SERVICE_TOPICS {
-        if stage.accepts(topic) {
-            let sub = node.subscriber(&service_name(prefix, topic), sizing_for(*initial))?;
-            subs.push((*topic, *type_name, *schema, sub));
+    for st in &services {
+        if stage.accepts(&st.topic) {
+            let sizing = sizing_for(st.initial_bytes);
+            let buffer = if is_small(st.initial_bytes) { sizing.subscriber_buffer } else { STAGE_FRAME_BUFFER };
+            subs.push((st, node.subscriber_with_buffer(&service_name(prefix, &st.topic), sizing, buffer)?, None));
         }
     }
+    let mut pubs: std::collections::BTreeMap<String, FramePublisher> = std::collections::BTreeMap::new();
     let mut st = crate::pipeline::StageStats { stage: stage.name().to_owned(), ..Default::default() };
+    let (mut total_ns, mut max_ns) = (0u128, 0u128);
+    let mut next_diag: Option<u64> = None;
+    let mut last_t = 0u64;
     stage.start()?;
     let mut out = Vec::new();
-    while node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed) {
-        for (topic, type_name, schema, sub) in &subs {
-            while let Some(f) = sub.receive()? {
-                let input = Envelope {
-                    topic: (*topic).into(),
-                    message_encoding: crate::wire::CDR_ENCODING.into(),
-                    schema: Some(std::sync::Arc::new((
-                        (*type_name).to_owned(),
-                        crate::wire::ROS2MSG_SCHEMA_ENCODING.to_owned(),
-                        schema.as_bytes().to_vec(),
-                    ))),
-                    log_time_ns: u64::try_from(f.header().stamp_ns).unwrap_or(0),
-                    data: f.bytes().into(),
+    let mut publish =
+        |out: &mut Vec<crate::pipeline::Envelope>, st: &mut crate::pipeline::StageStats| -> Result<(), IpcError> {
+            for o in out.drain(..) {
+                let Some(service) = services.iter().find(|t| *t.topic == *o.topic) else {
+                    tracing::warn!("stage {}: output topic {} has no service; dropped", st.stage, o.topic);
+                    continue;
                 };
+                if !pubs.contains_key(&*o.topic) {
+                    let p = node.publisher(&service_name(prefix, &o.topic), sizing_for(service.initial_bytes))?;
+                    pubs.insert(o.topic.to_string(), p);
+                }
+                if let Some(p) = pubs.get_mut(&*o.topic) {
+                    let header = FrameHeader {
+                        kind: FrameKind::Cdr as u32,
+                        stamp_ns: i64::try_from(o.log_time_ns).unwrap_or(i64::MAX),
+                        ..Default::default()
+                    };
+                    p.publish(header, &o.data)?;
+                }
+            }
+            Ok(())
+        };
+    let diagnostics = |st: &crate::pipeline::StageStats, t: u64, last: bool| {
+        let mut v = serde_json::json!({ "pid": std::process::id(), "stages": [st] });
+        if last {
+            v["final"] = serde_json::Value::Bool(true);
+        }
+        crate::pipeline::Envelope::json(crate::import::topics::DIAGNOSTICS, t, &v)
+    };
+    while node.wait(Duration::from_millis(1)) && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        for (service, sub, last_seq) in subs.iter_mut() {
+            while let Some(f) = sub.receive()? {
+                let h = *f.header();
+                // A gap in the publisher's sequence: samples overwritten in a full buffer.
+                if let Some(prev) = *last_seq
+                    && h.sequence > prev
+                {
+                    st.dropped += h.sequence - prev - 1;
+                }
+                *last_seq = Some(h.sequence);
+                let t = u64::try_from(h.stamp_ns).unwrap_or(0);
+                last_t = last_t.max(t);
+                let input = service.envelope(t, f.bytes());
+                drop(f);
                 out.clear();
+                let t0 = std::time::Instant::now();
                 stage.process(&input, &mut out)?;
+                let ns = t0.elapsed().as_nanos();
+                total_ns += ns;
+                max_ns = max_ns.max(ns);
                 st.processed += 1;
                 st.failed = stage.failed();
-                for o in &out {
-                    let Some(&(_, _, _, initial)) = SERVICE_TOPICS.iter().find(|t| *t.0 == *o.topic) else {
-                        tracing::warn!("stage {}: output topic {} has no service; dropped", stage.name(), o.topic);
-                        continue;
-                    };
-                    if !pubs.contains_key(&*o.topic) {
-                        let p = node.publisher(&service_name(prefix, &o.topic), sizing_for(initial))?;
-                        pubs.insert(o.topic.to_string(), p);
-                    }
-                    if let Some(p) = pubs.get_mut(&*o.topic) {
-                        let header = FrameHeader {
-                            kind: FrameKind::Cdr as u32,
-                            stamp_ns: i64::try_from(o.log_time_ns).unwrap_or(i64::MAX),
-                            ..Default::default()
-                        };
-                        p.publish(header, &o.data)?;
-                        st.emitted += 1;
-                    }
+                st.emitted += out.len() as u64;
+                st.mean_latency_us = Some(total_ns as f64 * 1e-3 / st.processed as f64);
+                st.max_latency_us = Some(max_ns as f64 * 1e-3);
+                if crate::pipeline::diagnostics_due(&mut next_diag, t, runtime.diagnostics_period_s) {
+                    st.counters = stage.counters();
+                    out.push(diagnostics(&st, t, false));
                 }
+                publish(&mut out, &mut st)?;
             }
         }
     }
     out.clear();
     stage.stop(&mut out)?;
+    st.emitted += out.len() as u64;
+    st.failed = stage.failed();
+    st.counters = stage.counters();
+    out.push(diagnostics(&st, last_t, true));
+    publish(&mut out, &mut st)?;
+    // Let the recorder take the final outputs before the publishers go away.
+    let until = std::time::Instant::now() + REPLAY_LINGER;
+    while std::time::Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(10));
+    }
     Ok(st)
 }
 
@@ -805,20 +1041,14 @@ mod tests {
         let prefix = unique("rr");
         let out = tmp.path().join("out.mcap");
         let stop = std::sync::atomic::AtomicBool::new(false);
+        let services = service_topics(&Default::default());
         let (sent, written) = std::thread::scope(|s| {
-            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &stop).unwrap());
+            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &services, &stop).unwrap());
             // Let the recorder's subscribers connect before the source publishes.
             std::thread::sleep(Duration::from_millis(300));
-            let sent = replay(
-                &input,
-                &prefix,
-                false,
-                0.0,
-                false,
-                &Default::default(),
-                &std::sync::atomic::AtomicBool::new(false),
-            )
-            .unwrap();
+            let runtime = crate::pipeline::RuntimeConfig::default();
+            let opts = ReplayOptions { realtime: false, seek_s: 0.0, looping: false, runtime: &runtime };
+            let sent = replay(&input, &prefix, &opts, &std::sync::atomic::AtomicBool::new(false)).unwrap();
             std::thread::sleep(Duration::from_millis(300));
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
             (sent, rec.join().unwrap().messages)
@@ -844,23 +1074,33 @@ mod tests {
             w.write_ros("/my/imu", i * 10_000_000, &ImuMsg::default()).unwrap();
         }
         w.finish().unwrap();
-        let topics = crate::pipeline::InputTopics { imu: "/my/imu".into(), ..Default::default() };
+        let runtime = crate::pipeline::RuntimeConfig {
+            topics: crate::pipeline::InputTopics { imu: "/my/imu".into(), ..Default::default() },
+            ..Default::default()
+        };
+        let services = service_topics(&runtime);
         let prefix = unique("rename");
         let out = tmp.path().join("out.mcap");
         let stop = std::sync::atomic::AtomicBool::new(false);
         let never = std::sync::atomic::AtomicBool::new(false);
         let (sent, written) = std::thread::scope(|s| {
-            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &stop).unwrap());
+            let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &services, &stop).unwrap());
             std::thread::sleep(Duration::from_millis(300));
-            let sent = replay(&input, &prefix, false, 0.0, false, &topics, &never).unwrap();
+            let opts = ReplayOptions { realtime: false, seek_s: 0.0, looping: false, runtime: &runtime };
+            let sent = replay(&input, &prefix, &opts, &never).unwrap();
             std::thread::sleep(Duration::from_millis(300));
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
             (sent, rec.join().unwrap().messages)
         });
         assert_eq!((sent, written), (3, 3));
         let back = crate::log::read_messages(&out).unwrap();
-        assert!(back.iter().all(|m| m.topic == crate::import::topics::IMU), "{:?}", back.first().map(|m| &m.topic));
-        let default_sent = replay(&input, &prefix, false, 0.0, false, &Default::default(), &never).unwrap();
+        // Besides the recorder's `stage_started` diagnostics, only `/imu`.
+        let data: Vec<_> = back.iter().filter(|m| m.topic != crate::import::topics::DIAGNOSTICS).collect();
+        assert!(data.iter().all(|m| m.topic == crate::import::topics::IMU), "{:?}", data.first().map(|m| &m.topic));
+        assert_eq!(data.len(), 3);
+        let default_runtime = crate::pipeline::RuntimeConfig::default();
+        let opts = ReplayOptions { realtime: false, seek_s: 0.0, looping: false, runtime: &default_runtime };
+        let default_sent = replay(&input, &prefix, &opts, &never).unwrap();
         assert_eq!(default_sent, 0, "/my/imu is no service without the config");
     }
 

@@ -56,7 +56,7 @@
 //! use chiro_runtime::config::Config;
 //! use chiro_runtime::wire::{self, Header, PoseStampedMsg};
 //! let cfg = Config::from_toml_str("[tsdf]\nvoxel_size_m = 0.1\ntruncation_m = 0.3\n", "inline").unwrap();
-//! assert_eq!(cfg.tsdf.voxel_size_m, 0.1);
+//! assert_eq!(cfg.tsdf.map.voxel_size_m, 0.1);
 //! assert!(Config::from_toml_str("[tsdf]\nvoxel_size = 0.1\n", "inline").is_err());
 //!
 //! let pose = PoseStampedMsg { header: Header { sec: 3, nanosec: 0, frame_id: "world".into() }, ..Default::default() };
@@ -75,5 +75,6 @@ pub mod log;
 pub mod normalize;
 pub mod pipeline;
 pub mod segnet_stage;
+pub mod stages;
 pub mod tsdf_stage;
 pub mod wire;

@@ -145,30 +145,63 @@ pub trait Stage: Send {
     fn stop(&mut self, _out: &mut Vec<Envelope>) -> Result<(), String> {
         Ok(())
     }
+    /// The stage's own counters (the TSDF stage's blocks and pruning, say), published with its
+    /// [`StageStats`] as `counters`. Default: none.
+    fn counters(&self) -> Option<serde_json::Value> {
+        None
+    }
+    /// Whether inputs of `topic` must not be dropped by the stage's queue in `fast`/`realtime`
+    /// pacing (the estimator's IMU and GNSS): they are kept up to [`LOSSLESS_CAPACITY`] while
+    /// the other inputs (images) are dropped oldest first beyond `queue_capacity`. Default: no.
+    fn lossless(&self, _topic: &str) -> bool {
+        false
+    }
 }
 
-/// A bounded FIFO that drops its oldest entry when full (and counts the drops).
+/// How many lossless inputs ([`Stage::lossless`]) a stage's queue holds before it drops the
+/// oldest of them too (with 200 Hz IMU, about 5 minutes of log time).
+pub const LOSSLESS_CAPACITY: usize = 65_536;
+
+/// A bounded FIFO that drops its oldest entry when full (and counts the drops). Items pushed
+/// as lossless ([`BoundedQueue::push_lossless`]) have their own, larger bound: a full queue of
+/// ordinary items drops the oldest ordinary one and keeps them.
 #[derive(Debug)]
 pub struct BoundedQueue<T> {
     inner: Mutex<QueueState<T>>,
     ready: Condvar,
     capacity: usize,
+    lossless_capacity: usize,
 }
 
 #[derive(Debug)]
 struct QueueState<T> {
-    items: VecDeque<T>,
+    /// (item, lossless).
+    items: VecDeque<(T, bool)>,
+    lossless: usize,
     dropped: u64,
+    dropped_lossless: u64,
     closed: bool,
 }
 
 impl<T> BoundedQueue<T> {
     /// A queue of at most `capacity` (≥ 1) items.
     pub fn new(capacity: usize) -> Self {
+        Self::with_lossless(capacity, LOSSLESS_CAPACITY)
+    }
+
+    /// A queue of at most `capacity` ordinary and `lossless_capacity` lossless items.
+    pub fn with_lossless(capacity: usize, lossless_capacity: usize) -> Self {
         BoundedQueue {
-            inner: Mutex::new(QueueState { items: VecDeque::new(), dropped: 0, closed: false }),
+            inner: Mutex::new(QueueState {
+                items: VecDeque::new(),
+                lossless: 0,
+                dropped: 0,
+                dropped_lossless: 0,
+                closed: false,
+            }),
             ready: Condvar::new(),
             capacity: capacity.max(1),
+            lossless_capacity: lossless_capacity.max(1),
         }
     }
 
@@ -177,14 +210,34 @@ impl<T> BoundedQueue<T> {
         self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    /// Appends; when full the oldest item is dropped and counted.
+    /// Appends; when `capacity` ordinary items wait the oldest of them is dropped and counted.
     pub fn push(&self, item: T) {
         let mut s = self.lock();
-        if s.items.len() >= self.capacity {
-            s.items.pop_front();
+        if s.items.len() - s.lossless >= self.capacity
+            && let Some(i) = s.items.iter().position(|(_, lossless)| !lossless)
+        {
+            s.items.remove(i);
             s.dropped += 1;
         }
-        s.items.push_back(item);
+        s.items.push_back((item, false));
+        self.ready.notify_one();
+    }
+
+    /// Appends an item that ordinary items never push out; only beyond `lossless_capacity`
+    /// of them is the oldest lossless one dropped (and counted, in [`Self::dropped`] and
+    /// [`Self::dropped_lossless`]).
+    pub fn push_lossless(&self, item: T) {
+        let mut s = self.lock();
+        if s.lossless >= self.lossless_capacity
+            && let Some(i) = s.items.iter().position(|(_, lossless)| *lossless)
+        {
+            s.items.remove(i);
+            s.lossless -= 1;
+            s.dropped += 1;
+            s.dropped_lossless += 1;
+        }
+        s.items.push_back((item, true));
+        s.lossless += 1;
         self.ready.notify_one();
     }
 
@@ -192,7 +245,10 @@ impl<T> BoundedQueue<T> {
     pub fn pop(&self) -> Option<T> {
         let mut s = self.lock();
         loop {
-            if let Some(x) = s.items.pop_front() {
+            if let Some((x, lossless)) = s.items.pop_front() {
+                if lossless {
+                    s.lossless -= 1;
+                }
                 return Some(x);
             }
             if s.closed {
@@ -211,6 +267,11 @@ impl<T> BoundedQueue<T> {
     /// Items dropped so far.
     pub fn dropped(&self) -> u64 {
         self.lock().dropped
+    }
+
+    /// Lossless items dropped so far (the lossless bound was reached).
+    pub fn dropped_lossless(&self) -> u64 {
+        self.lock().dropped_lossless
     }
 }
 
@@ -234,6 +295,10 @@ pub struct StageStats {
     /// Worst processing time, µs (likewise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_latency_us: Option<f64>,
+    /// The stage's own counters ([`Stage::counters`]; in `fast`/`realtime` pacing only in the
+    /// final diagnostics).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub counters: Option<serde_json::Value>,
 }
 
 fn is_zero(n: &u64) -> bool {
@@ -589,7 +654,7 @@ pub fn run_with(
 }
 
 /// Whether a diagnostics message is due at `t` (period boundary of log time crossed).
-fn diagnostics_due(next_ns: &mut Option<u64>, t: u64, period_s: f64) -> bool {
+pub(crate) fn diagnostics_due(next_ns: &mut Option<u64>, t: u64, period_s: f64) -> bool {
     if period_s.is_nan() || period_s <= 0.0 {
         return false;
     }
@@ -661,6 +726,9 @@ fn run_lockstep(
         }
         // Counters only (no timings): the output stays byte-identical.
         if diagnostics_due(&mut next_diag, input_time_ns, cfg.diagnostics_period_s) {
+            for (s, st) in stages.iter().zip(stats.iter_mut()) {
+                st.counters = s.counters();
+            }
             let diag = serde_json::json!({ "pace": Pace::Lockstep, "input_messages": read, "stages": stats });
             write_envelope(w, &Envelope::json(topics::DIAGNOSTICS, input_time_ns, &diag))?;
         }
@@ -698,6 +766,9 @@ fn run_lockstep(
                 }
             }
         }
+    }
+    for (s, st) in stages.iter().zip(stats.iter_mut()) {
+        st.counters = s.counters();
     }
     Ok((stats, read))
 }
@@ -751,9 +822,26 @@ fn run_threaded(
         stages.iter().map(|_| Arc::new(BoundedQueue::new(cfg.queue_capacity))).collect();
     let counters: Vec<Arc<LiveCounters>> = stages.iter().map(|_| Arc::new(LiveCounters::default())).collect();
     let names: Vec<String> = stages.iter().map(|s| s.name().to_owned()).collect();
-    let accepts: Vec<Vec<bool>> = {
+    // Per stage and input: 0 not accepted, 1 accepted, 2 accepted and lossless.
+    let accepts: Vec<Vec<u8>> = {
         let topics: Vec<&str> = inputs.once.iter().map(|e| &*e.topic).collect();
-        stages.iter().map(|s| topics.iter().map(|t| s.accepts(t)).collect()).collect()
+        stages
+            .iter()
+            .map(|s| {
+                topics
+                    .iter()
+                    .map(|t| {
+                        if !s.accepts(t) {
+                            0
+                        } else if s.lossless(t) {
+                            2
+                        } else {
+                            1
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
     };
     // Routed outputs: stage i's outputs on its `outputs()` topics go to the later stages that
     // accept them. A stage's queue closes once the source and every stage routing to it are done.
@@ -831,6 +919,7 @@ fn run_threaded(
                 }
                 st.dropped = q.dropped();
                 st.failed = stage.failed();
+                st.counters = stage.counters();
                 if st.processed > 0 {
                     st.mean_latency_us = Some(total_us / st.processed as f64);
                     st.max_latency_us = Some(max_us);
@@ -860,8 +949,10 @@ fn run_threaded(
                 read += 1;
                 let _ = source_tx.send(e.clone());
                 for (q, acc) in queues_src.iter().zip(&accepts) {
-                    if acc.get(j).copied().unwrap_or(false) {
-                        q.push(e.clone());
+                    match acc.get(j) {
+                        Some(1) => q.push(e.clone()),
+                        Some(2) => q.push_lossless(e.clone()),
+                        _ => {}
                     }
                 }
                 if diagnostics_due(&mut next_diag, e.log_time_ns, cfg.diagnostics_period_s) {
@@ -880,6 +971,7 @@ fn run_threaded(
                                 failed: c.failed.load(Ordering::Relaxed),
                                 mean_latency_us: (processed > 0).then(|| total_ns as f64 * 1e-3 / processed as f64),
                                 max_latency_us: (processed > 0).then(|| c.max_ns.load(Ordering::Relaxed) as f64 * 1e-3),
+                                counters: None,
                             }
                         })
                         .collect();
@@ -927,6 +1019,66 @@ mod tests {
         let got: Vec<i32> = std::iter::from_fn(|| q.pop()).collect();
         assert_eq!(got, vec![7, 8, 9]);
         assert_eq!(q.dropped(), 7);
+    }
+
+    #[test]
+    fn lossless_items_are_not_pushed_out_by_ordinary_ones() {
+        let q = BoundedQueue::with_lossless(2, 3);
+        for i in 0..6 {
+            q.push_lossless(100 + i);
+            q.push(i);
+        }
+        q.close();
+        let got: Vec<i32> = std::iter::from_fn(|| q.pop()).collect();
+        // The 3 newest lossless (their own bound), the 2 newest ordinary, in push order.
+        assert_eq!(got, vec![103, 104, 4, 105, 5]);
+        assert_eq!((q.dropped(), q.dropped_lossless()), (7, 3));
+    }
+
+    /// Sleeps on every `/img`, counts `/imu`; `/imu` is lossless.
+    struct Slow(u64);
+    impl Stage for Slow {
+        fn name(&self) -> &str {
+            "slow"
+        }
+        fn accepts(&self, topic: &str) -> bool {
+            topic == "/imu" || topic == "/img"
+        }
+        fn lossless(&self, topic: &str) -> bool {
+            topic == "/imu"
+        }
+        fn process(&mut self, input: &Envelope, _: &mut Vec<Envelope>) -> Result<(), String> {
+            if &*input.topic == "/img" {
+                std::thread::sleep(Duration::from_millis(2));
+            } else {
+                self.0 += 1;
+            }
+            Ok(())
+        }
+        fn counters(&self) -> Option<serde_json::Value> {
+            Some(serde_json::json!({ "imu": self.0 }))
+        }
+    }
+
+    /// In `fast` pacing a stage slower than the source drops images, never its lossless IMU.
+    #[test]
+    fn fast_pace_drops_images_not_lossless_imu() {
+        let tmp = tempfile::tempdir().unwrap();
+        let input = tmp.path().join("in.mcap");
+        let mut w = LogWriter::create(&input).unwrap();
+        let (imu, img) = (w.channel("/imu", "json", None).unwrap(), w.channel("/img", "json", None).unwrap());
+        for t in 0..2000u64 {
+            w.write(imu, t * 5_000_000, b"{}").unwrap();
+            if t % 10 == 0 {
+                w.write(img, t * 5_000_000, b"{}").unwrap();
+            }
+        }
+        w.finish().unwrap();
+        let cfg = RuntimeConfig { queue_capacity: 2, ..Default::default() };
+        let report = run(&input, &tmp.path().join("out.mcap"), vec![Box::new(Slow(0))], Pace::Fast, &cfg).unwrap();
+        let st = &report.stages[0];
+        assert_eq!(st.counters, Some(serde_json::json!({ "imu": 2000 })), "{st:?}");
+        assert!(st.dropped > 0, "the images should have been dropped: {st:?}");
     }
 
     /// Emits `/routed` (a later stage takes it) and `/recorded` (only recorded) per input, and

@@ -20,7 +20,10 @@ use std::sync::Arc;
 
 use chiro_hsg::volume::TsdfVolume;
 use chiro_hsg::{Builder, BuilderConfig, SceneGraph};
-use chiro_tsdf::{Depth, DepthFrame, Esdf, EsdfConfig, MergedIntegrator, Mesher, TsdfConfig, VolumetricMap};
+use chiro_tsdf::{
+    DEFAULT_ALLOCATION_STRIDE, Depth, DepthFrame, Esdf, EsdfConfig, IntegrationStats, MergedIntegrator, Mesher,
+    ProjectiveIntegrator, TsdfConfig, TsdfError, VolumetricMap,
+};
 use chiro_types::labels::LabelMap;
 use chiro_types::{DepthMm, ImageView, PinholeCamera, ProbabilityView, Rgb8, Stamp, Transform};
 use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Translation3, UnitQuaternion, Vector3};
@@ -60,6 +63,176 @@ impl HsgStageConfig {
     }
 }
 
+/// Which chiro-tsdf integrator the stage runs (`[tsdf] integrator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum IntegratorKind {
+    /// [`ProjectiveIntegrator`]: per block, voxels projected into the depth image (the
+    /// default, as in `chiro fuse`).
+    #[default]
+    Projective,
+    /// [`MergedIntegrator`]: the paper's packaged raycasting.
+    Merged,
+}
+
+/// The `[tsdf]` table of the config: chiro-tsdf's [`TsdfConfig`] fields plus the stage's own
+/// `integrator` (`projective` by default, or `merged`), `allocation_stride` (projective: every
+/// N-th pixel allocates blocks, default [`DEFAULT_ALLOCATION_STRIDE`]) and the memory bound
+/// `max_blocks` (after each frame the farthest blocks beyond this many are dropped; 0, the
+/// default: no budget) and `keep_radius_m` (blocks farther than this from the camera are
+/// dropped; 0, the default: no radius), as `chiro fuse --max-blocks/--keep-radius`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TsdfStageConfig {
+    /// chiro-tsdf's parameters (the other fields of `[tsdf]`).
+    pub map: TsdfConfig,
+    /// The integrator.
+    pub integrator: IntegratorKind,
+    /// Projective integrator: allocate blocks from every N-th pixel in x and y (≥ 1).
+    pub allocation_stride: usize,
+    /// Block budget (0: none).
+    pub max_blocks: usize,
+    /// Keep radius around the camera, m (0: none).
+    pub keep_radius_m: f64,
+}
+
+impl Default for TsdfStageConfig {
+    fn default() -> Self {
+        TsdfStageConfig {
+            map: TsdfConfig::default(),
+            integrator: IntegratorKind::default(),
+            allocation_stride: DEFAULT_ALLOCATION_STRIDE,
+            max_blocks: 0,
+            keep_radius_m: 0.0,
+        }
+    }
+}
+
+/// The stage's own keys of `[tsdf]`.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct StageKeys {
+    integrator: IntegratorKind,
+    allocation_stride: usize,
+    max_blocks: usize,
+    keep_radius_m: f64,
+}
+
+impl Default for StageKeys {
+    fn default() -> Self {
+        let d = TsdfStageConfig::default();
+        StageKeys {
+            integrator: d.integrator,
+            allocation_stride: d.allocation_stride,
+            max_blocks: d.max_blocks,
+            keep_radius_m: d.keep_radius_m,
+        }
+    }
+}
+
+const STAGE_KEYS: [&str; 4] = ["integrator", "allocation_stride", "max_blocks", "keep_radius_m"];
+
+impl serde::Serialize for TsdfStageConfig {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::Error;
+        let mut t = match toml::Value::try_from(&self.map).map_err(S::Error::custom)? {
+            toml::Value::Table(t) => t,
+            _ => return Err(S::Error::custom("tsdf config is not a table")),
+        };
+        let keys = StageKeys {
+            integrator: self.integrator,
+            allocation_stride: self.allocation_stride,
+            max_blocks: self.max_blocks,
+            keep_radius_m: self.keep_radius_m,
+        };
+        if let toml::Value::Table(k) = toml::Value::try_from(&keys).map_err(S::Error::custom)? {
+            t.extend(k);
+        }
+        t.serialize(s)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for TsdfStageConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut t = toml::Table::deserialize(d)?;
+        let mut own = toml::Table::new();
+        for k in STAGE_KEYS {
+            if let Some(v) = t.remove(k) {
+                own.insert(k.to_owned(), v);
+            }
+        }
+        let keys =
+            StageKeys::deserialize(toml::Value::Table(own)).map_err(|e| D::Error::custom(format!("tsdf: {e}")))?;
+        let map = TsdfConfig::deserialize(toml::Value::Table(t)).map_err(|e| D::Error::custom(format!("tsdf: {e}")))?;
+        Ok(TsdfStageConfig {
+            map,
+            integrator: keys.integrator,
+            allocation_stride: keys.allocation_stride,
+            max_blocks: keys.max_blocks,
+            keep_radius_m: keys.keep_radius_m,
+        })
+    }
+}
+
+impl TsdfStageConfig {
+    /// chiro-tsdf's checks, `allocation_stride` ≥ 1, `keep_radius_m` finite and ≥ 0.
+    pub fn validate(&self) -> Result<(), String> {
+        self.map.validate().map_err(|e| e.to_string())?;
+        if !(1..=64).contains(&self.allocation_stride) {
+            return Err(format!("tsdf.allocation_stride must be in 1..=64, is {}", self.allocation_stride));
+        }
+        if !(self.keep_radius_m.is_finite() && self.keep_radius_m >= 0.0) {
+            return Err(format!(
+                "tsdf.keep_radius_m must be finite and >= 0 (0: no radius), is {}",
+                self.keep_radius_m
+            ));
+        }
+        Ok(())
+    }
+
+    /// Whether a memory bound (budget or radius) is set.
+    pub fn bounded(&self) -> bool {
+        self.max_blocks > 0 || self.keep_radius_m > 0.0
+    }
+}
+
+/// One of the two integrators.
+enum Integrator {
+    Projective(ProjectiveIntegrator),
+    Merged(MergedIntegrator),
+}
+
+impl Integrator {
+    fn integrate(
+        &mut self,
+        map: &mut VolumetricMap,
+        frame: &DepthFrame<'_>,
+        probabilities: Option<&ProbabilityView<'_>>,
+    ) -> Result<IntegrationStats, TsdfError> {
+        match self {
+            Integrator::Projective(i) => i.integrate(map, frame, probabilities),
+            Integrator::Merged(i) => i.integrate(map, frame, probabilities),
+        }
+    }
+}
+
+/// What the TSDF stage counts (its `counters` in `/chiro/diagnostics`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct TsdfCounters {
+    /// Frames fused.
+    pub frames_integrated: u64,
+    /// Blocks in the map now.
+    pub blocks: u64,
+    /// Most blocks the map had (after a frame, before pruning).
+    pub peak_blocks: u64,
+    /// Blocks dropped beyond the keep radius so far.
+    pub dropped_beyond_radius: u64,
+    /// Blocks dropped over the budget so far.
+    pub dropped_over_budget: u64,
+    /// Scene graphs published.
+    pub graphs_published: u64,
+}
+
 /// The scene-graph state kept between builds.
 struct HsgState {
     period_ns: u64,
@@ -75,6 +248,8 @@ struct HsgState {
 pub const MESH_TOPIC: &str = "/chiro/mesh";
 /// The schema name Foxglove's 3D panel recognises.
 pub const SCENE_UPDATE_SCHEMA: &str = "foxglove.SceneUpdate";
+/// The (minimal) JSON schema text of the mesh channel.
+pub const SCENE_UPDATE_SCHEMA_TEXT: &str = r#"{"title":"foxglove.SceneUpdate","type":"object"}"#;
 
 /// Frames older than this many stamps behind the newest are forgotten while they wait for a
 /// matching pose or depth image.
@@ -84,7 +259,11 @@ const MAX_PENDING: usize = 8;
 pub struct TsdfStage {
     pose_source: String,
     map: VolumetricMap,
-    integrator: MergedIntegrator,
+    integrator: Integrator,
+    bound: Option<(f64, usize)>,
+    publish_mesh: bool,
+    name: &'static str,
+    counters: TsdfCounters,
     mesher: Mesher,
     camera: Option<PinholeCamera>,
     depth: BTreeMap<u64, Arc<[u8]>>,
@@ -109,12 +288,27 @@ impl std::fmt::Debug for TsdfStage {
 
 impl TsdfStage {
     /// A stage with `cfg` (validated) taking poses from `pose_source`.
-    pub fn new(cfg: TsdfConfig, pose_source: &str) -> Result<Self, String> {
-        let map = VolumetricMap::new(cfg.clone()).map_err(|e| e.to_string())?;
+    pub fn new(cfg: &TsdfStageConfig, pose_source: &str) -> Result<Self, String> {
+        cfg.validate()?;
+        let map = VolumetricMap::new(cfg.map.clone()).map_err(|e| e.to_string())?;
+        let integrator = match cfg.integrator {
+            IntegratorKind::Projective => Integrator::Projective(
+                ProjectiveIntegrator::new(cfg.map.clone()).with_allocation_stride(cfg.allocation_stride),
+            ),
+            IntegratorKind::Merged => Integrator::Merged(MergedIntegrator::new(cfg.map.clone())),
+        };
+        let bound = cfg.bounded().then_some((
+            if cfg.keep_radius_m > 0.0 { cfg.keep_radius_m } else { f64::INFINITY },
+            if cfg.max_blocks > 0 { cfg.max_blocks } else { usize::MAX },
+        ));
         Ok(TsdfStage {
             pose_source: pose_source.to_owned(),
             map,
-            integrator: MergedIntegrator::new(cfg),
+            integrator,
+            bound,
+            publish_mesh: true,
+            name: "tsdf",
+            counters: TsdfCounters::default(),
             mesher: Mesher::default(),
             camera: None,
             depth: BTreeMap::new(),
@@ -135,6 +329,27 @@ impl TsdfStage {
     pub fn with_labels(mut self, labels_topic: &str, label_map_topic: &str) -> Self {
         self.labels_source = Some((labels_topic.to_owned(), label_map_topic.to_owned()));
         self
+    }
+
+    /// The scene-graph stage of its own (`chiro node hsg`): the same map, fused from the same
+    /// inputs, but only the scene graph and its deltas published (no mesh), and the stage named
+    /// `hsg`. chiro-tsdf has no way to ship its volume between processes, so an HSG process
+    /// keeps a map of its own.
+    pub fn hsg_only(mut self, cfg: &HsgStageConfig) -> Result<Self, String> {
+        let cfg = HsgStageConfig { enabled: true, ..cfg.clone() };
+        self.publish_mesh = false;
+        self.name = "hsg";
+        self.with_hsg(&cfg)
+    }
+
+    /// The stage's counters (also in its diagnostics).
+    pub fn counters(&self) -> TsdfCounters {
+        TsdfCounters {
+            frames_integrated: self.frames_integrated,
+            graphs_published: self.graphs_published,
+            blocks: self.map.tsdf().block_count() as u64,
+            ..self.counters.clone()
+        }
     }
 
     /// Also builds and publishes the scene graph (when `cfg.enabled`).
@@ -213,9 +428,12 @@ impl TsdfStage {
         let volume = TsdfVolume::new(&self.map, &h.esdf);
         let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
         h.builder.update(&mut h.graph, &volume, stamp).map_err(|e| format!("scene graph: {e}"))?;
-        h.graph.drain_changes();
+        let changes = h.graph.drain_changes();
+        let delta = HsgDelta::of(&h.graph, &changes, self.graphs_published, t);
         let json = chiro_hsg::io::to_string(&h.graph, chiro_hsg::io::Format::Chiro).map_err(|e| e.to_string())?;
         out.push(Envelope::ros(topics::HSG, t, &StringMsg { data: json }));
+        let delta = serde_json::to_value(&delta).map_err(|e| format!("scene graph delta: {e}"))?;
+        out.push(Envelope::json(topics::HSG_DELTA, t, &delta));
         self.graphs_published += 1;
         Ok(())
     }
@@ -265,6 +483,16 @@ impl TsdfStage {
         };
         self.integrator.integrate(&mut self.map, &frame, probabilities.as_ref()).map_err(|e| e.to_string())?;
         self.frames_integrated += 1;
+        self.counters.peak_blocks = self.counters.peak_blocks.max(self.map.tsdf().block_count() as u64);
+        if let Some((radius_m, budget)) = self.bound {
+            let st = self.map.prune(&Point3::from(pose.translation.vector), radius_m, budget);
+            self.counters.dropped_beyond_radius += st.beyond_radius as u64;
+            self.counters.dropped_over_budget += st.over_budget as u64;
+        }
+        if !self.publish_mesh {
+            self.forget_until(t);
+            return Ok(());
+        }
         let changed = self.mesher.update(self.map.tsdf(), self.map.semantic());
         let (sec, nsec) = (t / 1_000_000_000, t % 1_000_000_000);
         for b in changed {
@@ -307,16 +535,20 @@ impl TsdfStage {
             e.schema = Some(Arc::new((
                 SCENE_UPDATE_SCHEMA.to_owned(),
                 "jsonschema".to_owned(),
-                br#"{"title":"foxglove.SceneUpdate","type":"object"}"#.to_vec(),
+                SCENE_UPDATE_SCHEMA_TEXT.as_bytes().to_vec(),
             )));
             out.push(e);
         }
-        // Everything at or before this frame has been used or will never match now.
+        self.forget_until(t);
+        Ok(())
+    }
+
+    /// Everything at or before a fused frame has been used or will never match now.
+    fn forget_until(&mut self, t: u64) {
         self.depth = self.depth.split_off(&(t + 1));
         self.color = self.color.split_off(&(t + 1));
         self.poses = self.poses.split_off(&(t + 1));
         self.labels = self.labels.split_off(&(t + 1));
-        Ok(())
     }
 }
 
@@ -328,7 +560,10 @@ fn keep_recent<V>(m: &mut BTreeMap<u64, V>) {
 
 impl Stage for TsdfStage {
     fn name(&self) -> &str {
-        "tsdf"
+        self.name
+    }
+    fn counters(&self) -> Option<serde_json::Value> {
+        serde_json::to_value(TsdfStage::counters(self)).ok()
     }
     fn accepts(&self, topic: &str) -> bool {
         topic == topics::DEPTH
@@ -388,6 +623,134 @@ impl Stage for TsdfStage {
             _ => Ok(()),
         }
     }
+}
+
+/// The tag of a scene-graph delta message.
+pub const HSG_DELTA_FORMAT: &str = "chiro-hsg-delta";
+
+/// A vertex in a delta: its id and (new) attributes.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeltaVertex {
+    /// The id.
+    pub id: chiro_hsg::NodeId,
+    /// Its attributes after the change.
+    pub attributes: chiro_hsg::Attributes,
+}
+
+/// One message of [`topics::HSG_DELTA`]: chiro-hsg's [`ChangeSet`](chiro_hsg::ChangeSet) since
+/// the previous scene graph, with the new values of what was added or updated. Applied in
+/// order ([`HsgDelta::apply`]) to an empty graph ([`SceneGraph::without_layers`]), the deltas
+/// give each published graph.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HsgDelta {
+    /// [`HSG_DELTA_FORMAT`].
+    pub format: String,
+    /// 0 for the first graph's delta, then 1, 2, ... (a gap means a lost delta).
+    pub sequence: u64,
+    /// The graph's log time, ns.
+    pub stamp_ns: u64,
+    /// Layers inserted.
+    pub layers_added: Vec<chiro_hsg::LayerInfo>,
+    /// Layers removed.
+    pub layers_removed: Vec<chiro_hsg::LayerId>,
+    /// Vertices inserted.
+    pub vertices_added: Vec<DeltaVertex>,
+    /// Vertices whose attributes changed.
+    pub vertices_updated: Vec<DeltaVertex>,
+    /// Vertices removed.
+    pub vertices_removed: Vec<chiro_hsg::NodeId>,
+    /// Edges inserted.
+    pub edges_added: Vec<chiro_hsg::Edge>,
+    /// Edges whose kind, weight or time changed.
+    pub edges_updated: Vec<chiro_hsg::Edge>,
+    /// Edges removed (the two vertex ids).
+    pub edges_removed: Vec<[chiro_hsg::NodeId; 2]>,
+}
+
+impl HsgDelta {
+    /// The delta of `changes` (drained from `graph` after an update) with `graph`'s values.
+    /// The first delta (`sequence` 0) also lists the layers the graph started with.
+    pub fn of(graph: &SceneGraph, changes: &chiro_hsg::ChangeSet, sequence: u64, stamp_ns: u64) -> Self {
+        let vertex =
+            |id: &chiro_hsg::NodeId| graph.attributes(*id).map(|a| DeltaVertex { id: *id, attributes: a.clone() });
+        let edge = |k: &chiro_hsg::EdgeKey| graph.edge(k.first(), k.second()).cloned();
+        let layers_added = if sequence == 0 {
+            graph.layers().cloned().collect()
+        } else {
+            changes.layers_added.iter().filter_map(|id| graph.layer(*id).cloned()).collect()
+        };
+        HsgDelta {
+            format: HSG_DELTA_FORMAT.to_owned(),
+            sequence,
+            stamp_ns,
+            layers_added,
+            layers_removed: changes.layers_removed.iter().copied().collect(),
+            vertices_added: changes.vertices_added.iter().filter_map(vertex).collect(),
+            vertices_updated: changes.vertices_updated.iter().filter_map(vertex).collect(),
+            vertices_removed: changes.vertices_removed.iter().copied().collect(),
+            edges_added: changes.edges_added.iter().filter_map(edge).collect(),
+            edges_updated: changes.edges_updated.iter().filter_map(edge).collect(),
+            edges_removed: changes.edges_removed.iter().map(|k| [k.first(), k.second()]).collect(),
+        }
+    }
+
+    /// Applies the delta to `graph`: removals (edges, vertices, layers), then additions and
+    /// updates (layers, vertices, edges). Something to remove that is already gone is fine;
+    /// an addition the graph refuses is an error naming it.
+    pub fn apply(&self, graph: &mut SceneGraph) -> Result<(), String> {
+        let at = |what: String, e: chiro_hsg::HsgError| format!("hsg delta {}: {what}: {e}", self.sequence);
+        for [a, b] in &self.edges_removed {
+            let _ = graph.remove_edge(*a, *b);
+        }
+        for id in &self.vertices_removed {
+            let _ = graph.remove_vertex(*id);
+        }
+        for id in &self.layers_removed {
+            let _ = graph.remove_layer(*id);
+        }
+        for l in &self.layers_added {
+            if graph.layer(l.id).is_none() {
+                graph.insert_layer(l.clone()).map_err(|e| at(format!("layer {}", l.name), e))?;
+            }
+        }
+        for v in &self.vertices_added {
+            graph.insert_vertex(v.id, v.attributes.clone()).map_err(|e| at(format!("vertex {}", v.id), e))?;
+        }
+        for v in &self.vertices_updated {
+            if graph.vertex(v.id).is_some() {
+                graph
+                    .update_vertex(v.id, |a| *a = v.attributes.clone())
+                    .map_err(|e| at(format!("vertex {}", v.id), e))?;
+            } else {
+                graph.insert_vertex(v.id, v.attributes.clone()).map_err(|e| at(format!("vertex {}", v.id), e))?;
+            }
+        }
+        for e in self.edges_added.iter().chain(&self.edges_updated) {
+            let _ = graph.remove_edge(e.source, e.target);
+            graph.insert_edge(e.clone()).map_err(|err| at(format!("edge {} - {}", e.source, e.target), err))?;
+        }
+        Ok(())
+    }
+}
+
+/// The graph the deltas of an output log give, applied in order from an empty graph, and how
+/// many deltas there were.
+pub fn graph_from_deltas(path: &std::path::Path) -> Result<(SceneGraph, usize), String> {
+    let mut g = SceneGraph::without_layers();
+    let mut n = 0;
+    for m in crate::log::read_messages(path).map_err(|e| e.to_string())?.iter().filter(|m| m.topic == topics::HSG_DELTA)
+    {
+        let d: HsgDelta = serde_json::from_slice(&m.data)
+            .map_err(|e| format!("{}: {} at {} ns: {e}", path.display(), topics::HSG_DELTA, m.log_time_ns))?;
+        if d.sequence != n as u64 {
+            return Err(format!("{}: hsg delta {} follows {} (a delta is missing)", path.display(), d.sequence, n));
+        }
+        d.apply(&mut g)?;
+        n += 1;
+    }
+    Ok((g, n))
 }
 
 /// The final mesh of an output log: the last `SceneUpdate` of each block (deletions applied),
@@ -467,5 +830,46 @@ impl LogMesh {
             }
         }
         Ok(())
+    }
+}
+
+/// One TSDF block's mesh as a Foxglove `SceneUpdate` (JSON, frame `world`) at `stamp_ns`: an
+/// entity `id` with a triangle list and per-vertex colors, or the entity's deletion when `mesh`
+/// is `None` or empty. What the TSDF stage publishes on [`MESH_TOPIC`] and [`mesh_from_log`] reads.
+pub fn scene_update_json(id: &str, stamp_ns: u64, mesh: Option<&chiro_tsdf::BlockMesh>) -> serde_json::Value {
+    let (sec, nsec) = (stamp_ns / 1_000_000_000, stamp_ns % 1_000_000_000);
+    match mesh.filter(|m| !m.is_empty()) {
+        Some(m) => {
+            let points: Vec<_> =
+                m.positions.iter().map(|p| serde_json::json!({"x": p[0], "y": p[1], "z": p[2]})).collect();
+            let colors: Vec<_> = m
+                .colors
+                .iter()
+                .map(|c| {
+                    serde_json::json!({"r": f32::from(c[0]) / 255.0, "g": f32::from(c[1]) / 255.0,
+                        "b": f32::from(c[2]) / 255.0, "a": 1.0})
+                })
+                .collect();
+            let indices: Vec<u32> = m.triangles.iter().flatten().copied().collect();
+            serde_json::json!({
+                "deletions": [],
+                "entities": [{
+                    "timestamp": {"sec": sec, "nsec": nsec}, "frame_id": "world", "id": id,
+                    "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": false, "metadata": [],
+                    "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [],
+                    "texts": [], "models": [],
+                    "triangles": [{
+                        "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                        "points": points, "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                        "colors": colors, "indices": indices,
+                    }],
+                }],
+            })
+        }
+        None => serde_json::json!({
+            "deletions": [{"timestamp": {"sec": sec, "nsec": nsec}, "type": 0, "id": id}],
+            "entities": [],
+        }),
     }
 }

@@ -443,7 +443,7 @@ fn lockstep_run_is_byte_identical_and_passes_inputs_through() {
         .unwrap();
     let cfg = RuntimeConfig::default();
     let stages = || -> Vec<Box<dyn Stage>> {
-        let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(Default::default(), &cfg.pose_source).unwrap();
+        let tsdf = chiro_runtime::tsdf_stage::TsdfStage::new(&Default::default(), &cfg.pose_source).unwrap();
         vec![Box::new(PoseStage::new(&cfg.pose_source)), Box::new(tsdf)]
     };
     let (a, b, c) = (tmp.path().join("a.mcap"), tmp.path().join("b.mcap"), tmp.path().join("c.mcap"));
