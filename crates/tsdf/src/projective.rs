@@ -19,6 +19,12 @@
 //!
 //! Deterministic: the block list is sorted, each block is written by one task from read-only
 //! frame data, so the volume is byte-identical for any thread count.
+//!
+//! Speed: a block's voxels are walked a row of 8 at a time in fixed-size lane arrays, so the
+//! projection, the depth lookup, the depth test and the distance compile to SIMD on the baseline
+//! targets (SSE2 on x86-64, NEON on aarch64; no target-cpu flags); pinhole rays are computed, not
+//! read from a table; the band allocation handles 8 sampled pixels at once. BENCHMARKS.md has the
+//! figures against Open3D.
 
 use chiro_types::{ImageView, PinholeCamera, ProbabilityView, Rgb8};
 use rayon::prelude::*;
