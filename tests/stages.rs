@@ -278,3 +278,31 @@ fn tsdf_and_hsg_stages_run_as_their_own_processes() {
         chiro_runtime::wire::decode(&msgs.iter().rev().find(|m| m.topic == topics::HSG).unwrap().data).unwrap();
     assert_eq!(chiro_hsg::io::to_string(&from_deltas, chiro_hsg::io::Format::Chiro).unwrap(), last.data);
 }
+
+/// `chiro node estimator` between `chiro replay` and `chiro record`: the estimator's status
+/// (and its diagnostics) reach the recording from its own process.
+#[test]
+fn estimator_stage_runs_as_its_own_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = sim_log(tmp.path(), "apartment");
+    let cfg = tmp.path().join("est.toml");
+    std::fs::write(&cfg, "[estimator]\nenabled = true\n").unwrap();
+    let out = tmp.path().join("rec.mcap");
+    let prefix = format!("chiro-est-node-{}", std::process::id());
+    let common = ["--prefix", &prefix, "-c", s(&cfg)];
+    let mut rec = Watched::spawn(&[&["-v", "record", "-o", s(&out)][..], &common].concat());
+    let mut est = Watched::spawn(&[&["-v", "node", "estimator"][..], &common].concat());
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    est.wait_line(&["chiro-node-estimator@", "dead node(s) cleaned"]);
+    std::thread::sleep(Duration::from_millis(800));
+    ok(&[&["replay", s(&log)][..], &common].concat());
+    let summary = est.terminate();
+    rec.terminate();
+    assert!(summary.contains("stage estimator:"), "{summary}");
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let status = msgs.iter().filter(|m| m.topic == chiro_runtime::estimator_stage::STATUS).count();
+    assert!(status > 0, "no estimator status from its process");
+    let d = final_stage_diagnostics(&out, "estimator");
+    // Every IMU sample reached the stage (the IMU service's buffer holds 256 samples).
+    assert!(d["processed"].as_u64().unwrap() >= msgs.iter().filter(|m| m.topic == topics::IMU).count() as u64, "{d}");
+}

@@ -9,13 +9,14 @@ pub enum Stage {
     Source,
     /// Trajectory and /tf from the configured pose_source channel.
     Pose,
-    /// LDMF state estimation.
+    /// LDMF state estimation (the `[estimator]` table; its mode must not be off).
     Estimator,
-    /// BatNet segmentation.
+    /// BatNet segmentation (the `[segnet]` table).
     Segnet,
-    /// Semantic TSDF and meshing.
+    /// Semantic TSDF and meshing (`[tsdf]`; the scene graph is the hsg stage's).
     Tsdf,
-    /// Hierarchical scene graph.
+    /// Hierarchical scene graph (`[hsg]`): a TSDF map of its own from the same depth and poses,
+    /// publishing only the graph and its deltas.
     Hsg,
     /// Writes the services into an MCAP log (`-o`; same as `chiro record`).
     Recorder,

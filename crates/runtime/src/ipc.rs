@@ -709,11 +709,12 @@ pub struct RecordReport {
 /// How often the recorder looks for dead stage processes.
 pub const DEAD_NODE_CHECK_PERIOD: Duration = Duration::from_millis(100);
 
-/// Records the [`SERVICE_TOPICS`] services into an MCAP log (the recorder alone,
+/// Records the `services` (see [`service_topics`]) into an MCAP log (the recorder alone,
 /// `chiro record`) until `stop`, Ctrl-C or SIGTERM; the log is finished and readable then.
 /// Every [`DEAD_NODE_CHECK_PERIOD`] it looks for stage processes of its pipeline that died
 /// (and counts those that had died before it started): each is warned about, its stale resources removed, and a `/chiro/diagnostics` JSON message
-/// (`"event":"stage_died"`, the stage, its pid and the running `dead_stages` count) written.
+/// (`"event":"stage_died"`, the stage, its pid and the running `dead_stages` count) written;
+/// each stage process of the pipeline that starts (or restarts) gets a `"stage_started"` one.
 pub fn record(
     output: &std::path::Path,
     prefix: &str,

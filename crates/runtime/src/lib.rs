@@ -47,10 +47,21 @@
 //!   frames for the TSDF stage (`runtime.pose_source = "estimator"`); status only until it is
 //!   initialized; bad inputs are skipped and counted.
 //!
-//! Not built yet: visual factors in the estimator stage (it subscribes to the images but
-//! ignores them); segnet and HSG as `chiro node` processes (there stage outputs
-//! are not routed to other stages); automatic
-//! restart of a dead stage process (it is reported, and restarted by hand with `chiro node`).
+//! - [`stages`]: the stages a config asks for, all for `chiro run` or one for `chiro node
+//!   <stage>` (pose, estimator, segnet, tsdf, hsg), which runs it as its own process on the
+//!   same iceoryx2 services ([`ipc::run_node`], channels [`ipc::service_topics`]); each node
+//!   publishes its own diagnostics (latency, drops from sequence gaps, the stage's counters)
+//!   and the recorder writes `stage_started` / `stage_died` events, so a stage killed mid-run is
+//!   reported and started again without the others.
+//! - The TSDF stage's integrator is chiro-tsdf's projective one by default (`[tsdf] integrator
+//!   = "merged"` for the paper's); `[tsdf] max_blocks` / `keep_radius_m` bound the map, the
+//!   dropped blocks counted in the stage's diagnostics. The scene graph also goes out as
+//!   deltas (`/chiro/hsg/delta`, [`tsdf_stage::HsgDelta`]).
+//!
+//! Not built yet: visual factors in the estimator stage in GNSS/IMU mode (it subscribes to the
+//! images but ignores them); automatic restart of a dead stage process (it is reported, and
+//! restarted by hand with `chiro node`); the HSG process keeps its own map (chiro-tsdf has no
+//! way to ship its volume between processes).
 //!
 //! ```
 //! use chiro_runtime::config::Config;
