@@ -68,6 +68,14 @@ fn frames() -> (Vec<Frame>, &'static str) {
     (out, "synthetic")
 }
 
+/// CPU time the calling thread has run, ns (Linux `/proc/thread-self/schedstat`), so the
+/// 1-thread arms can also be reported as CPU time per frame, which a loaded machine inflates
+/// far less than wall time (time spent waiting for a core is not counted).
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
 fn bench(c: &mut Criterion) {
     let (frames, source) = frames();
     // Ping-pong through the sequence so consecutive frames are always neighbours.
@@ -89,27 +97,34 @@ fn bench(c: &mut Criterion) {
         let mut k = 0usize;
         let mut tracked = 0usize;
         let mut processed = 0usize;
+        let mut cpu_ns = 0u64;
         // The criterion group is not `Send`: each frame is handed to the pool (a few µs).
         group.bench_function(name, |b| {
             b.iter(|| {
                 let (rgb, depth) = &frames[order[k % order.len()]];
                 let stamp = Stamp::from_nanos(k as i64 * 33_000_000 + 1);
-                let (t, n) = pool.install(|| {
+                let (t, n, cpu) = pool.install(|| {
                     let view = ImageView::tight(W, H, rgb).unwrap();
                     let dv = DepthInput::Mm(ImageView::tight(W, H, depth).unwrap());
+                    let t0 = thread_cpu_ns();
                     let out = fe.process(stamp, &view, Some(dv)).unwrap();
-                    (out.stats.tracked, out.features.len())
+                    let cpu = t0.zip(thread_cpu_ns()).map_or(0, |(a, b)| b.saturating_sub(a));
+                    (out.stats.tracked, out.features.len(), cpu)
                 });
+                cpu_ns += cpu;
                 tracked += t;
                 processed += 1;
                 k += 1;
                 n
             })
         });
-        eprintln!(
-            "{name}: mean tracked per frame {:.1} over {processed} frames",
-            tracked as f64 / processed.max(1) as f64
-        );
+        let per_frame = processed.max(1) as f64;
+        let cpu = if threads == Some(1) {
+            format!(", CPU time of the pool thread {:.3} ms per frame", cpu_ns as f64 * 1e-6 / per_frame)
+        } else {
+            String::new()
+        };
+        eprintln!("{name}: mean tracked per frame {:.1} over {processed} frames{cpu}", tracked as f64 / per_frame);
     }
     group.finish();
 }

@@ -1,6 +1,11 @@
 //! Shi–Tomasi corners (the smaller eigenvalue of the structure tensor) spread over the image:
 //! at most one new corner per grid cell, none in a cell that already holds a track, none
 //! closer than a minimum distance to any track, strongest first.
+//!
+//! Only the free cells are scored (after the first frame most cells hold a track): each one
+//! with a rim for the box sums and the non-maximum suppression, in a small buffer whose rows
+//! are summed with plain slice arithmetic (packed SSE2 / NEON). A pixel's score is the same
+//! float whichever cell computes it, so overlapping rims agree.
 
 use super::pyramid::GrayImage;
 
@@ -25,10 +30,15 @@ pub struct Detector {
     cell_px: usize,
     cols: usize,
     rows: usize,
+    /// Gradient products of one cell with its rim, `patch_side²` each.
     ixx: Vec<f32>,
     ixy: Vec<f32>,
     iyy: Vec<f32>,
-    tmp: Vec<f32>,
+    /// Vertical box sums of one row of a cell's products (three channels).
+    row_sums: Vec<f32>,
+    /// Full box sums of one row (three channels).
+    box_sums: Vec<f32>,
+    /// Full-image score map; valid only in the free cells scored this frame and their rims.
     score: Vec<f32>,
     /// Per cell: whether a track occupies it.
     occupied: Vec<bool>,
@@ -39,6 +49,12 @@ pub struct Detector {
 /// Half size of the box over which the structure tensor is summed (a 5×5 box).
 const BOX_HALF: usize = 2;
 
+/// Side of the product buffer of one cell: the cell, the one-pixel suppression rim and the
+/// box rim on both sides.
+fn patch_side(cell_px: usize) -> usize {
+    cell_px + 2 + 2 * BOX_HALF
+}
+
 impl Detector {
     /// Buffers for a `width`×`height` image and grid cells of `cell_px`.
     pub fn new(width: usize, height: usize, cell_px: usize) -> Self {
@@ -46,16 +62,18 @@ impl Detector {
         let cols = width.div_ceil(cell_px);
         let rows = height.div_ceil(cell_px);
         let n = width * height;
+        let patch = patch_side(cell_px);
         Detector {
             width,
             height,
             cell_px,
             cols,
             rows,
-            ixx: vec![0.0; n],
-            ixy: vec![0.0; n],
-            iyy: vec![0.0; n],
-            tmp: vec![0.0; n],
+            ixx: vec![0.0; patch * patch],
+            ixy: vec![0.0; patch * patch],
+            iyy: vec![0.0; patch * patch],
+            row_sums: vec![0.0; 3 * patch],
+            box_sums: vec![0.0; 3 * patch],
             score: vec![0.0; n],
             occupied: vec![false; cols * rows],
             candidates: Vec::with_capacity(cols * rows),
@@ -81,42 +99,89 @@ impl Detector {
         self.ixx.capacity()
             + self.ixy.capacity()
             + self.iyy.capacity()
-            + self.tmp.capacity()
+            + self.row_sums.capacity()
+            + self.box_sums.capacity()
             + self.score.capacity()
             + self.occupied.capacity()
             + self.candidates.capacity()
     }
 
-    /// Computes the score map of `img` (which must be this detector's size).
-    fn score_map(&mut self, img: &GrayImage) {
+    /// Scores the pixels `x0..x1` × `y0..y1` of `img` into the score map (the box of every
+    /// pixel inside the image: `BOX_HALF ≤ x0`, `x1 + BOX_HALF ≤ width`, same for y) and
+    /// returns their best score. Gradients are central differences with edge replication.
+    fn score_rect(&mut self, img: &GrayImage, x0: usize, x1: usize, y0: usize, y1: usize) -> f32 {
         let (w, h) = (self.width, self.height);
         let d = img.data();
-        if d.len() != w * h || w < 3 || h < 3 {
-            return;
+        let (pw, ph) = (x1 - x0 + 2 * BOX_HALF, y1 - y0 + 2 * BOX_HALF);
+        if d.len() != w * h || x1 <= x0 || y1 <= y0 || pw * ph > self.ixx.len() || x1 + BOX_HALF > w {
+            return 0.0;
         }
-        for y in 0..h {
+        let (px0, py0) = (x0 - BOX_HALF, y0 - BOX_HALF);
+        // Gradient products over the rect and its box rim.
+        for r in 0..ph {
+            let y = py0 + r;
             let ym = y.saturating_sub(1);
             let yp = (y + 1).min(h - 1);
-            for x in 0..w {
-                let xm = x.saturating_sub(1);
-                let xp = (x + 1).min(w - 1);
-                let dx = 0.5 * (d[y * w + xp] - d[y * w + xm]);
-                let dy = 0.5 * (d[yp * w + x] - d[ym * w + x]);
-                let i = y * w + x;
-                self.ixx[i] = dx * dx;
-                self.ixy[i] = dx * dy;
-                self.iyy[i] = dy * dy;
+            let (row, above, below) = (&d[y * w..(y + 1) * w], &d[ym * w..(ym + 1) * w], &d[yp * w..(yp + 1) * w]);
+            let xx = &mut self.ixx[r * pw..(r + 1) * pw];
+            let xy = &mut self.ixy[r * pw..(r + 1) * pw];
+            let yy = &mut self.iyy[r * pw..(r + 1) * pw];
+            // Interior columns without clamping; the image's first and last columns replicate.
+            let lo = usize::from(px0 == 0);
+            let hi = pw - usize::from(px0 + pw == w);
+            let left = &row[px0 + lo - 1..px0 + hi - 1];
+            let right = &row[px0 + lo + 1..px0 + hi + 1];
+            let up = &above[px0 + lo..px0 + hi];
+            let down = &below[px0 + lo..px0 + hi];
+            let outs = xx[lo..hi].iter_mut().zip(xy[lo..hi].iter_mut()).zip(yy[lo..hi].iter_mut());
+            for (((a, b), c), ((l, rr), (u, dd))) in outs.zip(left.iter().zip(right).zip(up.iter().zip(down))) {
+                let dx = 0.5 * (rr - l);
+                let dy = 0.5 * (dd - u);
+                *a = dx * dx;
+                *b = dx * dy;
+                *c = dy * dy;
+            }
+            for c in (0..lo).chain(hi..pw) {
+                let x = px0 + c;
+                let dx = 0.5 * (row[(x + 1).min(w - 1)] - row[x.saturating_sub(1)]);
+                let dy = 0.5 * (below[x] - above[x]);
+                xx[c] = dx * dx;
+                xy[c] = dx * dy;
+                yy[c] = dy * dy;
             }
         }
-        box_filter(&mut self.ixx, &mut self.tmp, w, h);
-        box_filter(&mut self.ixy, &mut self.tmp, w, h);
-        box_filter(&mut self.iyy, &mut self.tmp, w, h);
         let norm = 1.0 / ((2 * BOX_HALF + 1) * (2 * BOX_HALF + 1)) as f32;
-        for (((s, a), b), c) in self.score.iter_mut().zip(&self.ixx).zip(&self.ixy).zip(&self.iyy) {
-            let tr = 0.5 * (a + c);
-            let disc = (0.25 * (a - c) * (a - c) + b * b).sqrt();
-            *s = (tr - disc) * norm;
+        let mut best = 0.0f32;
+        for (r, y) in (y0..y1).enumerate() {
+            // Vertical box sums of the three channels, rows r..r+2·BOX_HALF of the products.
+            let (sxx, rest) = self.row_sums.split_at_mut(pw);
+            let (sxy, syy) = rest.split_at_mut(pw);
+            let syy = &mut syy[..pw];
+            for (sum, src) in [(&mut *sxx, &self.ixx), (&mut *sxy, &self.ixy), (&mut *syy, &self.iyy)] {
+                sum.copy_from_slice(&src[r * pw..(r + 1) * pw]);
+                for k in 1..=2 * BOX_HALF {
+                    for (s, v) in sum.iter_mut().zip(&src[(r + k) * pw..(r + k + 1) * pw]) {
+                        *s += v;
+                    }
+                }
+            }
+            // Horizontal box sums and the smaller eigenvalue.
+            let m = x1 - x0;
+            let (hxx, rest) = self.box_sums.split_at_mut(m);
+            let (hxy, rest) = rest.split_at_mut(m);
+            let hyy = &mut rest[..m];
+            for (dst, src) in [(&mut *hxx, &*sxx), (&mut *hxy, &*sxy), (&mut *hyy, &*syy)] {
+                hsum5(src, dst);
+            }
+            let out = &mut self.score[y * w + x0..y * w + x1];
+            for (o, ((a, b), c)) in out.iter_mut().zip(hxx.iter().zip(&*hxy).zip(&*hyy)) {
+                let tr = 0.5 * (a + c);
+                let disc = (0.25 * (a - c) * (a - c) + b * b).sqrt();
+                *o = (tr - disc) * norm;
+            }
+            best = out.iter().copied().fold(best, f32::max);
         }
+        best
     }
 
     /// Detects new corners in `img` given the `existing` tracks (level-0 pixels): at most one
@@ -148,13 +213,29 @@ impl Detector {
         if self.occupied.iter().all(|o| *o) {
             return;
         }
-        self.score_map(img);
         let (w, h) = (self.width, self.height);
         let border = border_px.max(BOX_HALF + 1);
-        if w <= 2 * border || h <= 2 * border {
+        if w <= 2 * border || h <= 2 * border || img.data().len() != w * h {
             return;
         }
-        let best = self.score.iter().copied().fold(0.0f32, f32::max);
+        // Score every free cell's candidate pixels and their one-pixel rim (for the
+        // non-maximum suppression); the best over them sets the relative threshold (as
+        // OpenCV's `goodFeaturesToTrack` takes the best inside its mask).
+        let mut best = 0.0f32;
+        for cy in 0..self.rows {
+            for cx in 0..self.cols {
+                if self.occupied.get(cy * self.cols + cx).copied().unwrap_or(true) {
+                    continue;
+                }
+                let x0 = (cx * self.cell_px).max(border) - 1;
+                let x1 = ((cx + 1) * self.cell_px).min(w - border) + 1;
+                let y0 = (cy * self.cell_px).max(border) - 1;
+                let y1 = ((cy + 1) * self.cell_px).min(h - border) + 1;
+                if x0 + 2 < x1 && y0 + 2 < y1 {
+                    best = best.max(self.score_rect(img, x0, x1, y0, y1));
+                }
+            }
+        }
         let threshold = (quality_level * best).max(min_score);
         self.candidates.clear();
         for cy in 0..self.rows {
@@ -213,29 +294,13 @@ fn is_local_max(score: &[f32], w: usize, x: usize, y: usize) -> bool {
     true
 }
 
-/// In-place (2·BOX_HALF+1)² box sum with edge replication; `tmp` is scratch of the same size.
-fn box_filter(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
-    let r = BOX_HALF as isize;
-    for y in 0..h {
-        let row = &buf[y * w..(y + 1) * w];
-        let out = &mut tmp[y * w..(y + 1) * w];
-        for (x, o) in out.iter_mut().enumerate() {
-            let mut s = 0.0;
-            for k in -r..=r {
-                s += row[(x as isize + k).clamp(0, w as isize - 1) as usize];
-            }
-            *o = s;
-        }
-    }
-    for y in 0..h {
-        let out = &mut buf[y * w..(y + 1) * w];
-        out.iter_mut().for_each(|v| *v = 0.0);
-        for k in -r..=r {
-            let yy = (y as isize + k).clamp(0, h as isize - 1) as usize;
-            let src = &tmp[yy * w..(yy + 1) * w];
-            for (o, s) in out.iter_mut().zip(src) {
-                *o += s;
-            }
-        }
+/// `dst[c] = src[c] + … + src[c + 2·BOX_HALF]` (a 5-tap box along the row), for every `c` of
+/// `dst` (`src` is `2·BOX_HALF` longer).
+#[inline]
+fn hsum5(src: &[f32], dst: &mut [f32]) {
+    const _: () = assert!(BOX_HALF == 2, "hsum5 is written for a 5-tap box");
+    let taps = src.iter().zip(&src[1..]).zip(&src[2..]).zip(&src[3..]).zip(&src[4..]);
+    for (o, ((((a, b), c), d), e)) in dst.iter_mut().zip(taps) {
+        *o = (((a + b) + c) + d) + e;
     }
 }

@@ -61,9 +61,10 @@ mod tests;
 
 pub use detect::{Corner, Detector};
 pub use klt::{
-    KltFailure, KltParams, MAX_HALF_WINDOW, refine_with_template, store_template, template_len, track_point,
+    KltFailure, KltParams, KltScratch, MAX_HALF_WINDOW, refine_with_template, refine_with_template_with,
+    store_template, template_len, track_point, track_point_with,
 };
-pub use pyramid::{GrayImage, Pyramid};
+pub use pyramid::{GrayImage, LEVEL_PAD_PX, PaddedImage, Pyramid};
 pub use ransac::{RansacResult, ransac_fundamental, sampson_sq};
 
 use chiro_types::camera::CameraError;
@@ -73,6 +74,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Tracks per rayon task in the parallel path (each task holds one [`KltScratch`]).
+const PARALLEL_CHUNK: usize = 8;
 
 /// Front-end settings. Every field has a default ([`FrontEndConfig::default`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -471,6 +475,8 @@ pub struct FrontEnd {
     template_len: usize,
     slot_used: Vec<bool>,
     rng: ChaCha8Rng,
+    /// KLT scratch of the sequential path (the parallel path keeps one per chunk on the stack).
+    klt_scratch: Box<KltScratch>,
     next_id: u64,
     offered: u64,
     last_stamp: Option<Stamp>,
@@ -499,6 +505,7 @@ impl FrontEnd {
             template_len: tlen,
             slot_used: vec![false; n],
             rng: ChaCha8Rng::seed_from_u64(config.ransac_seed),
+            klt_scratch: Box::default(),
             klt,
             prev: Pyramid::new(w, h, config.pyramid_levels),
             cur: Pyramid::new(w, h, config.pyramid_levels),
@@ -644,12 +651,12 @@ impl FrontEnd {
         let shift_sq = (self.config.template_max_shift_px * self.config.template_max_shift_px) as f32;
         let (templates, tlen, refine) = (&self.templates, self.template_len, self.config.template_refine);
         let base = cur.level(0);
-        let one = |t: &Track| -> TrackResult {
-            let q = match track_point(prev, cur, t.px, t.px, klt) {
+        let one = |s: &mut KltScratch, t: &Track| -> TrackResult {
+            let q = match track_point_with(s, prev, cur, t.px, t.px, klt) {
                 Err(_) => return TrackResult { px: t.px, outcome: Outcome::Klt },
                 Ok(q) => q,
             };
-            match track_point(cur, prev, q, t.px, klt) {
+            match track_point_with(s, cur, prev, q, t.px, klt) {
                 Err(_) => return TrackResult { px: q, outcome: Outcome::ForwardBackward },
                 Ok(back) => {
                     let e = (back[0] - t.px[0]).powi(2) + (back[1] - t.px[1]).powi(2);
@@ -665,7 +672,7 @@ impl FrontEnd {
             let (Some(base), Some(tpl)) = (base, templates.get(start..start + tlen)) else {
                 return TrackResult { px: q, outcome: Outcome::Template };
             };
-            match refine_with_template(base, tpl, q, klt) {
+            match refine_with_template_with(s, base, tpl, q, klt) {
                 Ok((r, _)) if (r[0] - q[0]).powi(2) + (r[1] - q[1]).powi(2) <= shift_sq => {
                     TrackResult { px: r, outcome: Outcome::Ok }
                 }
@@ -673,11 +680,23 @@ impl FrontEnd {
             }
         };
         self.results.clear();
+        self.results.resize(self.tracks.len(), TrackResult::default());
         if self.config.parallel {
-            self.results.resize(self.tracks.len(), TrackResult::default());
-            self.results.par_iter_mut().zip(self.tracks.par_iter()).for_each(|(r, t)| *r = one(t));
+            // One scratch per chunk of tracks, on the worker's stack; every track is computed
+            // alone, so the chunking does not change the output.
+            self.results.par_chunks_mut(PARALLEL_CHUNK).zip(self.tracks.par_chunks(PARALLEL_CHUNK)).for_each(
+                |(rs, ts)| {
+                    let mut s = KltScratch::default();
+                    for (r, t) in rs.iter_mut().zip(ts) {
+                        *r = one(&mut s, t);
+                    }
+                },
+            );
         } else {
-            self.results.extend(self.tracks.iter().map(one));
+            let s = &mut self.klt_scratch;
+            for (r, t) in self.results.iter_mut().zip(&self.tracks) {
+                *r = one(s, t);
+            }
         }
     }
 

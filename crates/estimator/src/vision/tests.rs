@@ -157,6 +157,28 @@ fn pyramid_levels_halve() {
     assert!(q.level(2).unwrap().data().iter().all(|v| (v - 42.0).abs() < 1e-4));
 }
 
+#[test]
+fn padded_levels_replicate_the_edge() {
+    // Odd sizes, so the halving rounds up and the pyramid's last column is a clamped tap.
+    let tex = Texture::new(3);
+    let p = pyramid_of(&tex.gray(65, 37, [0.0, 0.0]), 3);
+    assert!(p.padded(0).is_none());
+    for i in 1..p.len() {
+        let (level, padded) = (p.level(i).unwrap(), p.padded(i).unwrap());
+        assert_eq!((padded.width(), padded.height(), padded.pad()), (level.width(), level.height(), LEVEL_PAD_PX));
+        let pad = padded.pad() as isize;
+        let mut checked = 0;
+        for y in -pad..level.height() as isize + pad {
+            for x in -pad..level.width() as isize + pad {
+                let v = padded.data()[(y + pad) as usize * padded.stride() + (x + pad) as usize];
+                assert_eq!(v, level.at_clamped(x, y), "level {i} at {x},{y}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, padded.data().len());
+    }
+}
+
 // ---------------------------------------------------------------- RANSAC
 
 #[test]
