@@ -223,6 +223,24 @@ fn builder_office(c: &mut Criterion) {
     q.bench_function("room_containing_x200_cells", |b| {
         b.iter(|| pts.iter().filter_map(|p| bl.room_containing(p)).count())
     });
+    // The path of rooms between the first and the last room (across both stories when the
+    // stairs are found), and "what is on" each static entity.
+    let rooms: Vec<NodeId> = g.layer_vertices(LayerId::ROOMS).map(|v| v.id()).collect();
+    if let (Some(&first), Some(&last)) = (rooms.first(), rooms.last()) {
+        q.bench_function("room_path_first_to_last", |b| b.iter(|| black_box(g.room_path(first, last))));
+    }
+    let entities: Vec<NodeId> =
+        g.layer_vertices(LayerId::ENTITIES).filter(|v| !v.attributes.is_time_varying()).map(|v| v.id()).collect();
+    q.bench_function("on_each_entity", |b| b.iter(|| entities.iter().map(|&e| g.on(e).len()).sum::<usize>()));
+    let relations = g
+        .edges()
+        .filter(|e| matches!(e.kind, EdgeKind::On | EdgeKind::NextTo | EdgeKind::InFrontOf))
+        .map(|e| format!("{:?}", e.kind))
+        .fold(std::collections::BTreeMap::<String, usize>::new(), |mut m, k| {
+            *m.entry(k).or_default() += 1;
+            m
+        });
+    println!("office graph: {} rooms, {} static entities, relations {relations:?}", rooms.len(), entities.len());
     q.finish();
 }
 

@@ -12,8 +12,10 @@
 //!   and the floor of the next, a wall between two rooms: the paper's C3/C4/C6/C7 rule).
 //! - Files ([`io`]): chiro's own JSON (schema in [`io::chiro`], exact round trip), Spark-DSG
 //!   JSON in and out ([`io::spark`], the format Hydra writes and the `spark-dsg` package reads),
-//!   Matterport3D `.house` import ([`io::mp3d`]); malformed input gives an error naming the
-//!   file, line or record and field.
+//!   Matterport3D `.house` in and out ([`io::mp3d`]: levels, regions, portals, categories,
+//!   objects; an imported file writes back record for record, a chiro graph with the defaults
+//!   [`io::mp3d::to_string`] documents); malformed input gives an error naming the file, line or
+//!   record and field.
 //! - Queries: room/story of a point or a vertex ([`SceneGraph::room_of_point`],
 //!   [`SceneGraph::room_of`], [`SceneGraph::story_of`]), entities in a room at a time
 //!   ([`SceneGraph::entities_in_room_at`]), a room's mesh blocks, the path of rooms between two
@@ -25,7 +27,8 @@
 //!   them; regions sharing more than two door widths merge), staircases from stair voxels as
 //!   [`RoomKind::Stairs`] rooms connected to the rooms of both stories, constructions keyed by
 //!   the rooms they bound (slabs joining the rooms of two stories, walls the rooms they
-//!   separate), entities as tracked clusters of object voxels, persons/animals/agents with
+//!   separate), entities as tracked clusters of object voxels with "on", "next to" and "in
+//!   front of" relations (stamped when an end's geometry changes), persons/animals/agents with
 //!   tracks from the time-varying layer; ids stable across updates, only real changes in the
 //!   change set. It reads the small [`volume::SemanticVolume`] trait, implemented here by
 //!   [`volume::DenseVolume`] (synthetic worlds: [`synthetic`]) and by [`volume::TsdfVolume`]
@@ -40,11 +43,13 @@
 //!   strips of seed cells along the map's axes, at least `corridor_aspect` times as long as
 //!   wide, as [`RoomKind::Corridor`]); on the simulated office every visited room, both
 //!   corridors included, matches a true room one-to-one.
-//! - Not built: `.house` export (import only); corridors not aligned with the map's axes.
-//!   Time-varying tracks are gated by distance and time from
-//!   the nearer of the last position and a constant-velocity prediction, survive occlusions,
-//!   and are discarded with their meshes after `track_max_age_s` unseen (tested on the
-//!   synthetic building, not yet on the simulator's agents).
+//!   Time-varying tracks: pieces of one agent within `agent_merge_m` are one cluster, gated by
+//!   distance and time from the nearer of the last position and a constant-velocity
+//!   prediction; they survive occlusions and are discarded with their meshes after
+//!   `track_max_age_s` unseen (tested on the synthetic building and on the simulator's two
+//!   walking persons and pet: one id each for the whole flight, through an 18 s occlusion).
+//! - Not built: corridors not aligned with the map's axes (a diagonal corridor is not split
+//!   from the hall it opens into).
 //!
 //! ```
 //! use chiro_hsg::{Attributes, Common, LayerId, NodeId, RoomKind, SceneGraph};

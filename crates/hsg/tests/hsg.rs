@@ -752,6 +752,62 @@ mod builder {
         assert_eq!(io::chiro::to_string(&g2), first_json);
     }
 
+    /// A consumer's copy, brought up to date from a drained change set and the graph's state.
+    fn apply(mirror: &mut SceneGraph, g: &SceneGraph, c: &chiro_hsg::ChangeSet) {
+        for k in &c.edges_removed {
+            let _ = mirror.remove_edge(k.first(), k.second());
+        }
+        for id in &c.vertices_removed {
+            mirror.remove_vertex(*id).unwrap();
+        }
+        for id in &c.vertices_added {
+            mirror.insert_vertex(*id, g.attributes(*id).unwrap().clone()).unwrap();
+        }
+        for id in &c.vertices_updated {
+            let a = g.attributes(*id).unwrap().clone();
+            mirror.update_vertex(*id, |m| *m = a).unwrap();
+        }
+        for k in c.edges_added.iter().chain(&c.edges_updated) {
+            mirror.insert_edge(g.edge(k.first(), k.second()).unwrap().clone()).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_consumer_kept_up_to_date_by_drained_change_sets_equals_the_graph() {
+        let (mut g, mut b, mut vol) = built();
+        let mut mirror = SceneGraph::new();
+        let c = g.drain_changes();
+        apply(&mut mirror, &g, &c);
+        assert_eq!(io::chiro::to_string(&mirror), io::chiro::to_string(&g));
+        let p = nalgebra::Point3::new;
+        for k in 0..8u32 {
+            // A person walking, an object added, split, moved and removed, a person expiring.
+            synthetic::person_at_step(&mut vol, k);
+            match k {
+                2 => vol.fill(p(4.0, 1.0, 3.2), p(4.6, 1.6, 3.7), Role::Furniture, 7),
+                3 => vol.clear(p(1.8, 1.0, 0.6), p(2.0, 2.0, 0.8)),
+                4 => {
+                    vol.clear(p(4.0, 1.0, 3.2), p(4.6, 1.6, 3.7));
+                    vol.fill(p(8.0, 1.0, 3.2), p(8.6, 1.6, 3.7), Role::Furniture, 7);
+                }
+                5 => vol.clear(p(1.4, 1.3, 0.8), p(1.8, 1.6, 0.9)),
+                _ => {}
+            }
+            vol.update_esdf(2.0);
+            let t = if k == 7 { s(100) } else { s(i64::from(k) + 1) };
+            if k == 7 {
+                vol.clear_dynamic();
+            }
+            b.update(&mut g, &vol, t).unwrap();
+            let c = g.drain_changes();
+            assert!(!c.is_empty(), "update {k} changed something");
+            apply(&mut mirror, &g, &c);
+            mirror.check_invariants().unwrap();
+            assert_eq!(io::chiro::to_string(&mirror), io::chiro::to_string(&g), "after update {k}");
+        }
+        assert!(g.vertices().all(|v| !v.attributes.is_time_varying()), "the person expired");
+    }
+
     #[test]
     fn persons_are_tracked_and_discarded_with_their_meshes() {
         let (mut g, mut b, mut vol) = built();
