@@ -73,7 +73,10 @@ fn look_at(eye: Point3<f64>, target: Point3<f64>) -> Transform<World, Camera> {
 
 /// Renders f32 depth (z) bytes of a world seen from a pose.
 fn render(world: &dyn World3, pose: &Transform<World, Camera>) -> Vec<u8> {
-    let cam = camera();
+    render_with(world, pose, &camera())
+}
+
+fn render_with(world: &dyn World3, pose: &Transform<World, Camera>, cam: &PinholeCamera) -> Vec<u8> {
     let mut out = Vec::with_capacity((W * H * 4) as usize);
     for y in 0..H {
         for x in 0..W {
@@ -784,6 +787,49 @@ fn compare_to_reference(reference: &VolumetricMap, other: &VolumetricMap, tau: f
     let n = diffs.len().max(1);
     let mean = diffs.iter().sum::<f64>() / n as f64;
     (both, only_ref, mean, diffs.get(n * 99 / 100).copied().unwrap_or(0.0), diffs.last().copied().unwrap_or(0.0))
+}
+
+/// A camera with lens distortion takes the projective integrator's other path (the ray table and
+/// the camera model's projection instead of the pinhole formulas): it must meet the same bounds
+/// against the reference as the pinhole camera does.
+#[test]
+fn projective_with_a_distorted_camera_agrees_with_the_reference() {
+    let cam = PinholeCamera {
+        distortion: chiro_types::Distortion::RadTan { k1: -0.08, k2: 0.01, p1: 0.001, p2: -0.001, k3: 0.0 },
+        ..camera()
+    };
+    let s = sphere();
+    let poses = sphere_poses();
+    let depths: Vec<Vec<u8>> = poses.iter().map(|p| render_with(&s, p, &cam)).collect();
+    let c = TsdfConfig { free_space: FreeSpace::AllocatedBlocks, ..cfg(0.03, 0.12, false) };
+    let mut reference = VolumetricMap::new(c.clone()).unwrap();
+    let mut projective = VolumetricMap::new(c.clone()).unwrap();
+    let mut ri = ReferenceIntegrator::new(c.clone());
+    let mut pi = ProjectiveIntegrator::new(c.clone());
+    for (i, (p, d)) in poses.iter().zip(&depths).enumerate() {
+        let f = DepthFrame { camera: cam, ..frame(d, *p, i as f64) };
+        let sr = ri.integrate(&mut reference, &f, None).unwrap();
+        let sp = pi.integrate(&mut projective, &f, None).unwrap();
+        assert_eq!(sr.pixels_integrated, sp.pixels_integrated);
+        assert!(sp.voxels_updated > 1000, "{sp:?}");
+    }
+    let vs = c.voxel_size_m;
+    let (both, only_ref, mean, p99, max) = compare_to_reference(&reference, &projective, 0.06);
+    let frac = both as f64 / (both + only_ref) as f64;
+    println!(
+        "distorted: {both} voxels in both, {only_ref} only in the reference ({:.2} %), mean |d| {:.3} voxel, \
+         p99 {:.3}, max {:.3}",
+        100.0 * frac,
+        mean / vs,
+        p99 / vs,
+        max / vs
+    );
+    assert!(frac >= 0.97 && mean < 0.3 * vs && p99 < 2.0 * vs, "coverage {frac} mean {mean} p99 {p99}");
+    let mut errors = voxel_errors(&projective, &s, vs);
+    errors.sort_by(f64::total_cmp);
+    let n = errors.len();
+    let mean_truth = errors.iter().sum::<f64>() / n as f64 / vs;
+    assert!(n > 2000 && mean_truth < 0.8, "n {n} mean {mean_truth}");
 }
 
 #[test]
