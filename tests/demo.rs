@@ -51,6 +51,9 @@ fn demo_runs_and_reports_measured_figures() {
         "truth.tum",
         "scene_graph.json",
         "scene_truth.json",
+        "plan.png",
+        "trajectory.png",
+        "demo.mcap",
     ] {
         let p = out.join(f);
         assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 0, "{} missing or empty", p.display());
@@ -89,6 +92,47 @@ fn demo_runs_and_reports_measured_figures() {
     } else {
         assert!(label_acc > 80.0, "mesh label accuracy with true labels {label_acc} %\n{report}");
     }
+    // The pictures decode; the plan has one panel per story found (at least one).
+    for f in ["plan.png", "trajectory.png"] {
+        let img = image::open(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(img.width() >= 200 && img.height() >= 100, "{f} is {}x{}", img.width(), img.height());
+    }
+    // The output MCAP reads back through `chiro export` like any `chiro run` output: the mesh is
+    // the demo's mesh, the graph its graph, the trajectory its LDMF keyframes.
+    let log = out.join("demo.mcap");
+    let export = |args: &[&str], to: &Path| {
+        let st =
+            Command::new(env!("CARGO_BIN_EXE_chiro")).arg("export").args(args).arg(&log).arg("-o").arg(to).status();
+        assert!(st.expect("running chiro export").success(), "chiro export {args:?} failed");
+    };
+    let mesh_out = dir.path().join("from_log.ply");
+    export(&["mesh"], &mesh_out);
+    let from_log = ply_counts(&mesh_out);
+    let direct = ply_counts(&out.join("mesh.ply"));
+    assert_eq!(from_log.1, direct.1, "triangles in the log's mesh vs mesh.ply");
+    let hsg_out = dir.path().join("from_log.json");
+    export(&["hsg"], &hsg_out);
+    let (from_log_graph, _) = chiro_hsg::io::read_file(&hsg_out, None).unwrap();
+    assert_eq!(from_log_graph.num_vertices(), graph.num_vertices());
+    assert_eq!(from_log_graph.num_edges(), graph.num_edges());
+    let tum_out = dir.path().join("from_log.tum");
+    export(&["trajectory", "--format", "tum"], &tum_out);
+    let rows = |p: &Path| std::fs::read_to_string(p).unwrap().lines().filter(|l| !l.starts_with('#')).count();
+    assert_eq!(rows(&tum_out), rows(&out.join("ldmf.tum")), "poses in the log vs ldmf.tum");
+}
+
+/// (vertices, triangles) from a PLY header.
+fn ply_counts(path: &Path) -> (usize, usize) {
+    let bytes = std::fs::read(path).unwrap();
+    let end = bytes.windows(10).position(|w| w == b"end_header").expect("PLY header");
+    let header = String::from_utf8_lossy(&bytes[..end]);
+    let count = |what: &str| {
+        header
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("element {what} ")).map(|n| n.trim().parse::<usize>().unwrap()))
+            .unwrap_or(0)
+    };
+    (count("vertex"), count("face"))
 }
 
 /// Without ONNX Runtime the demo stops, naming how to get it (no silent fallback to true labels).

@@ -39,6 +39,9 @@ use chiro_types::{ProbabilityView, Stamp, Transform};
 use clap::Args;
 use nalgebra::{Point3, Rotation3, UnitQuaternion, Vector3};
 
+#[path = "demo_log.rs"]
+mod demo_log;
+
 #[derive(Debug, Args)]
 pub struct DemoArgs {
     /// Output folder.
@@ -104,6 +107,7 @@ struct Timings {
     esdf: Duration,
     hsg: Duration,
     write: Duration,
+    log: Duration,
 }
 
 /// One epoch's SPP outcome against the truth.
@@ -519,11 +523,16 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut initial_state: Option<(f64, UnitQuaternion<f64>, Vector3<f64>)> = None;
     let gps_s = |stamp: Stamp| GpsTime::from_stamp(stamp).map(|g| g.secs_since_epoch());
     let mut last_stamp = sim.start_stamp();
+    let mcap_path = args.output.join("demo.mcap");
+    let mut log = demo_log::DemoLog::create(&mcap_path, &sim)?;
     let mut samples = sim.samples();
     loop {
         let t_render = Instant::now();
         let Some(sample) = samples.next() else { break };
         times.render += t_render.elapsed();
+        let t_log = Instant::now();
+        log.input(&sample)?;
+        times.log += t_log.elapsed();
         last_stamp = sample.stamp();
         match sample {
             SimSample::Truth(t) => {
@@ -599,6 +608,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                         .and_then(|rgb| Ok(seg.segment_at_image_size(&rgb)?))
                         .with_context(|| format!("segmenting frame {}", frame.index))?;
                     times.segment += t_seg.elapsed();
+                    let t_log = Instant::now();
+                    log.labels(frame.stamp, frame.width, frame.height, out.labels())?;
+                    times.log += t_log.elapsed();
                     for (&t, &p) in frame.labels.iter().zip(out.labels()) {
                         if let Some(c) = confusion.get_mut(usize::from(t)).and_then(|r| r.get_mut(usize::from(p))) {
                             *c += 1;
@@ -607,6 +619,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     probs.clear();
                     probs.extend_from_slice(out.probability_data());
                 } else {
+                    log.labels(frame.stamp, frame.width, frame.height, &frame.labels)?;
                     // One-hot-ish probabilities from the true labels, planar C×H×W.
                     let rest = if classes > 1 { (1.0 - TRUE_CLASS_PROBABILITY) / (classes - 1) as f32 } else { 0.0 };
                     probs.clear();
@@ -833,6 +846,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             .filter(|(_, ind)| indoors.is_none_or(|want| *ind == want))
             .map(|(e, _)| e.norm()))
     };
+    for (k, p, q) in &ldmf.poses {
+        if let Some(e) = epochs.get(*k) {
+            log.pose(e.1, p, q)?;
+        }
+    }
     let ldmf_3d = ldmf_err(None);
     let ldmf_out_3d = ldmf_err(Some(false));
     let ldmf_in_3d = ldmf_err(Some(true));
@@ -1326,6 +1344,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ("ESDF", times.esdf),
         ("scene graph", times.hsg),
         ("writing files", times.write),
+        ("output MCAP (inputs and outputs, zstd)", times.log),
     ] {
         let _ = writeln!(r, "| {name} | {:.3} |", d.as_secs_f64());
     }
@@ -1353,12 +1372,18 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&scene_path, "simulator scene truth (JSON)"),
         (&plan_path, "top-down plan per story: semantic mesh with the room graph over it (PNG)"),
         (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF (PNG)"),
+        (
+            &mcap_path,
+            "output MCAP: the simulated inputs plus /chiro/pose, /tf, /chiro/labels, /chiro/mesh (Foxglove \
+             SceneUpdate), /chiro/hsg and this report (attachment)",
+        ),
     ];
     for (p, what) in &files {
         let _ = writeln!(r, "- `{}`: {what}", p.display());
     }
     let report_path = out.join("report.md");
     std::fs::write(&report_path, &r).with_context(|| format!("writing {}", report_path.display()))?;
+    let log_counts = log.finish(last_stamp, &mesher, &graph, &r)?;
 
     println!(
         "chiro demo: {frames_ok} frames fused at {fps:.1} FPS, mesh {} triangles (median error {} m), \
@@ -1375,6 +1400,14 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     for (p, what) in &files {
         println!("  {:<40} {what}", p.display());
     }
+    println!(
+        "  {:<40} output log: the inputs plus {} poses, {} label images, {} mesh blocks, the scene graph, report.md \
+         (chiro info / chiro export / Foxglove)",
+        mcap_path.display(),
+        log_counts.poses,
+        log_counts.label_images,
+        log_counts.mesh_blocks
+    );
     println!("  {:<40} report", report_path.display());
     Ok(())
 }

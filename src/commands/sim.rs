@@ -213,7 +213,7 @@ fn scene_graph(scene: &Scene, start: Stamp, duration_s: f64) -> anyhow::Result<S
 }
 
 /// The ground-truth documents both exports carry.
-struct Documents {
+pub(crate) struct Documents {
     label_map_json: String,
     scene_json: String,
     scene_hsg_json: String,
@@ -223,7 +223,7 @@ struct Documents {
 }
 
 impl Documents {
-    fn new(sim: &Simulation) -> anyhow::Result<Documents> {
+    pub(crate) fn new(sim: &Simulation) -> anyhow::Result<Documents> {
         let graph = scene_graph(sim.scene(), sim.start_stamp(), sim.config().duration_s)
             .context("scene graph of the simulated building")?;
         let cam = sim.camera();
@@ -344,15 +344,15 @@ impl ImageExport {
     }
 }
 
-fn log_time_ns(stamp: Stamp) -> anyhow::Result<u64> {
+pub(crate) fn log_time_ns(stamp: Stamp) -> anyhow::Result<u64> {
     u64::try_from(stamp.as_nanos()).map_err(|_| anyhow::anyhow!("stamp {} ns is before 1970", stamp.as_nanos()))
 }
 
-fn v3(v: &Vector3<f64>) -> wire::Vector3 {
+pub(crate) fn v3(v: &Vector3<f64>) -> wire::Vector3 {
     wire::Vector3 { x: v.x, y: v.y, z: v.z }
 }
 
-fn quat(q: &UnitQuaternion<f64>) -> Quaternion {
+pub(crate) fn quat(q: &UnitQuaternion<f64>) -> Quaternion {
     Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }
 }
 
@@ -365,17 +365,17 @@ fn or_nan(v: Option<f64>) -> f64 {
     v.unwrap_or(f64::NAN)
 }
 
-/// The `-o` MCAP log.
-struct McapExport {
+/// The `-o` MCAP log (also the input half of `chiro demo`'s output log).
+pub(crate) struct McapExport {
     path: PathBuf,
-    writer: LogWriter,
+    pub(crate) writer: LogWriter,
     camera_info: CameraInfoMsg,
     /// Per-sample white-noise variances of gyro and accelerometer (0 when noise-free).
     imu_variances: (f64, f64),
 }
 
 impl McapExport {
-    fn create(path: &Path, sim: &Simulation, docs: &Documents) -> anyhow::Result<McapExport> {
+    pub(crate) fn create(path: &Path, sim: &Simulation, docs: &Documents) -> anyhow::Result<McapExport> {
         let mut writer = LogWriter::create(path)?;
         let start = sim.start_stamp();
         let t0 = log_time_ns(start)?;
@@ -419,7 +419,7 @@ impl McapExport {
         Ok(McapExport { path: path.to_owned(), writer, camera_info, imu_variances })
     }
 
-    fn sample(&mut self, sample: &SimSample) -> anyhow::Result<()> {
+    pub(crate) fn sample(&mut self, sample: &SimSample) -> anyhow::Result<()> {
         let t = log_time_ns(sample.stamp())?;
         match sample {
             SimSample::Truth(s) => self.truth(t, s),
@@ -558,7 +558,7 @@ impl McapExport {
         Ok(())
     }
 
-    fn finish(self) -> anyhow::Result<()> {
+    pub(crate) fn finish(self) -> anyhow::Result<()> {
         Ok(self.writer.finish()?)
     }
 }
