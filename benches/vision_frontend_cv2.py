@@ -3,7 +3,9 @@
 tracks, quality 0.01, 5x5 block) where tracks are missing, calcOpticalFlowPyrLK forward and
 backward (21x21, 4 levels, 30 iterations / 0.01 px), findFundamentalMat RANSAC (1 px, 0.99).
 Grey conversion and depth lookup included, JPEG decoding not. Prints ms per frame for one
-OpenCV thread and for the default thread count.
+OpenCV thread and for the default thread count, with the process CPU time per frame (with one
+thread the counterpart of the Rust bench's pool-thread CPU time; a loaded VM inflates it far
+less than wall time).
 
     .venv/bin/python benches/vision_frontend_cv2.py [DATA_DIR]
 """
@@ -31,6 +33,7 @@ def run(seq, n_frames):
     prev_gray, pts = None, np.empty((0, 1, 2), np.float32)
     tracked = 0
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for k in range(n_frames):
         rgb, depth = seq[order[k % len(order)]]
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
@@ -58,7 +61,8 @@ def run(seq, n_frames):
         _ = depth[yi, xi]
         prev_gray = gray
     dt = time.perf_counter() - t0
-    return dt / n_frames * 1e3, tracked / max(n_frames - 1, 1)
+    cpu = time.process_time() - c0
+    return dt / n_frames * 1e3, tracked / max(n_frames - 1, 1), cpu / n_frames * 1e3
 
 
 def main():
@@ -68,7 +72,10 @@ def main():
         cv2.setNumThreads(threads)
         run(seq, 20)
         best = min(run(seq, 200) for _ in range(3))
-        print(f"opencv {cv2.__version__} threads={threads}: {best[0]:.2f} ms/frame, {best[1]:.1f} tracked per frame")
+        print(
+            f"opencv {cv2.__version__} threads={threads}: {best[0]:.2f} ms/frame, {best[1]:.1f} tracked per frame, "
+            f"process CPU time {best[2]:.2f} ms/frame"
+        )
 
 
 if __name__ == "__main__":
