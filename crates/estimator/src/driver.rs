@@ -15,6 +15,10 @@
 //!
 //! Times are GPS seconds since the GPS epoch ([`chiro_types::time::GpsTime::secs_since_epoch`]).
 //!
+//! In [`DriverMode::Vio`] ([`Driver::with_vio`]) the driver wraps [`crate::vio::Vio`]: IMU
+//! readings and camera frames ([`Driver::push_frame`]) or tracked features
+//! ([`Driver::push_features`]) in, one estimate per VIO keyframe out; GNSS epochs are ignored.
+//!
 //! The visual front end plugs in at [`Driver::add_factor_to_latest`]: factors on the newest
 //! keyframe's variables ([`Driver::latest_keyframe`]) before the solve of the next keyframe.
 
@@ -37,6 +41,9 @@ pub enum DriverMode {
     GnssImu,
     /// IMU only (dead reckoning from a level start at rest).
     Imu,
+    /// IMU and an RGB-D camera, no GNSS ([`crate::vio`]); built with [`Driver::with_vio`].
+    /// GNSS epochs are accepted and ignored.
+    Vio,
 }
 
 /// Driver settings.
@@ -102,6 +109,13 @@ pub enum InputError {
     /// The window failed on this input (it is left as it was before the solve).
     #[error("window: {0}")]
     Window(#[from] WindowError),
+    /// The visual front end refused a frame (wrong size, stamp not increasing).
+    #[error("camera frame: {0}")]
+    Vision(crate::vision::VisionError),
+    /// A camera frame was given to a driver without a camera (not [`DriverMode::Vio`], or a
+    /// VIO built for features only).
+    #[error("camera frame given, but this driver has no camera")]
+    NoCamera,
 }
 
 /// Where the driver is.
@@ -178,6 +192,8 @@ pub struct Driver {
     last_imu_s: Option<f64>,
     last_epoch_s: Option<f64>,
     world: Option<EnuFrame>,
+    /// The visual–inertial odometry in [`DriverMode::Vio`].
+    vio: Option<Box<crate::vio::Vio>>,
 }
 
 impl std::fmt::Debug for Driver {
@@ -206,6 +222,7 @@ impl Driver {
         let status = Status::Initializing(match cfg.mode {
             DriverMode::GnssImu => "waiting for GNSS epochs and IMU".to_owned(),
             DriverMode::Imu => "waiting for IMU to level".to_owned(),
+            DriverMode::Vio => return Err("DriverMode::Vio needs a camera: build it with Driver::with_vio".into()),
         });
         Ok(Driver {
             cfg,
@@ -217,7 +234,55 @@ impl Driver {
             last_imu_s: None,
             last_epoch_s: None,
             world,
+            vio: None,
         })
+    }
+
+    /// A [`DriverMode::Vio`] driver around `vio` (`cfg.mode` must be `Vio`; its window and
+    /// GNSS settings are unused, `vio` has its own). Feed it [`Driver::push_imu`] and
+    /// [`Driver::push_frame`] (images) or [`Driver::push_features`] (tracked features).
+    pub fn with_vio(cfg: DriverConfig, vio: crate::vio::Vio) -> Result<Self, String> {
+        if cfg.mode != DriverMode::Vio {
+            return Err(format!("Driver::with_vio needs mode Vio, not {:?}", cfg.mode));
+        }
+        let mut d = Driver::new(DriverConfig { mode: DriverMode::Imu, ..cfg })?;
+        d.cfg.mode = DriverMode::Vio;
+        d.status = vio.status().clone();
+        d.vio = Some(Box::new(vio));
+        Ok(d)
+    }
+
+    /// The VIO (in [`DriverMode::Vio`]).
+    pub fn vio(&self) -> Option<&crate::vio::Vio> {
+        self.vio.as_deref()
+    }
+
+    /// One colour(+depth) camera frame ([`DriverMode::Vio`] with a camera); the keyframe's
+    /// estimate when it became one. Refused frames (wrong size, stamp not increasing) leave the
+    /// driver unchanged.
+    pub fn push_frame(
+        &mut self,
+        stamp: chiro_types::Stamp,
+        color: &chiro_types::ImageView<'_, chiro_types::Rgb8>,
+        depth: Option<crate::vision::DepthInput<'_>>,
+    ) -> Result<Option<Estimate>, InputError> {
+        let vio = self.vio.as_mut().ok_or(InputError::NoCamera)?;
+        let r = vio.push_frame(stamp, color, depth);
+        self.status = vio.status().clone();
+        r
+    }
+
+    /// Tracked features of one camera frame ([`DriverMode::Vio`]), see
+    /// [`crate::vio::Vio::push_features`].
+    pub fn push_features(
+        &mut self,
+        time_s: f64,
+        features: &[crate::window::FeatureObservation],
+    ) -> Result<Option<Estimate>, InputError> {
+        let vio = self.vio.as_mut().ok_or(InputError::NoCamera)?;
+        let r = vio.push_features(time_s, features);
+        self.status = vio.status().clone();
+        r
     }
 
     /// The current status.
@@ -232,11 +297,17 @@ impl Driver {
 
     /// Whether estimates are being made.
     pub fn is_running(&self) -> bool {
+        if let Some(v) = &self.vio {
+            return v.window().is_some();
+        }
         matches!(self.state, State::Running { .. })
     }
 
     /// The window (once running), e.g. for the visual factors' variable ids.
     pub fn window(&self) -> Option<&SlidingWindow> {
+        if let Some(v) = &self.vio {
+            return v.window();
+        }
         match &self.state {
             State::Running { window, .. } => Some(window),
             State::Waiting => None,
@@ -251,6 +322,9 @@ impl Driver {
     /// Adds a factor (e.g. a visual one) on the window's variables; it is solved with the next
     /// keyframe. `None` while not running.
     pub fn add_factor_to_latest(&mut self, f: Box<dyn Factor>) -> Option<()> {
+        if self.vio.is_some() {
+            return None;
+        }
         match &mut self.state {
             State::Running { window, .. } => {
                 window.add_factor(f);
@@ -268,6 +342,9 @@ impl Driver {
         accel: Vector3<f64>,
         gyro: Vector3<f64>,
     ) -> Result<Option<Estimate>, InputError> {
+        if let Some(v) = self.vio.as_mut() {
+            return v.push_imu(time_s, accel, gyro).map(|()| None);
+        }
         if !time_s.is_finite() {
             return Err(InputError::NonFinite { what: "IMU time", time_s });
         }
@@ -347,7 +424,7 @@ impl Driver {
             return Err(InputError::NotIncreasing { what: "GNSS epoch", time_s: t, previous_s });
         }
         self.last_epoch_s = Some(t);
-        if self.cfg.mode == DriverMode::Imu {
+        if matches!(self.cfg.mode, DriverMode::Imu | DriverMode::Vio) {
             return Ok(());
         }
         self.queued.push_back(epoch.clone());
@@ -452,7 +529,7 @@ impl Driver {
 
     fn status_for(&mut self, used: usize) {
         self.status = match self.cfg.mode {
-            DriverMode::Imu => Status::Degraded("IMU only: position and yaw drift".into()),
+            DriverMode::Imu | DriverMode::Vio => Status::Degraded("IMU only: position and yaw drift".into()),
             DriverMode::GnssImu if used == 0 => {
                 Status::Degraded("no usable GNSS measurement this epoch: IMU only".into())
             }
@@ -537,6 +614,10 @@ impl Driver {
     /// propagated with the IMU readings since. `None` before initialization, before the
     /// newest keyframe, more than 2 s after it, or beyond the IMU received.
     pub fn predict(&self, time_s: f64) -> Option<(Vector3<f64>, UnitQuaternion<f64>)> {
+        if let Some(v) = &self.vio {
+            let x = v.predict(time_s)?;
+            return Some((x.position, UnitQuaternion::from_rotation_matrix(&x.rotation)));
+        }
         let State::Running { window, .. } = &self.state else { return None };
         let (t_kf, nav, bias) = window.latest()?;
         let last_imu = self.last_imu_s?;

@@ -27,13 +27,18 @@
 //! - [`driver`]: the online driver of the window (IMU readings and GNSS epochs in, one
 //!   estimate per keyframe out; initialization retried until it succeeds), which `chiro run`'s
 //!   estimator stage runs.
+//! - [`vio`]: RGB-D visual–inertial odometry (no GNSS): VINS-Mono-style initialization with
+//!   depth-metric translations ([`window::init::align_visual_inertial`]: gyro bias, gravity,
+//!   velocities), then the window with IMU and inverse-depth visual factors; degraded status,
+//!   bounded IMU propagation and reinitialization when tracking is lost. The driver runs it as
+//!   [`driver::DriverMode::Vio`] ([`driver::Driver::with_vio`]).
 //! - [`kitti`]: GTSAM's `IMUKittiExampleGPS` on the window (example `kitti_imu_gps`).
 //! - [`vision`]: the visual front end (Shi–Tomasi corners on a grid, pyramidal KLT with a
 //!   forward–backward check, fundamental-matrix RANSAC, parallax keyframes, depth from an
 //!   RGB-D depth image): per frame a [`vision::VisionFrame`] of [`vision::FeatureObservation`]s.
 //!
-//! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, visual
-//! factors (the window's [`window::Factor`] trait is where they drop in), carrier phase.
+//! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, the GNSS–VI
+//! alignment (ψ and the ENU anchor from a VIO trajectory), carrier phase.
 //!
 //! ```
 //! use chiro_estimator::so3;
@@ -83,6 +88,7 @@ pub mod kitti;
 pub mod preintegration;
 pub mod rgbd;
 pub mod so3;
+pub mod vio;
 pub mod vision;
 pub mod window;
 

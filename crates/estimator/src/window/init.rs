@@ -498,6 +498,216 @@ pub fn initialize(
     Ok(Initialization { prior, geometry, first_epoch, anchor_fix, yaw })
 }
 
+/// Why the visual–inertial alignment failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ViInitError {
+    /// Fewer keyframes than the alignment needs, or a preintegration count that does not match.
+    #[error(
+        "visual-inertial alignment: {have} keyframes and {pims} preintegrations given, at least {need} keyframes and one preintegration between each pair needed"
+    )]
+    NotEnoughKeyframes {
+        /// Keyframes given.
+        have: usize,
+        /// Preintegrations given.
+        pims: usize,
+        /// Keyframes needed.
+        need: usize,
+    },
+    /// A pose or preintegration was not finite, or an interval was not positive.
+    #[error("visual-inertial alignment: keyframe {index}: {what}")]
+    Invalid {
+        /// Keyframe (or interval) index.
+        index: usize,
+        /// What was wrong.
+        what: &'static str,
+    },
+    /// A least-squares system was singular (no rotation, no motion).
+    #[error("visual-inertial alignment: the {what} system is singular")]
+    Singular {
+        /// Which system.
+        what: &'static str,
+    },
+    /// The unconstrained gravity's magnitude is far from the configured one: the visual poses
+    /// and the IMU disagree (wrong scale, wrong extrinsic, bad tracking).
+    #[error("visual-inertial alignment: gravity magnitude {found_mps2:.3} m/s², expected {expected_mps2:.3}")]
+    GravityMagnitude {
+        /// Found.
+        found_mps2: f64,
+        /// `gravity_mps2`.
+        expected_mps2: f64,
+    },
+}
+
+/// The result of [`align_visual_inertial`]: everything in the visual frame `v` (the frame the
+/// keyframe poses are given in, metric from depth).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViAlignment {
+    /// The gyroscope bias, rad/s.
+    pub gyro_bias: Vector3<f64>,
+    /// Gravity in the visual frame, of magnitude `gravity_mps2`, m/s².
+    pub gravity_visual_mps2: Vector3<f64>,
+    /// The magnitude of the unconstrained least-squares gravity (before it was fixed to
+    /// `gravity_mps2`), m/s²: a consistency check of scale and extrinsic.
+    pub unconstrained_gravity_mps2: f64,
+    /// Each keyframe's body velocity in the visual frame, m/s.
+    pub velocities_visual_mps: Vec<Vector3<f64>>,
+    /// `world_from_visual`: the smallest rotation taking gravity to `(0, 0, −g)` (a gravity-aligned
+    /// frame whose yaw is the visual frame's).
+    pub world_from_visual: Rotation3<f64>,
+    /// RMS of the position/velocity residuals of the final velocity solve (m, m/s mixed).
+    pub residual_rms: f64,
+}
+
+/// Visual–inertial alignment as VINS-Mono does it, with metric translations (RGB-D depth gives
+/// the scale, so no scale unknown):
+///
+/// 1. **Gyroscope bias** from the keyframe rotations against the preintegrated rotations:
+///    minimize `Σ ‖log(ΔR_ij(b_g)ᵀ · R_iᵀ R_j)‖²` with `ΔR_ij(b_g) ≈ ΔR_ij · exp(J_bg δb_g)`
+///    (Gauss–Newton, three iterations on the first-order corrected deltas).
+/// 2. **Velocities and gravity** by linear least squares over the keyframe pairs, with the
+///    preintegrations re-integrated at that gyro bias (zero accelerometer bias):
+///    `p_j − p_i − R_i Δp_ij = v_i Δt + ½ g Δt²` and `v_j − v_i − g Δt = R_i Δv_ij`.
+/// 3. **Gravity refinement**: `|g|` is fixed to `gravity_mps2` and the direction refined on its
+///    2-D tangent space with the velocities (four iterations), as VINS-Mono's `RefineGravity`.
+///
+/// `poses[k]` is keyframe k's body pose `(visual_from_body rotation, body position)`;
+/// `pims[k]` the preintegration from keyframe k to k + 1 (any linearization bias).
+pub fn align_visual_inertial(
+    poses: &[(Rotation3<f64>, Vector3<f64>)],
+    pims: &[Preintegrated],
+    gravity_mps2: f64,
+    max_gravity_error_mps2: f64,
+) -> Result<ViAlignment, ViInitError> {
+    use nalgebra::{DMatrix, DVector, Matrix3};
+    let n = poses.len();
+    if n < 3 || pims.len() + 1 != n {
+        return Err(ViInitError::NotEnoughKeyframes { have: n, pims: pims.len(), need: 3 });
+    }
+    for (index, (r, p)) in poses.iter().enumerate() {
+        if !(r.matrix().iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite())) {
+            return Err(ViInitError::Invalid { index, what: "non-finite pose" });
+        }
+    }
+    for (index, pim) in pims.iter().enumerate() {
+        if !(pim.dt_s().is_finite() && pim.dt_s() > 0.0) {
+            return Err(ViInitError::Invalid { index, what: "preintegration interval not positive" });
+        }
+    }
+    // 1. Gyro bias.
+    let mut bg = pims.first().map_or_else(Vector3::zeros, |p| p.bias().gyro);
+    for _ in 0..3 {
+        let mut h = Matrix3::zeros();
+        let mut g = Vector3::zeros();
+        for (k, pim) in pims.iter().enumerate() {
+            let (ri, rj) = (&poses[k].0, &poses[k + 1].0);
+            let bias = ImuBias { accel: pim.bias().accel, gyro: bg };
+            let (dr, _, _) = pim.corrected_deltas(&bias);
+            let r = crate::so3::log(&(dr.inverse() * ri.inverse() * rj));
+            // d/dδbg of log(exp(−Jδ)·E) ≈ −J; the first-order corrected ΔR already holds
+            // the current bg, so J is the Jacobian about the linearization bias.
+            let j = pim.bias_jacobians().d_r_d_bg;
+            h += j.transpose() * j;
+            g += j.transpose() * r;
+        }
+        let Some(delta) = h.cholesky().map(|c| c.solve(&g)) else {
+            return Err(ViInitError::Singular { what: "gyro bias" });
+        };
+        bg += delta;
+        if delta.norm() < 1e-12 {
+            break;
+        }
+    }
+    let bias = ImuBias { accel: Vector3::zeros(), gyro: bg };
+    let pims: Vec<Preintegrated> = pims
+        .iter()
+        .map(|p| {
+            let mut q = p.clone();
+            q.reintegrate(bias);
+            q
+        })
+        .collect();
+    // 2. Velocities and gravity, unconstrained. Unknowns: v_0..v_{n−1}, g.
+    let dim = 3 * n + 3;
+    let rows = 6 * (n - 1);
+    let build = |g_fixed: Option<(&Vector3<f64>, &nalgebra::Matrix3x2<f64>)>| {
+        let cols = if g_fixed.is_some() { 3 * n + 2 } else { dim };
+        let mut a = DMatrix::<f64>::zeros(rows, cols);
+        let mut b = DVector::<f64>::zeros(rows);
+        for (k, pim) in pims.iter().enumerate() {
+            let dt = pim.dt_s();
+            let (ri, pi) = (poses[k].0.matrix(), poses[k].1);
+            let pj = poses[k + 1].1;
+            let r0 = 6 * k;
+            let eye = Matrix3::<f64>::identity();
+            // Position: v_i dt + ½ g dt² = p_j − p_i − R_i Δp.
+            a.fixed_view_mut::<3, 3>(r0, 3 * k).copy_from(&(eye * dt));
+            let mut bp = pj - pi - ri * pim.delta_p();
+            // Velocity: v_j − v_i − g dt = R_i Δv.
+            a.fixed_view_mut::<3, 3>(r0 + 3, 3 * k).copy_from(&(-eye));
+            a.fixed_view_mut::<3, 3>(r0 + 3, 3 * (k + 1)).copy_from(&eye);
+            let mut bv = ri * pim.delta_v();
+            match g_fixed {
+                None => {
+                    a.fixed_view_mut::<3, 3>(r0, 3 * n).copy_from(&(eye * (0.5 * dt * dt)));
+                    a.fixed_view_mut::<3, 3>(r0 + 3, 3 * n).copy_from(&(-eye * dt));
+                }
+                Some((g0, basis)) => {
+                    bp -= g0 * (0.5 * dt * dt);
+                    bv += g0 * dt;
+                    a.fixed_view_mut::<3, 2>(r0, 3 * n).copy_from(&(basis * (0.5 * dt * dt)));
+                    a.fixed_view_mut::<3, 2>(r0 + 3, 3 * n).copy_from(&(-basis * dt));
+                }
+            }
+            b.fixed_rows_mut::<3>(r0).copy_from(&bp);
+            b.fixed_rows_mut::<3>(r0 + 3).copy_from(&bv);
+        }
+        (a, b)
+    };
+    let solve = |a: &DMatrix<f64>, b: &DVector<f64>, what: &'static str| {
+        let ata = a.transpose() * a;
+        let atb = a.transpose() * b;
+        let x = ata.cholesky().map(|c| c.solve(&atb)).ok_or(ViInitError::Singular { what })?;
+        let rms = ((a * &x - b).norm_squared() / b.len() as f64).sqrt();
+        Ok::<_, ViInitError>((x, rms))
+    };
+    let (a, b) = build(None);
+    let (x, _) = solve(&a, &b, "velocity-gravity")?;
+    let g_free = Vector3::new(x[3 * n], x[3 * n + 1], x[3 * n + 2]);
+    let found = g_free.norm();
+    if !(found.is_finite() && (found - gravity_mps2).abs() <= max_gravity_error_mps2) {
+        return Err(ViInitError::GravityMagnitude { found_mps2: found, expected_mps2: gravity_mps2 });
+    }
+    // 3. Refine the direction with |g| fixed.
+    let mut g0 = g_free * (gravity_mps2 / found);
+    let mut x = x;
+    let mut rms = 0.0;
+    for _ in 0..4 {
+        let dir = g0.normalize();
+        let tmp = if dir.x.abs() < 0.9 { Vector3::x() } else { Vector3::z() };
+        let b1 = (tmp - dir * dir.dot(&tmp)).normalize();
+        let b2 = dir.cross(&b1);
+        let basis = nalgebra::Matrix3x2::from_columns(&[b1, b2]);
+        let (a, b) = build(Some((&g0, &basis)));
+        let (xr, r) = solve(&a, &b, "gravity refinement")?;
+        let w = nalgebra::Vector2::new(xr[3 * n], xr[3 * n + 1]);
+        g0 = (g0 + basis * w).normalize() * gravity_mps2;
+        x = xr;
+        rms = r;
+    }
+    let velocities = (0..n).map(|k| Vector3::new(x[3 * k], x[3 * k + 1], x[3 * k + 2])).collect();
+    let down = Vector3::new(0.0, 0.0, -1.0);
+    let world_from_visual = Rotation3::rotation_between(&g0, &down)
+        .unwrap_or_else(|| Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    Ok(ViAlignment {
+        gyro_bias: bg,
+        gravity_visual_mps2: g0,
+        unconstrained_gravity_mps2: found,
+        velocities_visual_mps: velocities,
+        world_from_visual,
+        residual_rms: rms,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,0 +1,797 @@
+//! Visual–inertial odometry for an RGB-D camera and an IMU (no GNSS): the `vio` mode of
+//! [`crate::driver`].
+//!
+//! **Initialization** (VINS-Mono's, with the depth image giving metric scale):
+//! 1. keyframes (one every [`VioConfig::keyframe_period_s`] of camera time) are tracked by a
+//!    motion-only solve against the points their features had at first sight (from depth), in
+//!    the first keyframe's camera frame;
+//! 2. once [`VioConfig::init_keyframes`] are in, [`align_visual_inertial`] finds the gyroscope
+//!    bias from the keyframe rotations against the preintegrated ones, and gravity and every
+//!    keyframe's velocity by linear least squares (|g| then fixed and its direction refined);
+//! 3. the window ([`SlidingWindow`]) starts from that: a prior on the first keyframe, the IMU
+//!    factors between the keyframes (re-integrated at the gyro bias) and the inverse-depth
+//!    visual factors with depth ([`SlidingWindow::enable_vision`], [`SlidingWindow::add_features`]).
+//!
+//! The world frame is gravity-aligned (z up, `|g|` = [`WindowConfig::gravity_mps2`]); its yaw
+//! and origin are the first keyframe's body yaw and position, or, after a reinitialization, the
+//! IMU-propagated pose at the new first keyframe (so the trajectory does not jump).
+//!
+//! **Running**: per keyframe, the IMU preintegrated since the last one, the features, a solve,
+//! marginalization of the oldest keyframe once the window is full; one [`Estimate`] per
+//! keyframe (covariance from the window's marginal).
+//!
+//! **Failure handling**: a keyframe with fewer than [`VioConfig::min_tracked`] landmarks tracked
+//! in the window (a dark or flat frame, a fast turn, features lost) makes the status
+//! [`Status::Degraded`]; the window then rests on the IMU (its keyframes go on with IMU factors
+//! only). After [`VioConfig::max_imu_only_s`] without tracking (or a failed solve) the window is
+//! dropped and initialization starts again from the IMU-propagated pose, without a restart of
+//! the process; during that reinitialization the estimates are the visual odometry poses
+//! chained to that pose (status degraded).
+//!
+//! ```
+//! use chiro_estimator::vio::{Vio, VioConfig};
+//! let vio = Vio::new(VioConfig::default(), 500.0).unwrap();
+//! assert_eq!(vio.status().name(), "initializing");
+//! ```
+
+use std::collections::HashMap;
+
+use chiro_types::{ImageView, PinholeCamera, Rgb8, Stamp};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3, Vector6};
+
+use crate::driver::{Estimate, InputError, Status};
+use crate::preintegration::{ImuBias, NavState, Preintegrated};
+use crate::vision::{DepthInput, FrontEnd, FrontEndConfig, FrontEndStatus};
+use crate::window::init::{ViAlignment, ViInitError, align_visual_inertial};
+use crate::window::visual::{FeatureObservation, VisualConfig};
+use crate::window::{InitialPrior, SlidingWindow, WindowConfig};
+
+/// VIO settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VioConfig {
+    /// The window (IMU noise, gravity, size).
+    pub window: WindowConfig,
+    /// The visual factors (`focal_length_px` is set from the camera).
+    pub visual: VisualConfig,
+    /// The front end (image input only).
+    pub front_end: FrontEndConfig,
+    /// `body_from_camera` (the camera–IMU extrinsic).
+    pub body_from_camera: Isometry3<f64>,
+    /// A frame becomes a keyframe this long after the previous one, s (0.3).
+    pub keyframe_period_s: f64,
+    /// Keyframes of the initialization (8).
+    pub init_keyframes: usize,
+    /// The unconstrained gravity may differ from `gravity_mps2` by this much, m/s² (0.5).
+    pub max_gravity_error_mps2: f64,
+    /// Fewer landmarks tracked in a keyframe than this: degraded (12).
+    pub min_tracked: usize,
+    /// IMU-only propagation lasts at most this long before reinitializing, s (2).
+    pub max_imu_only_s: f64,
+    /// Prior σ of the first keyframe (δφ rad, δv m/s, δp m).
+    pub init_nav_sigmas: [f64; 9],
+    /// Prior σ of the biases (accel m/s², gyro rad/s).
+    pub init_bias_sigmas: [f64; 6],
+    /// Huber threshold of the initialization's motion-only solve, px (2).
+    pub huber_px: f64,
+    /// Motion-only inlier threshold, px (4).
+    pub inlier_px: f64,
+}
+
+impl Default for VioConfig {
+    fn default() -> Self {
+        VioConfig {
+            window: WindowConfig { max_keyframes: 10, max_iterations: 10, ..WindowConfig::default() },
+            // Landmarks go into the prior with their anchor keyframe: dropping them loses the
+            // yaw and position chain (noise-free sim: 0.1–0.25 m horizontal jitter dropped, 3 mm
+            // marginalized).
+            visual: VisualConfig { marginalize_landmarks: true, ..VisualConfig::default() },
+            front_end: FrontEndConfig::default(),
+            body_from_camera: Isometry3::identity(),
+            keyframe_period_s: 0.3,
+            init_keyframes: 8,
+            max_gravity_error_mps2: 0.5,
+            min_tracked: 12,
+            max_imu_only_s: 2.0,
+            init_nav_sigmas: [0.01, 0.01, 0.01, 0.05, 0.05, 0.05, 0.01, 0.01, 0.01],
+            init_bias_sigmas: [0.1, 0.1, 0.1, 0.005, 0.005, 0.005],
+            huber_px: 2.0,
+            inlier_px: 4.0,
+        }
+    }
+}
+
+impl VioConfig {
+    /// Checks ranges (NaN fails).
+    pub fn validate(&self) -> Result<(), String> {
+        self.window.validate()?;
+        self.visual.validate()?;
+        if self.init_keyframes < 3 || self.min_tracked < 4 {
+            return Err(format!(
+                "init_keyframes ({}) must be >= 3 and min_tracked ({}) >= 4",
+                self.init_keyframes, self.min_tracked
+            ));
+        }
+        for (name, v) in [
+            ("keyframe_period_s", self.keyframe_period_s),
+            ("max_gravity_error_mps2", self.max_gravity_error_mps2),
+            ("max_imu_only_s", self.max_imu_only_s),
+            ("huber_px", self.huber_px),
+            ("inlier_px", self.inlier_px),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} {v} must be positive"));
+            }
+        }
+        if self.init_nav_sigmas.iter().chain(&self.init_bias_sigmas).any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err("init_nav_sigmas and init_bias_sigmas must be positive".into());
+        }
+        let t = &self.body_from_camera;
+        if !(t.translation.vector.iter().all(|v| v.is_finite()) && t.rotation.coords.iter().all(|v| v.is_finite())) {
+            return Err("body_from_camera must be finite".into());
+        }
+        Ok(())
+    }
+}
+
+/// Counters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct VioCounters {
+    /// Keyframes processed.
+    pub keyframes: u64,
+    /// Keyframes with too few tracked landmarks (IMU only).
+    pub untracked_keyframes: u64,
+    /// Initializations completed (the first one included).
+    pub initializations: u64,
+    /// Alignment attempts that failed (the oldest keyframe is dropped and it is tried again).
+    pub alignment_failures: u64,
+    /// Initializations restarted because tracking was lost during them.
+    pub init_restarts: u64,
+    /// Window solves that failed.
+    pub solve_failures: u64,
+}
+
+struct InitKeyframe {
+    t: f64,
+    /// `visual_from_camera` (visual frame = the first init keyframe's camera).
+    camera: Isometry3<f64>,
+    obs: Vec<FeatureObservation>,
+}
+
+/// Where a reinitialization starts: the pose at its first keyframe.
+#[derive(Debug, Clone, Copy)]
+struct Anchor {
+    t: f64,
+    nav: NavState,
+    bias: ImuBias,
+}
+
+enum Phase {
+    Init { kfs: Vec<InitKeyframe>, points: HashMap<u64, Vector3<f64>> },
+    Running { window: Box<SlidingWindow>, last_tracked_s: f64 },
+}
+
+/// The RGB-D visual–inertial odometry. See the [module documentation](self).
+pub struct Vio {
+    cfg: VioConfig,
+    fx: f64,
+    front: Option<FrontEnd>,
+    imu: Vec<(f64, Vector3<f64>, Vector3<f64>)>,
+    last_imu_s: Option<f64>,
+    last_frame_s: Option<f64>,
+    last_keyframe_s: Option<f64>,
+    phase: Phase,
+    /// `world_from_body` at the first keyframe of a reinitialization (`None`: first start).
+    anchor: Option<Anchor>,
+    status: Status,
+    counters: VioCounters,
+    last_alignment: Option<ViAlignment>,
+    tracked: usize,
+}
+
+impl std::fmt::Debug for Vio {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Vio").field("status", &self.status).field("counters", &self.counters).finish()
+    }
+}
+
+fn yaw_of(r: &Matrix3<f64>) -> f64 {
+    r[(1, 0)].atan2(r[(0, 0)])
+}
+
+fn rz(yaw: f64) -> Rotation3<f64> {
+    Rotation3::from_axis_angle(&Vector3::z_axis(), yaw)
+}
+
+/// Motion-only Gauss–Newton of `world_from_camera` from `start` against (world point,
+/// normalized observation) pairs; returns the pose and the inlier count.
+pub(crate) fn motion_only_pose(
+    pairs: &[(Vector3<f64>, Vector2<f64>)],
+    start: Isometry3<f64>,
+    fx: f64,
+    huber_px: f64,
+    inlier_px: f64,
+) -> (Isometry3<f64>, usize) {
+    if pairs.len() < 4 {
+        return (start, 0);
+    }
+    let mut cw = start.inverse();
+    for _ in 0..10 {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        for (p, z) in pairs {
+            let c = cw * nalgebra::Point3::from(*p);
+            if c.z < 1e-3 {
+                continue;
+            }
+            let r = (Vector2::new(c.x / c.z, c.y / c.z) - z) * fx;
+            let n = r.norm();
+            let w = if n <= huber_px { 1.0 } else { huber_px / n };
+            let iz = 1.0 / c.z;
+            let jp = nalgebra::Matrix2x3::new(iz, 0.0, -c.x * iz * iz, 0.0, iz, -c.y * iz * iz) * fx;
+            let mut jx = nalgebra::Matrix3x6::<f64>::zeros();
+            jx.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+            jx.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-crate::so3::hat(&c.coords)));
+            let j = jp * jx;
+            h += j.transpose() * j * w;
+            g += j.transpose() * r * w;
+        }
+        let Some(dx) = (h + Matrix6::identity() * 1e-6).cholesky().map(|c| c.solve(&(-g))) else { break };
+        if !dx.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        let step = Isometry3::new(dx.fixed_rows::<3>(0).into_owned(), dx.fixed_rows::<3>(3).into_owned());
+        cw = step * cw;
+        if dx.norm() < 1e-10 {
+            break;
+        }
+    }
+    let inliers = pairs
+        .iter()
+        .filter(|(p, z)| {
+            let c = cw * nalgebra::Point3::from(*p);
+            c.z > 1e-3 && ((Vector2::new(c.x / c.z, c.y / c.z) - z) * fx).norm() < inlier_px
+        })
+        .count();
+    (cw.inverse(), inliers)
+}
+
+fn nav_iso(n: &NavState) -> Isometry3<f64> {
+    Isometry3::from_parts(Translation3::from(n.position), UnitQuaternion::from_rotation_matrix(&n.rotation))
+}
+
+impl Vio {
+    /// VIO on features whose normalized coordinates come from a camera of focal length
+    /// `focal_length_px` (for the pixel sigmas), without a front end: feed
+    /// [`Vio::push_features`].
+    pub fn new(mut cfg: VioConfig, focal_length_px: f64) -> Result<Self, String> {
+        cfg.visual.focal_length_px = focal_length_px;
+        cfg.validate()?;
+        Ok(Vio {
+            fx: focal_length_px,
+            cfg,
+            front: None,
+            imu: Vec::new(),
+            last_imu_s: None,
+            last_frame_s: None,
+            last_keyframe_s: None,
+            phase: Phase::Init { kfs: Vec::new(), points: HashMap::new() },
+            anchor: None,
+            status: Status::Initializing("waiting for keyframes with depth".into()),
+            counters: VioCounters::default(),
+            last_alignment: None,
+            tracked: 0,
+        })
+    }
+
+    /// VIO with the visual front end on `camera`'s images: feed [`Vio::push_frame`].
+    pub fn with_camera(cfg: VioConfig, camera: PinholeCamera) -> Result<Self, String> {
+        let front = FrontEnd::new(cfg.front_end.clone(), camera).map_err(|e| e.to_string())?;
+        let mut v = Vio::new(cfg, 0.5 * (camera.fx + camera.fy))?;
+        v.front = Some(front);
+        Ok(v)
+    }
+
+    /// The status.
+    pub fn status(&self) -> &Status {
+        &self.status
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> VioCounters {
+        self.counters
+    }
+
+    /// Landmarks of the window tracked in the newest keyframe.
+    pub fn tracked_landmarks(&self) -> usize {
+        self.tracked
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &VioConfig {
+        &self.cfg
+    }
+
+    /// The last successful visual–inertial alignment.
+    pub fn last_alignment(&self) -> Option<&ViAlignment> {
+        self.last_alignment.as_ref()
+    }
+
+    /// The window while running.
+    pub fn window(&self) -> Option<&SlidingWindow> {
+        match &self.phase {
+            Phase::Running { window, .. } => Some(window),
+            Phase::Init { .. } => None,
+        }
+    }
+
+    /// The front end (image input).
+    pub fn front_end(&self) -> Option<&FrontEnd> {
+        self.front.as_ref()
+    }
+
+    /// One IMU reading (specific force m/s², angular rate rad/s, body axes); the reading holds
+    /// until the next one.
+    pub fn push_imu(&mut self, time_s: f64, accel: Vector3<f64>, gyro: Vector3<f64>) -> Result<(), InputError> {
+        if !time_s.is_finite() {
+            return Err(InputError::NonFinite { what: "IMU time", time_s });
+        }
+        if !(accel.iter().all(|v| v.is_finite()) && gyro.iter().all(|v| v.is_finite())) {
+            return Err(InputError::NonFinite { what: "IMU reading", time_s });
+        }
+        if let Some(previous_s) = self.last_imu_s
+            && time_s <= previous_s
+        {
+            return Err(InputError::NotIncreasing { what: "IMU reading", time_s, previous_s });
+        }
+        self.last_imu_s = Some(time_s);
+        self.imu.push((time_s, accel, gyro));
+        // Keep what the oldest keyframe still needed (the init keyframes, or the window's newest).
+        let keep_from = match &self.phase {
+            Phase::Init { kfs, .. } => kfs.first().map(|k| k.t),
+            Phase::Running { window, .. } => window.latest().map(|x| x.0),
+        }
+        .unwrap_or(time_s - 1.0);
+        let cut = self.imu.partition_point(|(t, ..)| *t < keep_from).saturating_sub(1);
+        if cut > 4096 {
+            self.imu.drain(..cut);
+        }
+        Ok(())
+    }
+
+    /// One colour(+depth) frame through the front end; a keyframe's estimate when this frame
+    /// became one. Needs [`Vio::with_camera`].
+    pub fn push_frame(
+        &mut self,
+        stamp: Stamp,
+        color: &ImageView<'_, Rgb8>,
+        depth: Option<DepthInput<'_>>,
+    ) -> Result<Option<Estimate>, InputError> {
+        let Some(front) = self.front.as_mut() else {
+            return Err(InputError::NoCamera);
+        };
+        let frame = front.process(stamp, color, depth).map_err(InputError::Vision)?;
+        let dark = frame.status == FrontEndStatus::FewFeatures;
+        let obs: Vec<FeatureObservation> =
+            if dark { Vec::new() } else { frame.features.iter().map(FeatureObservation::from).collect() };
+        self.push_features(stamp.as_secs_f64(), &obs)
+    }
+
+    /// The features of one camera frame at `time_s` (IMU time scale; track ids stable across
+    /// frames, depth where measured). Returns a keyframe's estimate when this frame became one.
+    pub fn push_features(&mut self, time_s: f64, obs: &[FeatureObservation]) -> Result<Option<Estimate>, InputError> {
+        if !time_s.is_finite() {
+            return Err(InputError::NonFinite { what: "frame time", time_s });
+        }
+        if let Some(previous_s) = self.last_frame_s
+            && time_s <= previous_s
+        {
+            return Err(InputError::NotIncreasing { what: "camera frame", time_s, previous_s });
+        }
+        self.last_frame_s = Some(time_s);
+        if let Some(last) = self.last_keyframe_s
+            && time_s - last < self.cfg.keyframe_period_s - 1e-3
+        {
+            return Ok(None);
+        }
+        match self.last_imu_s {
+            Some(t) if t >= time_s - 0.05 && self.imu.first().is_some_and(|x| x.0 <= time_s) => {}
+            _ => {
+                self.status = Status::Degraded(format!("no IMU up to the frame at {time_s:.3} s; frame skipped"));
+                return Ok(None);
+            }
+        }
+        self.last_keyframe_s = Some(time_s);
+        self.counters.keyframes += 1;
+        let obs: Vec<FeatureObservation> = obs.iter().filter(|o| o.is_valid()).copied().collect();
+        if matches!(self.phase, Phase::Init { .. }) {
+            return Ok(self.init_keyframe(time_s, obs));
+        }
+        Ok(Some(self.running_keyframe(time_s, &obs)))
+    }
+
+    /// The IMU preintegrated over `[t0, t1]` about `bias` (the reading at or before a time holds
+    /// until the next).
+    fn preintegrate(&self, t0: f64, t1: f64, bias: ImuBias) -> Preintegrated {
+        let mut pim = Preintegrated::new(self.cfg.window.imu_noise, bias);
+        let start = self.imu.partition_point(|(ti, ..)| *ti <= t0).saturating_sub(1);
+        let mut last = t0;
+        let mut held = self.imu.get(start).map(|x| (x.1, x.2));
+        for (ti, a, g) in self.imu.iter().skip(start) {
+            if *ti > t1 {
+                break;
+            }
+            if *ti > last {
+                if let Some((ap, gp)) = held {
+                    let _ = pim.integrate(&ap, &gp, ti - last);
+                }
+                last = *ti;
+            }
+            held = Some((*a, *g));
+        }
+        if t1 > last
+            && let Some((a, g)) = held
+        {
+            let _ = pim.integrate(&a, &g, t1 - last);
+        }
+        pim
+    }
+
+    fn gravity(&self) -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, -self.cfg.window.gravity_mps2)
+    }
+
+    /// The newest window state propagated with the IMU to `time_s`.
+    fn propagate(&self, time_s: f64) -> Option<NavState> {
+        let Phase::Running { window, .. } = &self.phase else { return None };
+        let (t, nav, bias) = window.latest()?;
+        if time_s <= t {
+            return Some(nav);
+        }
+        let pim = self.preintegrate(t, time_s, bias);
+        Some(if pim.dt_s() > 0.0 { pim.predict(&nav, &bias, &self.gravity()) } else { nav })
+    }
+
+    /// The body pose `world_from_body` at `time_s` (IMU-propagated from the newest keyframe),
+    /// while running.
+    pub fn predict(&self, time_s: f64) -> Option<NavState> {
+        self.propagate(time_s)
+    }
+
+    /// `anchor` propagated with the IMU to `t`.
+    fn propagate_anchor(&self, a: Anchor, t: f64) -> Anchor {
+        if t <= a.t {
+            return a;
+        }
+        let pim = self.preintegrate(a.t, t, a.bias);
+        let nav = if pim.dt_s() > 0.0 { pim.predict(&a.nav, &a.bias, &self.gravity()) } else { a.nav };
+        Anchor { t, nav, bias: a.bias }
+    }
+
+    /// The estimate of a reinitialization frame that cannot start or continue the visual
+    /// odometry: the anchor propagated with the IMU (which moves the anchor there).
+    fn imu_only_init(&mut self, t: f64, why: &str) -> Option<Estimate> {
+        let a = self.propagate_anchor(self.anchor?, t);
+        self.anchor = Some(a);
+        self.status = Status::Degraded(format!("reinitializing ({why}): IMU propagation"));
+        Some(self.nav_estimate(t, &a.nav, a.bias, self.status.clone()))
+    }
+
+    fn init_keyframe(&mut self, t: f64, obs: Vec<FeatureObservation>) -> Option<Estimate> {
+        let with_depth = obs.iter().filter(|o| o.depth_m.is_some_and(|d| d.is_finite() && d > 0.0)).count();
+        let Phase::Init { kfs, .. } = &self.phase else { return None };
+        if kfs.is_empty()
+            && with_depth >= self.cfg.min_tracked
+            && let Some(a) = self.anchor
+        {
+            // The anchor moves on with the IMU to this first keyframe.
+            self.anchor = Some(self.propagate_anchor(a, t));
+        }
+        let Phase::Init { kfs, points } = &mut self.phase else { return None };
+        let camera = match kfs.last() {
+            None if with_depth < self.cfg.min_tracked => {
+                // Not a first keyframe: too few features with depth.
+                if self.anchor.is_none() {
+                    self.status = Status::Initializing(format!(
+                        "{with_depth} features with depth, {} needed to start the initialization",
+                        self.cfg.min_tracked
+                    ));
+                    return None;
+                }
+                return self.imu_only_init(t, "too few features");
+            }
+            None => Some(Isometry3::identity()),
+            Some(prev) => {
+                let pairs: Vec<(Vector3<f64>, Vector2<f64>)> =
+                    obs.iter().filter_map(|o| points.get(&o.id).map(|p| (*p, o.point_normalized))).collect();
+                let (pose, inliers) =
+                    motion_only_pose(&pairs, prev.camera, self.fx, self.cfg.huber_px, self.cfg.inlier_px);
+                (inliers >= self.cfg.min_tracked).then_some(pose)
+            }
+        };
+        let Some(camera) = camera else {
+            // Lost during initialization: start it again from this frame. A reinitialization
+            // moves its anchor to the last pose it output, then on with the IMU.
+            self.counters.init_restarts += 1;
+            let last_index = kfs.len().saturating_sub(1);
+            let last = self.visual_anchor(last_index);
+            let Phase::Init { kfs, points } = &mut self.phase else { return None };
+            kfs.clear();
+            points.clear();
+            if let Some(a) = last {
+                self.anchor = Some(self.propagate_anchor(a, t));
+            }
+            self.status = Status::Initializing("tracking lost during initialization; started again".into());
+            return self.init_keyframe(t, obs);
+        };
+        for o in &obs {
+            if let Some(d) = o.depth_m.filter(|d| d.is_finite() && *d > 0.0) {
+                let p = camera * nalgebra::Point3::new(o.point_normalized.x * d, o.point_normalized.y * d, d);
+                points.entry(o.id).or_insert(p.coords);
+            }
+        }
+        kfs.push(InitKeyframe { t, camera, obs });
+        let n = kfs.len();
+        if n < self.cfg.init_keyframes {
+            if self.anchor.is_none() {
+                self.status = Status::Initializing(format!(
+                    "visual-inertial initialization: {n} of {} keyframes",
+                    self.cfg.init_keyframes
+                ));
+            }
+            return self.visual_estimate(t, n - 1);
+        }
+        match self.try_align() {
+            Ok(()) => {
+                self.counters.initializations += 1;
+                self.status = Status::Ok;
+                self.running_estimate()
+            }
+            Err(e) => {
+                self.counters.alignment_failures += 1;
+                let out = self.visual_estimate(t, n - 1);
+                // The anchor (if any) moves to the keyframe that is now first.
+                if self.anchor.is_some() {
+                    self.anchor = self.visual_anchor(1);
+                }
+                if let Phase::Init { kfs, .. } = &mut self.phase {
+                    kfs.remove(0);
+                }
+                self.status = match self.anchor {
+                    None => Status::Initializing(format!("{e}; trying again with the next keyframe")),
+                    Some(_) => Status::Degraded(format!("reinitializing: {e}")),
+                };
+                out
+            }
+        }
+    }
+
+    /// `world_from_body` (and a finite-difference velocity) of init keyframe `k` chained to the
+    /// anchor (reinitialization only).
+    fn visual_anchor(&self, k: usize) -> Option<Anchor> {
+        let Phase::Init { kfs, .. } = &self.phase else { return None };
+        let anchor = self.anchor?;
+        let first = kfs.first()?;
+        let b_c = self.cfg.body_from_camera;
+        let pose = |k: usize| -> Option<Isometry3<f64>> {
+            let kf = kfs.get(k)?;
+            Some(nav_iso(&anchor.nav) * b_c * first.camera.inverse() * kf.camera * b_c.inverse())
+        };
+        let w = pose(k)?;
+        let velocity = match (k.checked_sub(1).and_then(pose), k.checked_sub(1).and_then(|j| kfs.get(j))) {
+            (Some(prev), Some(kp)) => (w.translation.vector - prev.translation.vector) / (kfs[k].t - kp.t).max(1e-3),
+            _ => anchor.nav.velocity,
+        };
+        Some(Anchor {
+            t: kfs[k].t,
+            nav: NavState { rotation: w.rotation.to_rotation_matrix(), velocity, position: w.translation.vector },
+            bias: anchor.bias,
+        })
+    }
+
+    /// During a reinitialization: the visual odometry pose chained to the anchor.
+    fn visual_estimate(&self, t: f64, k: usize) -> Option<Estimate> {
+        let a = self.visual_anchor(k)?;
+        Some(self.nav_estimate(t, &a.nav, a.bias, Status::Degraded("reinitializing: visual odometry only".into())))
+    }
+
+    fn nav_estimate(&self, t: f64, nav: &NavState, bias: ImuBias, status: Status) -> Estimate {
+        Estimate {
+            time_s: t,
+            position_m: nav.position,
+            orientation: UnitQuaternion::from_rotation_matrix(&nav.rotation),
+            velocity_mps: nav.velocity,
+            bias,
+            position_covariance_m2: None,
+            orientation_covariance_rad2: None,
+            geodetic: None,
+            gnss_measurements: 0,
+            status,
+        }
+    }
+
+    fn try_align(&mut self) -> Result<(), String> {
+        let Phase::Init { kfs, .. } = &self.phase else { return Err("not initializing".into()) };
+        let b_c = self.cfg.body_from_camera;
+        let c_b = b_c.inverse();
+        // Body poses in the visual frame.
+        let poses: Vec<(Rotation3<f64>, Vector3<f64>)> = kfs
+            .iter()
+            .map(|k| {
+                let v_b = k.camera * c_b;
+                (v_b.rotation.to_rotation_matrix(), v_b.translation.vector)
+            })
+            .collect();
+        let pims: Vec<Preintegrated> =
+            kfs.windows(2).map(|w| self.preintegrate(w[0].t, w[1].t, ImuBias::default())).collect();
+        let al = align_visual_inertial(&poses, &pims, self.cfg.window.gravity_mps2, self.cfg.max_gravity_error_mps2)
+            .map_err(|e: ViInitError| e.to_string())?;
+        // world = Rz(δ)·world_from_visual·visual + t, with yaw and origin from the anchor.
+        let g_from_v = al.world_from_visual;
+        let r0 = g_from_v * poses[0].0;
+        let p0 = g_from_v * poses[0].1;
+        let (yaw_target, p_target) = match &self.anchor {
+            Some(a) => (yaw_of(a.nav.rotation.matrix()), a.nav.position),
+            None => (yaw_of(r0.matrix()), Vector3::zeros()),
+        };
+        let delta = rz(yaw_target - yaw_of(r0.matrix()));
+        let w_from_v = delta * g_from_v;
+        let offset = p_target - delta * p0;
+        let navs: Vec<NavState> = poses
+            .iter()
+            .zip(&al.velocities_visual_mps)
+            .map(|((r, p), v)| NavState {
+                rotation: w_from_v * r,
+                velocity: w_from_v * v,
+                position: w_from_v * p + offset,
+            })
+            .collect();
+        let bias = ImuBias { accel: Vector3::zeros(), gyro: al.gyro_bias };
+        let prior = InitialPrior {
+            stamp_s: kfs[0].t,
+            nav: navs[0],
+            nav_sigmas: self.cfg.init_nav_sigmas,
+            bias,
+            bias_sigmas: self.cfg.init_bias_sigmas,
+            yaw_rad: 0.0,
+            yaw_sigma: 1.0,
+        };
+        let mut window = SlidingWindow::new(self.cfg.window, &prior).map_err(|e| e.to_string())?;
+        window.enable_vision(self.cfg.visual, &b_c).map_err(|e| e.to_string())?;
+        window.add_features(0, &kfs[0].obs).map_err(|e| e.to_string())?;
+        for (k, pair) in kfs.windows(2).enumerate() {
+            let mut pim = pims[k].clone();
+            pim.reintegrate(bias);
+            let i = window.add_keyframe(pair[1].t, pim, Some(navs[k + 1])).map_err(|e| e.to_string())?;
+            window.add_features(i, &pair[1].obs).map_err(|e| e.to_string())?;
+        }
+        window.solve().map_err(|e| e.to_string())?;
+        while window.marginalize_if_full().map_err(|e| e.to_string())?.is_some() {}
+        let last_t = kfs.last().map_or(0.0, |k| k.t);
+        self.last_alignment = Some(al);
+        self.anchor = None;
+        self.phase = Phase::Running { window: Box::new(window), last_tracked_s: last_t };
+        Ok(())
+    }
+
+    fn running_keyframe(&mut self, t: f64, obs: &[FeatureObservation]) -> Estimate {
+        let step = (|| -> Result<bool, String> {
+            let Phase::Running { window, .. } = &self.phase else { return Err("not running".into()) };
+            let (t0, _, bias) = window.latest().ok_or("empty window")?;
+            let pim = self.preintegrate(t0, t, bias);
+            let Phase::Running { window, .. } = &mut self.phase else { return Err("not running".into()) };
+            let i = window.add_keyframe(t, pim, None).map_err(|e| e.to_string())?;
+            window.add_features(i, obs).map_err(|e| e.to_string())?;
+            window.solve().map_err(|e| e.to_string())?;
+            let tracked = window.visual_status().map_or(0, |s| s.newest_keyframe_tracked);
+            self.tracked = tracked;
+            Ok(tracked >= self.cfg.min_tracked)
+        })();
+        let tracked = match step {
+            Ok(tr) => Some(tr),
+            Err(e) => {
+                self.counters.solve_failures += 1;
+                self.status = Status::Degraded(format!("window solve failed ({e}); reinitializing"));
+                None
+            }
+        };
+        let Phase::Running { last_tracked_s, .. } = &mut self.phase else {
+            return self.fallback_estimate(t);
+        };
+        match tracked {
+            Some(true) => {
+                *last_tracked_s = t;
+                self.status = Status::Ok;
+            }
+            Some(false) => {
+                self.counters.untracked_keyframes += 1;
+                let since = t - *last_tracked_s;
+                self.status = Status::Degraded(format!(
+                    "visual tracking lost for {since:.2} s: IMU propagation (reinitializing after {:.1} s)",
+                    self.cfg.max_imu_only_s
+                ));
+            }
+            None => {}
+        }
+        let reinit = match (&tracked, &self.phase) {
+            (None, _) => true,
+            (Some(false), Phase::Running { last_tracked_s, .. }) => t - *last_tracked_s > self.cfg.max_imu_only_s,
+            _ => false,
+        };
+        let est = if tracked.is_some() { self.running_estimate() } else { None };
+        let est = est.unwrap_or_else(|| self.fallback_estimate(t));
+        if reinit {
+            self.anchor = Some(Anchor {
+                t,
+                nav: NavState {
+                    rotation: est.orientation.to_rotation_matrix(),
+                    velocity: est.velocity_mps,
+                    position: est.position_m,
+                },
+                bias: est.bias,
+            });
+            self.phase = Phase::Init { kfs: Vec::new(), points: HashMap::new() };
+            if !matches!(self.status, Status::Degraded(_)) {
+                self.status = Status::Degraded("reinitializing".into());
+            }
+            // This keyframe starts the new initialization.
+            let _ = self.init_keyframe(t, obs.to_vec());
+            self.status = Status::Degraded(format!("reinitializing after: {}", est.status.reason()));
+        } else if let Phase::Running { window, .. } = &mut self.phase
+            && let Err(e) = (|| -> Result<(), crate::window::WindowError> {
+                while window.marginalize_if_full()?.is_some() {}
+                Ok(())
+            })()
+        {
+            self.status = Status::Degraded(format!("marginalization failed: {e}"));
+        }
+        est
+    }
+
+    /// An estimate at `t` from the IMU-propagated state (after a failed solve).
+    fn fallback_estimate(&self, t: f64) -> Estimate {
+        let nav = self.propagate(t).or(self.anchor.map(|a| a.nav)).unwrap_or(NavState {
+            rotation: Rotation3::identity(),
+            velocity: Vector3::zeros(),
+            position: Vector3::zeros(),
+        });
+        Estimate {
+            time_s: t,
+            position_m: nav.position,
+            orientation: UnitQuaternion::from_rotation_matrix(&nav.rotation),
+            velocity_mps: nav.velocity,
+            bias: ImuBias::default(),
+            position_covariance_m2: None,
+            orientation_covariance_rad2: None,
+            geodetic: None,
+            gnss_measurements: 0,
+            status: self.status.clone(),
+        }
+    }
+
+    /// The newest keyframe's estimate with its marginal covariance.
+    fn running_estimate(&self) -> Option<Estimate> {
+        let Phase::Running { window, .. } = &self.phase else { return None };
+        let (t, nav, bias) = window.latest()?;
+        let kf = window.keyframes().back()?;
+        let cov = window.marginal_covariance(kf.nav).ok();
+        let block = |r: usize| -> Option<Matrix3<f64>> {
+            let c = cov.as_ref()?;
+            (c.nrows() >= 9).then(|| c.fixed_view::<3, 3>(r, r).into_owned())
+        };
+        Some(Estimate {
+            time_s: t,
+            position_m: nav.position,
+            orientation: UnitQuaternion::from_rotation_matrix(&nav.rotation),
+            velocity_mps: nav.velocity,
+            bias,
+            position_covariance_m2: block(6),
+            orientation_covariance_rad2: block(0),
+            geodetic: None,
+            gnss_measurements: 0,
+            status: self.status.clone(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

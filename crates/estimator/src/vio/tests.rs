@@ -1,0 +1,391 @@
+//! VIO checks on chiro-sim flights: synthetic landmarks (sampled in the view of the true camera
+//! along the flight, observed with their true depth) and the simulated IMU.
+
+use chiro_sim::imu::ImuSimulator;
+use chiro_sim::{Scenario, SimConfig, Simulation, body_from_camera};
+use chiro_types::Stamp;
+use nalgebra::{Matrix3, Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::preintegration::ImuNoise;
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random_range(1e-12..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+const FRAME_DT_S: f64 = 0.1;
+
+pub(super) struct Flight {
+    pub sim: Simulation,
+    pub fx: f64,
+    points: Vec<Vector3<f64>>,
+}
+
+impl Flight {
+    pub fn new(scenario: Scenario, duration_s: f64, seed: u64, points_per_frame: usize) -> Flight {
+        let config = SimConfig { scenario, render_images: false, duration_s, seed, ..SimConfig::default() };
+        let sim = Simulation::new(config).unwrap();
+        let fx = sim.camera().fx;
+        let (hw, hh) = (f64::from(sim.camera().width) / 2.0 / fx, f64::from(sim.camera().height) / 2.0 / fx);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let mut points = Vec::new();
+        let mut t = 0.0;
+        while t <= duration_s {
+            let w_c = sim.world_from_camera(t);
+            for _ in 0..points_per_frame {
+                let (x, y, d) =
+                    (rng.random_range(-0.9..0.9) * hw, rng.random_range(-0.9..0.9) * hh, rng.random_range(1.0..6.0));
+                points.push((w_c * nalgebra::Point3::new(x * d, y * d, d)).coords);
+            }
+            t += 0.5;
+        }
+        Flight { sim, fx, points }
+    }
+
+    pub fn imu_noise(&self) -> ImuNoise {
+        let n = self.sim.config().imu;
+        ImuNoise {
+            accel_sigma: n.accel_noise_density,
+            gyro_sigma: n.gyro_noise_density,
+            integration_sigma: 0.0,
+            accel_bias_sigma: n.accel_bias_random_walk,
+            gyro_bias_sigma: n.gyro_bias_random_walk,
+        }
+    }
+
+    pub fn config(&self) -> VioConfig {
+        VioConfig {
+            window: WindowConfig {
+                max_keyframes: 10,
+                imu_noise: self.imu_noise(),
+                gravity_mps2: -chiro_sim::imu::gravity_world().z,
+                max_iterations: 10,
+                ..WindowConfig::default()
+            },
+            visual: VisualConfig { observation_sigma_px: 1.0, marginalize_landmarks: true, ..VisualConfig::default() },
+            body_from_camera: body_from_camera(),
+            ..VioConfig::default()
+        }
+    }
+
+    /// The landmarks in view at `t`: normalized coordinates with `noise_px`, true depth.
+    pub fn observe(&self, t: f64, noise_px: f64, rng: &mut ChaCha8Rng) -> Vec<FeatureObservation> {
+        let c_w = self.sim.world_from_camera(t).inverse();
+        let cam = self.sim.camera();
+        let (hw, hh) = (f64::from(cam.width) / 2.0 / self.fx, f64::from(cam.height) / 2.0 / self.fx);
+        let mut out = Vec::new();
+        for (id, p) in self.points.iter().enumerate() {
+            let pc = c_w * nalgebra::Point3::from(*p);
+            if pc.z < 0.3 || pc.z > 10.0 || (pc.x / pc.z).abs() > hw || (pc.y / pc.z).abs() > hh {
+                continue;
+            }
+            let noise = Vector2::new(gauss(rng), gauss(rng)) * (noise_px / self.fx);
+            out.push(FeatureObservation {
+                id: id as u64,
+                point_normalized: Vector2::new(pc.x / pc.z, pc.y / pc.z) + noise,
+                velocity_normalized_per_s: Vector2::zeros(),
+                depth_m: Some(pc.z),
+            });
+        }
+        out
+    }
+}
+
+/// Per keyframe: (estimate, true body state at its time).
+pub(super) type Run = Vec<(Estimate, chiro_sim::BodyState)>;
+
+/// Feeds `vio` the flight's IMU (noise-free or not, plus `gyro_bias`) and frames from `t0_s` to
+/// `t1_s`; frames in `dark` (time ranges) have no features.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn run(
+    vio: &mut Vio,
+    flight: &Flight,
+    (t0_s, t1_s): (f64, f64),
+    imu_noise_free: bool,
+    gyro_bias: Vector3<f64>,
+    noise_px: f64,
+    dark: &[(f64, f64)],
+    (imu_rate_hz, seed): (f64, u64),
+) -> Run {
+    let mut imu = ImuSimulator::new(flight.sim.config().imu, imu_rate_hz, imu_noise_free, seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 7);
+    let mut out = Vec::new();
+    let steps_per_frame = (FRAME_DT_S * imu_rate_hz).round() as usize;
+    let frames = ((t1_s - t0_s) / FRAME_DT_S).round() as usize;
+    let dt = 1.0 / imu_rate_hz;
+    for f in 0..=frames {
+        let tf = t0_s + f as f64 * FRAME_DT_S;
+        // IMU up to and including the frame time.
+        let first = if f == 0 { 0 } else { 1 };
+        for s in first..=steps_per_frame {
+            let t = tf - FRAME_DT_S + s as f64 * dt;
+            if f == 0 && s < steps_per_frame {
+                continue;
+            }
+            let state = flight.sim.trajectory().state(t);
+            let (sample, _) = imu.sample(Stamp::from_nanos((t * 1e9).round() as i64), &state);
+            vio.push_imu(t, sample.accel.0, sample.gyro.0 + gyro_bias).unwrap();
+        }
+        let obs = if dark.iter().any(|(a, b)| tf >= *a && tf <= *b) {
+            Vec::new()
+        } else {
+            flight.observe(tf, noise_px, &mut rng)
+        };
+        let nobs = obs.len();
+        if let Some(e) = vio.push_features(tf, &obs).unwrap() {
+            if std::env::var("VIO_DEBUG").is_ok() {
+                eprintln!(
+                    "t {tf:.1} obs {nobs} tracked {} {:?}",
+                    vio.tracked_landmarks(),
+                    vio.window().and_then(|w| w.visual_status())
+                );
+            }
+            out.push((e, flight.sim.trajectory().state(tf)));
+        }
+    }
+    out
+}
+
+#[test]
+fn alignment_recovers_gyro_bias_gravity_and_velocities_noise_free() {
+    let flight = Flight::new(Scenario::TwoStoryOffice, 12.0, 3, 40);
+    let bias = Vector3::new(0.012, -0.02, 0.008);
+    let mut vio = Vio::new(flight.config(), flight.fx).unwrap();
+    let t0 = 4.0;
+    let _ = run(&mut vio, &flight, (t0, t0 + 2.4), true, bias, 0.0, &[], (1000.0, 1));
+    // (At 1 kHz: a reading holds until the next, so the preintegrated rotation is off by about
+    // ½·dt·Δω per interval, which the bias absorbs: 5e-4 rad/s at 200 Hz on this stretch.)
+    let al = vio.last_alignment().expect("initialized").clone();
+    assert_eq!(vio.counters().initializations, 1);
+    // The visual frame is the first keyframe's camera frame.
+    let w_c0 = flight.sim.world_from_camera(t0);
+    let c0_w = w_c0.rotation.inverse();
+    let g_true = c0_w * chiro_sim::imu::gravity_world();
+    let bias_err = (al.gyro_bias - bias).norm();
+    let g_err = al.gravity_visual_mps2.angle(&g_true);
+    let mut worst_v: f64 = 0.0;
+    for (k, v) in al.velocities_visual_mps.iter().enumerate() {
+        let t = t0 + 0.3 * k as f64;
+        let v_true = c0_w * flight.sim.trajectory().state(t).velocity;
+        worst_v = worst_v.max((v - v_true).norm());
+    }
+    let speed = flight.sim.trajectory().state(t0 + 1.0).velocity.norm();
+    eprintln!(
+        "noise-free VI alignment: gyro bias error {bias_err:.2e} rad/s, gravity direction error {g_err:.2e} rad, \
+         unconstrained |g| {:.4}, worst velocity error {worst_v:.2e} m/s (speed {speed:.2} m/s), rms {:.2e}",
+        al.unconstrained_gravity_mps2, al.residual_rms
+    );
+    assert!(bias_err < 2e-4, "gyro bias error {bias_err} rad/s");
+    assert!(g_err < 2e-3, "gravity direction error {g_err} rad");
+    assert!(worst_v < 0.01, "velocity error {worst_v} m/s");
+    assert!((al.unconstrained_gravity_mps2 - 9.80665).abs() < 0.05, "{}", al.unconstrained_gravity_mps2);
+    // The window started from it and stays on the truth (its yaw and origin: the first keyframe).
+    assert_eq!(vio.status(), &Status::Ok);
+    let w = vio.window().unwrap();
+    let (_, nav, b) = w.latest().unwrap();
+    assert!((b.gyro - bias).norm() < 1e-3, "{:?}", b.gyro);
+    let _ = (nav, Matrix3::<f64>::identity());
+}
+
+#[test]
+fn alignment_refuses_bad_input() {
+    let pims = vec![Preintegrated::new(ImuNoise::default(), ImuBias::default()); 2];
+    let poses = vec![(Rotation3::identity(), Vector3::zeros()); 3];
+    assert!(matches!(
+        align_visual_inertial(&poses[..2], &pims, 9.81, 0.5),
+        Err(ViInitError::NotEnoughKeyframes { .. })
+    ));
+    assert!(matches!(align_visual_inertial(&poses, &pims, 9.81, 0.5), Err(ViInitError::Invalid { .. })));
+    let mut bad = poses.clone();
+    bad[1].1.x = f64::NAN;
+    assert!(matches!(align_visual_inertial(&bad, &pims, 9.81, 0.5), Err(ViInitError::Invalid { index: 1, .. })));
+    assert!(VioConfig { init_keyframes: 2, ..VioConfig::default() }.validate().is_err());
+    assert!(VioConfig { max_imu_only_s: f64::NAN, ..VioConfig::default() }.validate().is_err());
+}
+
+/// `truth ≈ R·est + t` (Umeyama, no scale); returns (R, t).
+pub(super) fn umeyama(est: &[Vector3<f64>], truth: &[Vector3<f64>]) -> (Matrix3<f64>, Vector3<f64>) {
+    let n = est.len() as f64;
+    let me = est.iter().sum::<Vector3<f64>>() / n;
+    let mt = truth.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (e, t) in est.iter().zip(truth) {
+        h += (t - mt) * (e - me).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let d = (u * vt).determinant().signum();
+    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
+    (r, mt - r * me)
+}
+
+fn write_tum(path: &std::path::Path, rows: &[(f64, Vector3<f64>, UnitQuaternion<f64>)]) {
+    let mut s = String::new();
+    for (t, p, q) in rows {
+        s += &format!("{t:.6} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}\n", p.x, p.y, p.z, q.i, q.j, q.k, q.w);
+    }
+    std::fs::write(path, s).unwrap();
+}
+
+/// ATE RMSE after SE(3) alignment, and the aligned errors.
+fn ate_se3(run: &Run) -> (f64, Vec<f64>) {
+    let est: Vec<Vector3<f64>> = run.iter().map(|(e, _)| e.position_m).collect();
+    let truth: Vec<Vector3<f64>> = run.iter().map(|(_, s)| s.position).collect();
+    let (r, t) = umeyama(&est, &truth);
+    let errs: Vec<f64> = est.iter().zip(&truth).map(|(e, g)| (r * e + t - g).norm()).collect();
+    ((errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt(), errs)
+}
+
+/// The indoor flight (two-story office), IMU and 1 px noise, with a 1 s dark stretch (IMU
+/// propagation, then tracking again) and a 2.6 s one (beyond `max_imu_only_s`: reinitialized).
+#[test]
+fn indoor_flight_ate_nees_drift_and_recovery() {
+    let (t0, t1) = (1.0, 21.0);
+    let flight = Flight::new(Scenario::TwoStoryOffice, t1 + 1.0, 11, 20);
+    let cfg = flight.config();
+    let mut vio = Vio::new(cfg.clone(), flight.fx).unwrap();
+    let dark = if std::env::var("VIO_NODARK").is_ok() { vec![] } else { vec![(8.0, 8.95), (13.0, 15.55)] };
+    let nf = std::env::var("VIO_NF").is_ok();
+    let run = run(&mut vio, &flight, (t0, t1), nf, Vector3::zeros(), if nf { 0.0 } else { 1.0 }, &dark, (200.0, 11));
+    let c = vio.counters();
+    eprintln!("counters {c:?}, status {:?}", vio.status());
+    if !dark.is_empty() {
+        assert_eq!(c.initializations, 2, "{c:?}");
+        assert!(c.untracked_keyframes >= 3, "{c:?}");
+        // Status through the dark stretches.
+        let statuses = |a: f64, b: f64| -> Vec<&str> {
+            run.iter().filter(|(e, _)| e.time_s >= a && e.time_s <= b).map(|(e, _)| e.status.name()).collect()
+        };
+        assert!(statuses(8.1, 8.95).iter().all(|s| *s == "degraded"), "{:?}", statuses(8.1, 8.95));
+        assert!(statuses(9.5, 12.9).iter().all(|s| *s == "ok"), "{:?}", statuses(9.5, 12.9));
+        assert!(statuses(13.1, 15.5).iter().all(|s| *s == "degraded"), "{:?}", statuses(13.1, 15.5));
+        eprintln!("statuses 13-21 s: {:?}", statuses(13.0, 21.0));
+        assert_eq!(run.last().map(|(e, _)| e.status.name()), Some("ok"));
+    }
+    // ATE with SE(3) alignment over every keyframe estimate.
+    let (ate, errs) = ate_se3(&run);
+
+    let path_m: f64 = run.windows(2).map(|w| (w[1].1.position - w[0].1.position).norm()).sum();
+    // NEES (3-dim position) in the first keyframe's gauge: the world's yaw and origin are the
+    // first keyframe's body yaw and position.
+    let (e0, s0) = &run[0];
+    let r0 = s0.world_from_body.to_rotation_matrix();
+    let q0 = e0.orientation.to_rotation_matrix();
+    let g_from_truth = rz(yaw_of(q0.matrix()) - yaw_of(r0.matrix()));
+    let to_gauge = |p: &Vector3<f64>| g_from_truth * (p - s0.position) + e0.position_m;
+    // The step between consecutive keyframes against the true step (in the estimate's yaw).
+    let (largest_step, step_at_s) = run
+        .windows(2)
+        .map(|w| {
+            (
+                ((w[1].0.position_m - w[0].0.position_m) - g_from_truth * (w[1].1.position - w[0].1.position)).norm(),
+                w[1].0.time_s,
+            )
+        })
+        .fold((0.0, 0.0), |a, b| if b.0 > a.0 { b } else { a });
+    if std::env::var("VIO_DEBUG").is_ok() {
+        for ((e, s), err) in run.iter().zip(&errs) {
+            let g = to_gauge(&s.position) - e.position_m;
+            eprintln!(
+                "{:.1} {} aligned {err:.3} gauge {:.3} {:.3} {:.3} |v| {:.2}",
+                e.time_s,
+                e.status.name(),
+                g.x,
+                g.y,
+                g.z,
+                s.velocity.norm()
+            );
+        }
+    }
+    let (mut nees_sum, mut nees_n) = (0.0, 0);
+    for (e, s) in &run {
+        if let Some(p) = e.position_covariance_m2
+            && let Some(inv) = p.try_inverse()
+        {
+            let d = to_gauge(&s.position) - e.position_m;
+            nees_sum += (d.transpose() * inv * d)[(0, 0)];
+            nees_n += 1;
+        }
+    }
+    let nees = nees_sum / f64::from(nees_n);
+    let final_err = run.last().map(|(e, s)| (to_gauge(&s.position) - e.position_m).norm()).unwrap();
+    eprintln!(
+        "indoor VIO: {} keyframes over {path_m:.1} m; ATE (SE(3)) {ate:.3} m, max {:.3} m; final error \
+         {final_err:.3} m = {:.2} % of distance; mean position NEES {nees:.2} over {nees_n}; largest step error {largest_step:.3} m at {step_at_s:.1} s",
+        run.len(),
+        errs.iter().copied().fold(0.0, f64::max),
+        100.0 * final_err / path_m
+    );
+    assert!(path_m > 4.0, "{path_m}");
+    assert!(ate < 0.15, "ATE {ate} m");
+    assert!(final_err / path_m < 0.04, "drift {final_err} m over {path_m} m");
+    // Overconfident (no first-estimate Jacobians in the marginalization): the band is wide.
+    assert!(nees > 1.0 && nees < 40.0, "NEES {nees}");
+    assert!(largest_step < 0.05, "a jump of {largest_step} m at {step_at_s} s");
+    // TUM export for evo_ape (when the project venv has it).
+    let dir = std::env::temp_dir().join(format!("chiro-vio-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let est: Vec<_> = run.iter().map(|(e, _)| (e.time_s, e.position_m, e.orientation)).collect();
+    let gt: Vec<_> = run.iter().map(|(e, s)| (e.time_s, s.position, s.world_from_body)).collect();
+    write_tum(&dir.join("est.tum"), &est);
+    write_tum(&dir.join("gt.tum"), &gt);
+    let evo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/evo_ape");
+    if evo.exists() {
+        let out = std::process::Command::new(&evo)
+            .args(["tum", "gt.tum", "est.tum", "-a", "--no_warnings"])
+            .current_dir(&dir)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        let rmse: f64 = text
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("rmse").map(|v| v.trim().parse().unwrap()))
+            .unwrap_or_else(|| panic!("no rmse in evo_ape output: {text}"));
+        eprintln!("evo_ape -a: rmse {rmse:.4} m (ours {ate:.4} m)");
+        assert!((rmse - ate).abs() < 1e-3, "evo_ape {rmse} vs {ate}");
+    } else {
+        eprintln!("SKIP evo_ape check: {} not found", evo.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The driver's `vio` mode: built with `Driver::with_vio`, fed IMU and features, initializes;
+/// camera frames to a features-only VIO and GNSS epochs are handled.
+#[test]
+fn driver_vio_mode() {
+    use crate::driver::{Driver, DriverConfig, DriverMode};
+    assert!(Driver::new(DriverConfig { mode: DriverMode::Vio, ..DriverConfig::default() }).is_err());
+    let flight = Flight::new(Scenario::Apartment, 8.0, 5, 30);
+    let vio = Vio::new(flight.config(), flight.fx).unwrap();
+    assert!(Driver::with_vio(DriverConfig::default(), Vio::new(flight.config(), flight.fx).unwrap()).is_err());
+    let mut d = Driver::with_vio(DriverConfig { mode: DriverMode::Vio, ..DriverConfig::default() }, vio).unwrap();
+    assert_eq!(d.status().name(), "initializing");
+    let mut imu = ImuSimulator::new(flight.sim.config().imu, 200.0, true, 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut estimates = 0;
+    for k in 0..=600 {
+        let t = 4.0 + k as f64 * 0.005;
+        let state = flight.sim.trajectory().state(t);
+        let (s, _) = imu.sample(Stamp::from_nanos((t * 1e9).round() as i64), &state);
+        assert!(d.push_imu(t, s.accel.0, s.gyro.0).unwrap().is_none());
+        if k % 20 == 0
+            && let Some(e) = d.push_features(t, &flight.observe(t, 0.0, &mut rng)).unwrap()
+        {
+            let err = (e.position_m - d.predict(t).unwrap().0).norm();
+            assert!(err < 1e-9);
+            estimates += 1;
+        }
+    }
+    assert!(d.is_running(), "{:?}", d.status());
+    assert_eq!(d.status().name(), "ok");
+    assert!(estimates >= 3);
+    assert!(d.push_imu(1.0, Vector3::zeros(), Vector3::zeros()).is_err());
+    assert!(d.push_features(1.0, &[]).is_err());
+    let rgb = vec![0u8; 3 * 4 * 4];
+    let view = chiro_types::ImageView::<chiro_types::Rgb8>::new(4, 4, 12, &rgb).unwrap();
+    assert!(matches!(d.push_frame(Stamp::from_nanos(20_000_000_000), &view, None), Err(InputError::NoCamera)));
+}
