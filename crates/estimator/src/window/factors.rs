@@ -145,11 +145,24 @@ pub trait Factor: std::fmt::Debug + Send + Sync {
             return Err(WindowError::BadCovariance { factor: "normal equations (buffer size)" });
         };
         self.linearize_into(values, r, j)?;
-        let jm = nalgebra::DMatrixView::from_slice(j, m, width);
-        let rv = nalgebra::DVectorView::from_slice(r, m);
-        nalgebra::DMatrixViewMut::from_slice(h, width, width).gemm_tr(1.0, &jm, &jm, 0.0);
-        nalgebra::DVectorViewMut::from_slice(g, width).gemv_tr(1.0, &jm, &rv, 0.0);
-        Ok(rv.norm_squared())
+        // Small dots on the lower triangle, mirrored; all-zero columns (a reprojection does not
+        // depend on velocity) are skipped.
+        let col = |c: usize| &j[c * m..(c + 1) * m];
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        h.fill(0.0);
+        for c in 0..width {
+            let cc = col(c);
+            g[c] = dot(cc, r);
+            if cc.iter().all(|x| *x == 0.0) {
+                continue;
+            }
+            for rr in c..width {
+                let v = dot(col(rr), cc);
+                h[c * width + rr] = v;
+                h[rr * width + c] = v;
+            }
+        }
+        Ok(r.iter().map(|x| x * x).sum())
     }
     /// Called before each solver iteration with the current estimate (IMU factors re-integrate
     /// here when the bias estimate has moved too far). Returns `true` when the factor changed.
