@@ -1,7 +1,8 @@
 //! GTSAM's `IMUKittiExampleGPS` on chiro's sliding window.
 //!
 //! ```text
-//! cargo run -p chiro-estimator --release --example kitti_imu_gps -- [DIR] [--window N]
+//! cargo run -p chiro-estimator --release --example kitti_imu_gps -- [DIR] [--window N] [--errors]
+//!     [--relative-tolerance T] [--gradient-tolerance G] [--max-iterations N] [--per-interval-bias-sigma]
 //! ```
 //!
 //! `DIR` holds `KittiEquivBiasedImu.txt`, `KittiEquivBiasedImu_metadata.txt` and
