@@ -242,7 +242,9 @@ pub fn run(args: FuseArgs) -> anyhow::Result<()> {
                 Ok(()) => integrated += 1,
                 Err(e) => {
                     skipped += 1;
-                    bar.println(format!("skipped frame {stem}: {e:#}"));
+                    // Printed also when stderr is not a terminal (the bar is hidden there and
+                    // would swallow `bar.println`).
+                    bar.suspend(|| eprintln!("skipped frame {stem}: {e:#}"));
                 }
             }
             bar.set_message(format!("{} blocks", map.tsdf().block_count()));
