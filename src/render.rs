@@ -558,8 +558,11 @@ mod tests {
     use chiro_hsg::{Common, LayerId};
     use nalgebra::Point3;
 
+    /// Positions, colors and triangles of a test mesh.
+    type TestMesh = (Vec<[f32; 3]>, Vec<[u8; 3]>, Vec<[u32; 3]>);
+
     /// A 4 m × 2 m floor square at z = 0, two triangles, one color.
-    fn floor() -> (Vec<[f32; 3]>, Vec<[u8; 3]>, Vec<[u32; 3]>) {
+    fn floor() -> TestMesh {
         (
             vec![[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [4.0, 2.0, 0.0], [0.0, 2.0, 0.0]],
             vec![[200, 10, 10]; 4],
