@@ -306,14 +306,8 @@ fn ublox_walk_runs_and_follows_the_rtk_track() {
         "-o",
         s(&log),
     ]);
-    let cfg = tmp.path().join("walk.toml");
-    // The walk's IMU (accel 70 µg/√Hz, gyro 0.0038 °/s/√Hz, doubled), pedestrian start.
-    std::fs::write(
-        &cfg,
-        "[estimator]\nenabled = true\nmode = \"gnss-imu\"\naccel_noise_density = 1.4e-3\ngyro_noise_density = 1.3e-4\n\
-         accel_bias_walk = 1e-3\ngyro_bias_walk = 1e-5\n",
-    )
-    .unwrap();
+    // The shipped config for this walk (the IMU's noise densities, doubled; pedestrian start).
+    let cfg = repo().join("configs/ublox-walk.toml");
     let out = tmp.path().join("out.mcap");
     let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
     let llh = tmp.path().join("walk.csv");
