@@ -494,43 +494,9 @@ impl TsdfStage {
             return Ok(());
         }
         let changed = self.mesher.update(self.map.tsdf(), self.map.semantic());
-        let (sec, nsec) = (t / 1_000_000_000, t % 1_000_000_000);
         for b in changed {
             let id = format!("block_{}_{}_{}", b.x, b.y, b.z);
-            let entity = match self.mesher.mesh(b).filter(|m| !m.is_empty()) {
-                Some(m) => {
-                    let points: Vec<_> =
-                        m.positions.iter().map(|p| serde_json::json!({"x": p[0], "y": p[1], "z": p[2]})).collect();
-                    let colors: Vec<_> = m
-                        .colors
-                        .iter()
-                        .map(|c| {
-                            serde_json::json!({"r": f32::from(c[0]) / 255.0, "g": f32::from(c[1]) / 255.0,
-                                "b": f32::from(c[2]) / 255.0, "a": 1.0})
-                        })
-                        .collect();
-                    let indices: Vec<u32> = m.triangles.iter().flatten().copied().collect();
-                    serde_json::json!({
-                        "deletions": [],
-                        "entities": [{
-                            "timestamp": {"sec": sec, "nsec": nsec}, "frame_id": "world", "id": id,
-                            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": false, "metadata": [],
-                            "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [],
-                            "texts": [], "models": [],
-                            "triangles": [{
-                                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                                "points": points, "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-                                "colors": colors, "indices": indices,
-                            }],
-                        }],
-                    })
-                }
-                None => serde_json::json!({
-                    "deletions": [{"timestamp": {"sec": sec, "nsec": nsec}, "type": 0, "id": id}],
-                    "entities": [],
-                }),
-            };
+            let entity = scene_update_json(&id, t, self.mesher.mesh(b));
             let mut e = Envelope::json(MESH_TOPIC, t, &entity);
             e.schema = Some(Arc::new((
                 SCENE_UPDATE_SCHEMA.to_owned(),
