@@ -350,7 +350,24 @@ impl ProjectiveIntegrator {
     }
 
     /// Fuses one frame (and, with a semantic map, its class probabilities).
+    ///
+    /// Called from outside the rayon pool, the whole frame runs on a pool thread: each of the
+    /// frame's parallel passes then starts there, rather than handing a job to the pool and
+    /// waking the caller back once per pass.
     pub fn integrate(
+        &mut self,
+        map: &mut VolumetricMap,
+        frame: &DepthFrame,
+        probabilities: Option<&ProbabilityView>,
+    ) -> Result<IntegrationStats, TsdfError> {
+        if rayon::current_thread_index().is_some() {
+            self.integrate_here(map, frame, probabilities)
+        } else {
+            rayon::scope(|_| self.integrate_here(map, frame, probabilities))
+        }
+    }
+
+    fn integrate_here(
         &mut self,
         map: &mut VolumetricMap,
         frame: &DepthFrame,
@@ -612,8 +629,24 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
     for r in rows {
         out.extend_from_slice(&r);
     }
-    out.par_sort_unstable();
-    out.dedup();
+    sort_dedup(out);
+}
+
+/// Below this many keys a sort runs on the calling thread: a parallel sort of a frame's few
+/// thousand keys costs more in waking and joining the pool than it saves.
+const PARALLEL_SORT_MIN: usize = 1 << 16;
+
+/// Below this many allocated blocks the frustum test runs on the calling thread (same reason).
+const PARALLEL_FRUSTUM_MIN: usize = 1 << 14;
+
+/// Sorts and deduplicates block keys (the result does not depend on how).
+fn sort_dedup(keys: &mut Vec<u64>) {
+    if keys.len() < PARALLEL_SORT_MIN {
+        keys.sort_unstable();
+    } else {
+        keys.par_sort_unstable();
+    }
+    keys.dedup();
 }
 
 /// `true` when a block may be seen by the camera (its bounding sphere meets the frustum within
@@ -656,12 +689,15 @@ fn fuse_blocks<V: FusableVoxel>(
     if free != FreeSpace::Band {
         let max_depth = cfg.max_ray_length_m as f32;
         // Every allocated block is tested: in parallel, as the map grows with the scene.
-        let existing: Vec<BlockIndex> = layer.keys().collect();
-        let seen: Vec<u64> =
-            existing.par_iter().filter(|&&k| in_frustum(ctx, k, max_depth)).map(|&k| block_key(k)).collect();
-        keys.extend_from_slice(&seen);
-        keys.par_sort_unstable();
-        keys.dedup();
+        if layer.block_count() < PARALLEL_FRUSTUM_MIN {
+            keys.extend(layer.keys().filter(|&k| in_frustum(ctx, k, max_depth)).map(block_key));
+        } else {
+            let existing: Vec<BlockIndex> = layer.keys().collect();
+            let seen: Vec<u64> =
+                existing.par_iter().filter(|&&k| in_frustum(ctx, k, max_depth)).map(|&k| block_key(k)).collect();
+            keys.extend_from_slice(&seen);
+        }
+        sort_dedup(&mut keys);
     }
     let mut tasks: Vec<Task<V>> = keys
         .iter()

@@ -100,7 +100,10 @@ fn fuse_common(sdf: &mut f32, weight: &mut f32, color: &mut [u8; 3], m: &Measure
     if m.weight <= 0.0 || !w_sum.is_finite() {
         return;
     }
-    if m.near_surface {
+    // Blending a color with itself gives it back exactly (the convex combination is within a few
+    // ulps of it, and the rounding lands on it): skipped, which saves the divide for frames
+    // without color (every voxel gray).
+    if m.near_surface && *color != m.color {
         // A voxel seen so far only as free space (distance at the truncation limit) has no color
         // yet: its old weight does not count for the color.
         let w_color = if *sdf < m.free_limit_m { w_old } else { 0.0 };
