@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo run -p chiro-estimator --release --example kitti_imu_gps -- [DIR] [--window N] [--errors]
-//!     [--relative-tolerance T] [--gradient-tolerance G] [--max-iterations N] [--per-interval-bias-sigma]
+//!     [--relative-tolerance T] [--gradient-tolerance G] [--max-iterations N] [--initial-lambda L]
+//!     [--solve-every-keyframe] [--per-interval-bias-sigma]
 //! ```
 //!
 //! `DIR` holds `KittiEquivBiasedImu.txt`, `KittiEquivBiasedImu_metadata.txt` and
@@ -52,6 +53,14 @@ fn main() -> ExitCode {
                     return ExitCode::FAILURE;
                 }
             },
+            "--initial-lambda" => match args.next().and_then(|v| v.parse().ok()) {
+                Some(l) if l > 0.0 => config.initial_lambda = l,
+                _ => {
+                    eprintln!("--initial-lambda needs a positive number");
+                    return ExitCode::FAILURE;
+                }
+            },
+            "--solve-every-keyframe" => config.solve_every_keyframe = true,
             "--per-interval-bias-sigma" => config.cumulative_bias_sigma = false,
             "--window" => match args.next().and_then(|v| v.parse().ok()) {
                 Some(n) if n >= 2 => config.window = n,

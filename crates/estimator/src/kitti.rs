@@ -163,6 +163,15 @@ pub struct KittiConfig {
     /// only an IMU factor joined, the window is still at its optimum (‖Jᵀr‖∞ about 5e-6 there,
     /// against 10–40 when a GPS fix joins). 0: always iterate.
     pub gradient_tolerance: f64,
+    /// The Levenberg–Marquardt damping λ each solve starts from (relative to diag(H)). The
+    /// window is warm-started, so a small λ (near Gauss–Newton) converges in 3–4 iterations
+    /// where the solver's default 1e-4 takes 8–18 (λ shrinks at most 3× per accepted step).
+    pub initial_lambda: f64,
+    /// Solve after every keyframe (`true`), or only after one that a GPS factor joined and at
+    /// the first solve (`false`): a keyframe with only its IMU factor joins at its IMU
+    /// prediction, which leaves the window at its optimum, and the solve would stop at the
+    /// gradient check (‖Jᵀr‖∞ about 5e-6) without moving anything.
+    pub solve_every_keyframe: bool,
 }
 
 impl Default for KittiConfig {
@@ -177,6 +186,8 @@ impl Default for KittiConfig {
             relative_tolerance: 1e-4,
             max_iterations: 20,
             gradient_tolerance: 1e-3,
+            initial_lambda: 1e-8,
+            solve_every_keyframe: false,
         }
     }
 }
@@ -277,7 +288,8 @@ pub fn run(
             return Err(KittiError::TooLittle(format!("no IMU samples between {t_prev} s and {t} s")));
         }
         let idx = w.add_keyframe_with_bias_walk(t, pim, None, Some(walk))?;
-        if i % config.gps_skip == 0 {
+        let with_gps = i % config.gps_skip == 0;
+        if with_gps {
             let nav = w.keyframes()[idx].nav;
             w.add_factor(Box::new(PositionFactor::new(
                 nav,
@@ -288,20 +300,25 @@ pub fn run(
             )?));
             gps_factors += 1;
         }
+        let mut first_solve = false;
         if !solving && i > warmup {
             coarse_initialization(&mut w, gps, first, config.gps_skip);
             solving = true;
+            first_solve = true;
         }
-        if solving {
+        if solving && (with_gps || first_solve || config.solve_every_keyframe) {
             // The window's own solve also rejects GNSS outliers and manages landmarks; there
             // are none here, so the solver runs directly with the example's settings.
             let solver = SolverConfig {
                 max_iterations: config.max_iterations,
                 relative_tolerance: config.relative_tolerance,
                 gradient_tolerance: config.gradient_tolerance,
+                initial_lambda: config.initial_lambda,
                 ..SolverConfig::default()
             };
             crate::window::solver::solve(&mut w.graph, &solver)?;
+        }
+        if solving {
             while let Some((kf, nav, _)) = w.marginalize_if_full()? {
                 states.push((kf.stamp_s, nav));
             }

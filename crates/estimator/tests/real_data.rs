@@ -515,6 +515,31 @@ fn kitti_imu_gps_matches_gtsam_example() {
     assert!(r.states.windows(2).all(|w| w[1].0 > w[0].0));
 }
 
+/// The KITTI example's fast settings (a small initial λ, solves only after keyframes that a GPS
+/// factor joined) against the solver's defaults (λ 1e-4, a solve after every keyframe): the
+/// same estimate to a few millimetres at every state.
+#[test]
+fn kitti_fast_settings_match_solving_every_keyframe() {
+    use chiro_estimator::kitti::{KittiConfig, run_dir};
+    let Some(dir) = data_dir("imu-gps-kitti") else { return };
+    let fast = run_dir(&dir, &KittiConfig::default()).unwrap();
+    let every = KittiConfig { solve_every_keyframe: true, initial_lambda: 1e-4, ..KittiConfig::default() };
+    let slow = run_dir(&dir, &every).unwrap();
+    assert_eq!(fast.states.len(), slow.states.len());
+    let worst = fast
+        .states
+        .iter()
+        .zip(&slow.states)
+        .map(|((ta, a), (tb, b))| {
+            assert_eq!(ta, tb);
+            (a.position - b.position).norm()
+        })
+        .fold(0.0f64, f64::max);
+    eprintln!("KITTI fast vs every-keyframe solves: largest position difference {worst:.2e} m");
+    assert!(worst < 5e-3, "largest position difference {worst} m");
+    assert!((fast.rms_m - slow.rms_m).abs() < 1e-3, "RMS {} vs {} m", fast.rms_m, slow.rms_m);
+}
+
 /// The tightly coupled window on GEONET 0759's real pseudoranges and broadcast ephemerides: a
 /// static receiver (a stationary, noise-free IMU between the 30-s epochs), ENU anchored at the
 /// first SPP fix. Against the surveyed position, next to SPP on the same epochs.
