@@ -1,7 +1,8 @@
 //! GTSAM's `IMUKittiExampleGPS` on the sliding window: KITTI IMU (100 Hz) and GPS (1 Hz) in a
 //! local metric frame, a keyframe at every GPS time, an IMU factor between keyframes, a GPS
 //! position factor every `gps_skip`-th fix, priors as GTSAM's example sets them, and a
-//! fixed-lag window instead of iSAM2's full smoother.
+//! fixed-lag window instead of iSAM2's full smoother. By default the window is solved only after
+//! keyframes that a GPS factor joined (see [`KittiConfig::solve_every_keyframe`]).
 //!
 //! The files: `KittiEquivBiasedImu.txt` (`Time dt accelX accelY accelZ omegaX omegaY omegaZ`),
 //! `KittiEquivBiasedImu_metadata.txt` (noise sigmas) and `KittiGps_converted.txt`
