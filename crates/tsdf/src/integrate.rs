@@ -180,17 +180,48 @@ pub(crate) fn floor_i32(x: f32) -> i32 {
     if (t as f32) > x { t - 1 } else { t }
 }
 
+/// [`floor_i32`] for `x` checked finite with `|x| <` [`MAX_VOXEL_COORD`]: the truncation has no
+/// saturation to handle, so a loop of them compiles to SIMD (`cvttps2dq`).
+#[inline(always)]
+pub(crate) fn floor_in_range(x: f32) -> i32 {
+    debug_assert!(x.abs() < MAX_VOXEL_COORD);
+    // SAFETY: callers pass finite x with |x| < 1e8, which truncates to a value in i32's range.
+    let t = unsafe { x.to_int_unchecked::<i32>() };
+    if (t as f32) > x { t - 1 } else { t }
+}
+
+/// `true` when every coordinate is finite and under [`MAX_VOXEL_COORD`] in magnitude.
+#[inline(always)]
+pub(crate) fn in_voxel_range(p: [f32; 3]) -> bool {
+    p[0].abs() < MAX_VOXEL_COORD && p[1].abs() < MAX_VOXEL_COORD && p[2].abs() < MAX_VOXEL_COORD
+}
+
 /// Visits every voxel the segment `a → b` (voxel units) passes through, in order (Amanatides &
 /// Woo). Never steps past `b`'s voxel on any axis, so it always terminates.
 #[inline]
-pub(crate) fn traverse(a: [f32; 3], b: [f32; 3], mut f: impl FnMut([i32; 3])) {
+pub(crate) fn traverse(a: [f32; 3], b: [f32; 3], f: impl FnMut([i32; 3])) {
     if a.iter().chain(b.iter()).any(|c| c.is_nan() || c.abs() >= MAX_VOXEL_COORD) {
         return;
     }
-    let mut v = [floor_i32(a[0]), floor_i32(a[1]), floor_i32(a[2])];
+    let v = [floor_i32(a[0]), floor_i32(a[1]), floor_i32(a[2])];
     let end = [floor_i32(b[0]), floor_i32(b[1]), floor_i32(b[2])];
+    traverse_floored(a, b, v, end, f);
+}
+
+/// [`traverse`] once `a` and `b` are checked finite and under [`MAX_VOXEL_COORD`] in magnitude,
+/// with `v` and `end` their voxels (floors).
+#[inline]
+pub(crate) fn traverse_floored(a: [f32; 3], b: [f32; 3], mut v: [i32; 3], end: [i32; 3], mut f: impl FnMut([i32; 3])) {
     let d = sub(b, a);
     if (0..3).all(|i| (end[i] - v[i]).abs() <= 1) {
+        if (0..3).filter(|&i| end[i] != v[i]).count() <= 1 {
+            // One boundary or none: the walk below visits `v` and then `end` whatever the order.
+            f(v);
+            if end != v {
+                f(end);
+            }
+            return;
+        }
         // A short segment (a truncation band against blocks) crosses at most one boundary per
         // axis: visit the crossings in the order of their ray parameter, ties to the lower axis,
         // which is the order the general walk below takes.

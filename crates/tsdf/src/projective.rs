@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use crate::frame::DepthFrame;
 use crate::integrate::{
     GRAY, IntegrationStats, KIND_DYNAMIC, KIND_INVALID, KIND_SKY, KIND_STATIC, Semantics, block_key, block_of_key,
-    check_semantics, floor_i32, traverse,
+    check_semantics, floor_i32, floor_in_range, in_voxel_range, traverse, traverse_floored,
 };
 use crate::layer::{Block, Layer, VOXELS_PER_BLOCK};
 use crate::map::VolumetricMap;
@@ -605,12 +605,27 @@ fn band_blocks(ctx: &Ctx, carve: bool, stride: usize, cfg: &TsdfConfig, out: &mu
                         (o[2] + d[2] * (len + tau)) * inv_block,
                     ];
                 }
+                // The band ends' blocks for the chunk at once (SIMD) where they are in range; a
+                // lane out of range (or NaN) takes the checked path below.
+                let in_range: [bool; C] = std::array::from_fn(|j| in_voxel_range(a[j]) && in_voxel_range(b[j]));
+                let fa: [[i32; 3]; C] =
+                    std::array::from_fn(|j| a[j].map(|c| floor_in_range(if in_range[j] { c } else { 0.0 })));
+                let fb: [[i32; 3]; C] =
+                    std::array::from_fn(|j| b[j].map(|c| floor_in_range(if in_range[j] { c } else { 0.0 })));
                 for j in 0..C {
                     // Depths are 0 where there is none (and past the row's end), never NaN.
                     if z[j] <= 0.0 {
                         continue;
                     }
                     let (a, b) = (a[j], b[j]);
+                    if in_range[j] {
+                        if fa[j] == fb[j] {
+                            push(fa[j], &mut keys);
+                        } else {
+                            traverse_floored(a, b, fa[j], fb[j], |v| push(v, &mut keys));
+                        }
+                        continue;
+                    }
                     let (fa, fb) = (a.map(floor_i32), b.map(floor_i32));
                     if fa == fb && a.iter().all(|c| c.abs() < 1.0e8) {
                         push(fa, &mut keys);
