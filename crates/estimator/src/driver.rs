@@ -553,27 +553,7 @@ impl Driver {
             return Err(InputError::Window(WindowError::NoKeyframe { index: 0, len: 0 }));
         };
         let mut pim = Preintegrated::new(noise, bias);
-        let mut last = t_prev;
-        // The reading at or before `last` holds until the next one.
-        let start = self.imu.partition_point(|(ti, ..)| *ti <= t_prev).saturating_sub(1);
-        let mut held = self.imu.get(start).map(|x| (x.1, x.2));
-        for (ti, a, g) in self.imu.iter().skip(start) {
-            if *ti > t {
-                break;
-            }
-            if *ti > last {
-                if let Some((ap, gp)) = held {
-                    let _ = pim.integrate(&ap, &gp, ti - last);
-                }
-                last = *ti;
-            }
-            held = Some((*a, *g));
-        }
-        if t > last
-            && let Some((a, g)) = held
-        {
-            let _ = pim.integrate(&a, &g, t - last);
-        }
+        crate::preintegration::integrate_held(&mut pim, &self.imu, t_prev, t);
         let idx = window.add_keyframe(t, pim, None)?;
         let keep = self.imu.partition_point(|(ti, ..)| *ti <= t).saturating_sub(1);
         self.imu.drain(..keep);

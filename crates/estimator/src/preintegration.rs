@@ -456,6 +456,32 @@ impl Preintegrated {
     }
 }
 
+/// Integrates buffered IMU readings `(t s, accel, gyro)` (sorted by time) into `pim` over
+/// `[t0, t1]`, each reading holding until the next one (the reading at or before `t0` covers the
+/// start). Steps the preintegration refuses (non-finite input) are skipped.
+pub(crate) fn integrate_held(pim: &mut Preintegrated, imu: &[(f64, Vector3<f64>, Vector3<f64>)], t0: f64, t1: f64) {
+    let start = imu.partition_point(|(ti, ..)| *ti <= t0).saturating_sub(1);
+    let mut last = t0;
+    let mut held = imu.get(start).map(|x| (x.1, x.2));
+    for (ti, a, g) in imu.iter().skip(start) {
+        if *ti > t1 {
+            break;
+        }
+        if *ti > last {
+            if let Some((ap, gp)) = held {
+                let _ = pim.integrate(&ap, &gp, ti - last);
+            }
+            last = *ti;
+        }
+        held = Some((*a, *g));
+    }
+    if t1 > last
+        && let Some((a, g)) = held
+    {
+        let _ = pim.integrate(&a, &g, t1 - last);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

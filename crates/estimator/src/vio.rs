@@ -413,26 +413,7 @@ impl Vio {
     /// until the next).
     fn preintegrate(&self, t0: f64, t1: f64, bias: ImuBias) -> Preintegrated {
         let mut pim = Preintegrated::new(self.cfg.window.imu_noise, bias);
-        let start = self.imu.partition_point(|(ti, ..)| *ti <= t0).saturating_sub(1);
-        let mut last = t0;
-        let mut held = self.imu.get(start).map(|x| (x.1, x.2));
-        for (ti, a, g) in self.imu.iter().skip(start) {
-            if *ti > t1 {
-                break;
-            }
-            if *ti > last {
-                if let Some((ap, gp)) = held {
-                    let _ = pim.integrate(&ap, &gp, ti - last);
-                }
-                last = *ti;
-            }
-            held = Some((*a, *g));
-        }
-        if t1 > last
-            && let Some((a, g)) = held
-        {
-            let _ = pim.integrate(&a, &g, t1 - last);
-        }
+        crate::preintegration::integrate_held(&mut pim, &self.imu, t0, t1);
         pim
     }
 
