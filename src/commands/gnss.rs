@@ -43,6 +43,18 @@ pub enum GnssTool {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// The broadcast ephemerides of a RINEX navigation file as CSV, one row per Keplerian record:
+    /// `sat,toc_week,toc_tow_s,toe_week,toe_tow_s,` (GPS time) the orbit and clock terms as broadcast (SI units, radians),
+    /// then the satellite's ECEF position (m) and clock bias (s, with the relativistic term) at
+    /// `toc`, as chiro evaluates them. Records chiro skips are reported on stderr.
+    Nav {
+        /// RINEX 2.10/3.x navigation file.
+        #[arg(long)]
+        nav: PathBuf,
+        /// Output CSV.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
 }
 
 pub fn run(args: GnssArgs) -> anyhow::Result<()> {
@@ -58,7 +70,67 @@ pub fn run(args: GnssArgs) -> anyhow::Result<()> {
             };
             write_spp(&epochs, &store, &config, &output)
         }
+        GnssTool::Nav { nav, output } => write_nav(&nav, &output),
     }
+}
+
+fn write_nav(nav: &std::path::Path, output: &std::path::Path) -> anyhow::Result<()> {
+    let n = rinex::read_navigation_file(nav)?;
+    for issue in &n.issues {
+        eprintln!("warning: {issue}");
+    }
+    let file = std::fs::File::create(output).with_context(|| format!("creating {}", output.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    writeln!(
+        w,
+        "sat,toc_week,toc_tow_s,toe_week,toe_tow_s,sqrt_a,e,i0,omega0,omega,m0,delta_n,idot,omega_dot,cuc,cus,crc,crs,cic,cis,\
+         af0,af1,af2,tgd,iode,x_m,y_m,z_m,clock_bias_s"
+    )?;
+    for e in &n.kepler {
+        let s = e.state_at(&e.toc);
+        writeln!(
+            w,
+            "{},{},{:.3},{},{:.3},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},\
+             {:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{},{:.4},{:.4},{:.4},{:.12e}",
+            e.sat,
+            e.toc.week,
+            e.toc.tow_s,
+            e.toe.week,
+            e.toe.tow_s,
+            e.sqrt_a,
+            e.e,
+            e.i0,
+            e.omega0,
+            e.omega,
+            e.m0,
+            e.delta_n,
+            e.idot,
+            e.omega_dot,
+            e.cuc,
+            e.cus,
+            e.crc,
+            e.crs,
+            e.cic,
+            e.cis,
+            e.af0,
+            e.af1,
+            e.af2,
+            e.tgd,
+            e.iode,
+            s.position.x,
+            s.position.y,
+            s.position.z,
+            e.clock_bias_s(&e.toc)
+        )?;
+    }
+    w.flush().with_context(|| format!("writing {}", output.display()))?;
+    eprintln!(
+        "{} ephemerides ({} GLONASS records not written) -> {}",
+        n.kepler.len(),
+        n.glonass.len(),
+        output.display()
+    );
+    Ok(())
 }
 
 fn load_rinex(obs: &std::path::Path, nav: &std::path::Path) -> anyhow::Result<(Vec<ObservationEpoch>, EphemerisStore)> {
