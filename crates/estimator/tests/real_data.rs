@@ -77,6 +77,26 @@ fn spp_quality_thresholds_refuse_with_the_reason() {
     assert!(SppConfig { max_residual_rms_m: Some(0.0), ..SppConfig::default() }.validate().is_err());
 }
 
+/// A satellite with no ephemeris (its records removed from the store) is skipped and named in the
+/// solution's `missing_ephemeris`; the epoch still solves from the others, to metres.
+#[test]
+fn satellite_without_ephemeris_is_skipped_and_named() {
+    let Some(dir) = data_dir("gnss-rinex") else { return };
+    let obs = rinex::read_observation_file(&dir.join("07590920.05o")).unwrap();
+    let nav = rinex::read_navigation_file(&dir.join("07590920.05n")).unwrap();
+    let epoch = &obs.epochs[0];
+    let dropped = epoch.observations[0].sat;
+    let mut store = EphemerisStore::new();
+    for e in nav.kepler.into_iter().filter(|e| e.sat != dropped) {
+        store.insert(e);
+    }
+    store.klobuchar = nav.klobuchar;
+    let sol = solve_epoch(epoch, &store, &SppConfig::default(), None).unwrap();
+    assert_eq!(sol.missing_ephemeris, vec![dropped]);
+    let err = (sol.position_ecef - Vector3::from(STATION_0759)).norm();
+    assert!(err < 10.0, "{err} m without {dropped}");
+}
+
 #[test]
 fn spp_on_geonet_0759_against_surveyed_position() {
     let Some(dir) = data_dir("gnss-rinex") else { return };
