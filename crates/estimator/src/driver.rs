@@ -345,17 +345,7 @@ impl Driver {
         if let Some(v) = self.vio.as_mut() {
             return v.push_imu(time_s, accel, gyro).map(|()| None);
         }
-        if !time_s.is_finite() {
-            return Err(InputError::NonFinite { what: "IMU time", time_s });
-        }
-        if !(accel.iter().all(|v| v.is_finite()) && gyro.iter().all(|v| v.is_finite())) {
-            return Err(InputError::NonFinite { what: "IMU reading", time_s });
-        }
-        if let Some(previous_s) = self.last_imu_s
-            && time_s <= previous_s
-        {
-            return Err(InputError::NotIncreasing { what: "IMU reading", time_s, previous_s });
-        }
+        check_imu(time_s, &accel, &gyro, self.last_imu_s)?;
         self.last_imu_s = Some(time_s);
         self.imu.push((time_s, accel, gyro));
         if self.cfg.mode != DriverMode::Imu {
@@ -680,6 +670,27 @@ impl Estimate {
 
 fn unreachable_estimate(epoch: &ObservationEpoch) -> Estimate {
     Estimate::empty(epoch.time.map_or(0.0, |t| t.secs_since_epoch()), Status::Initializing("no keyframe".into()))
+}
+
+/// Refuses an IMU reading with a non-finite time or value, or a time not after `last_s`.
+pub(crate) fn check_imu(
+    time_s: f64,
+    accel: &Vector3<f64>,
+    gyro: &Vector3<f64>,
+    last_s: Option<f64>,
+) -> Result<(), InputError> {
+    if !time_s.is_finite() {
+        return Err(InputError::NonFinite { what: "IMU time", time_s });
+    }
+    if !(accel.iter().all(|v| v.is_finite()) && gyro.iter().all(|v| v.is_finite())) {
+        return Err(InputError::NonFinite { what: "IMU reading", time_s });
+    }
+    if let Some(previous_s) = last_s
+        && time_s <= previous_s
+    {
+        return Err(InputError::NotIncreasing { what: "IMU reading", time_s, previous_s });
+    }
+    Ok(())
 }
 
 #[cfg(test)]

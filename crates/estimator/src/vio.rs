@@ -332,17 +332,7 @@ impl Vio {
     /// One IMU reading (specific force m/s², angular rate rad/s, body axes); the reading holds
     /// until the next one.
     pub fn push_imu(&mut self, time_s: f64, accel: Vector3<f64>, gyro: Vector3<f64>) -> Result<(), InputError> {
-        if !time_s.is_finite() {
-            return Err(InputError::NonFinite { what: "IMU time", time_s });
-        }
-        if !(accel.iter().all(|v| v.is_finite()) && gyro.iter().all(|v| v.is_finite())) {
-            return Err(InputError::NonFinite { what: "IMU reading", time_s });
-        }
-        if let Some(previous_s) = self.last_imu_s
-            && time_s <= previous_s
-        {
-            return Err(InputError::NotIncreasing { what: "IMU reading", time_s, previous_s });
-        }
+        crate::driver::check_imu(time_s, &accel, &gyro, self.last_imu_s)?;
         self.last_imu_s = Some(time_s);
         self.imu.push((time_s, accel, gyro));
         // Keep what the oldest keyframe still needed (the init keyframes, or the window's newest).
