@@ -52,15 +52,6 @@ FIELDS = {
 }
 
 
-def _binary():
-    candidates = [os.environ.get("CHIRO_BIN")] if os.environ.get("CHIRO_BIN") else []
-    candidates += [str(REPO / "target" / "debug" / "chiro"), str(REPO / "target" / "release" / "chiro")]
-    for c in candidates:
-        if c and Path(c).is_file() and os.access(c, os.X_OK):
-            return c
-    return None
-
-
 def _nav_file():
     data = Path(os.environ.get("CHIRO_DATA_DIR", REPO.parent / "shared" / "data"))
     nav = data / "gnss-rinex" / "07590920.05n"
@@ -91,8 +82,8 @@ def _orbit(p, tk):
     )
 
 
-def test_chiro_nav_reader_matches_georinex(tmp_path):
-    exe, nav_path = _binary(), _nav_file()
+def test_chiro_nav_reader_matches_georinex(tmp_path, chiro_binary):
+    exe, nav_path = chiro_binary, _nav_file()
     if exe is None:
         pytest.skip("no chiro binary: build it (cargo build) or set CHIRO_BIN")
     if nav_path is None:

@@ -23,23 +23,14 @@ REPO = Path(__file__).resolve().parents[2]
 SPEED_OF_LIGHT = 299_792_458.0
 
 
-def _binary():
-    candidates = [os.environ.get("CHIRO_BIN")] if os.environ.get("CHIRO_BIN") else []
-    candidates += [str(REPO / "target" / "debug" / "chiro"), str(REPO / "target" / "release" / "chiro")]
-    for c in candidates:
-        if c and Path(c).is_file() and os.access(c, os.X_OK):
-            return c
-    return None
-
-
 @pytest.fixture(scope="module")
-def sim_log(tmp_path_factory):
+def sim_log(tmp_path_factory, chiro_binary):
     given = os.environ.get("CHIRO_SIM_MCAP")
     if given:
         if not Path(given).is_file():
             pytest.fail(f"CHIRO_SIM_MCAP={given} is not a file")
         return Path(given), False
-    exe = _binary()
+    exe = chiro_binary
     if exe is None:
         pytest.skip("no sim log: set CHIRO_SIM_MCAP, or build the binary (cargo build) or set CHIRO_BIN")
     help_text = subprocess.run([exe, "sim", "--help"], capture_output=True, text=True).stdout
