@@ -1356,7 +1356,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         r,
         "- **LDMF visual factors**: the window runs on IMU + GNSS only; indoors the camera pose drifts on the IMU \
          alone, and the map fused at it with it.\n\
-         - **The live runtime pipeline** (iceoryx2 nodes, MCAP logging of this run): not used by the demo.\n\
+         - **The live runtime pipeline** (`chiro run`, iceoryx2 stages): not used; the demo runs the crates in \
+         its own loop and writes `demo.mcap` itself.\n\
          - The scene graph is built once at the end, not incrementally during the flight.\n\
          - SPP fixes carry no attitude (identity quaternion in `spp.tum`)."
     );
