@@ -30,9 +30,14 @@ fn synthetic_rgb(w: usize, h: usize) -> Vec<u8> {
 }
 
 /// (model file, camera width, camera height): the camera at the model's own size, and for the
-/// CamVid model also a camera of another size (resize in and out).
-const CASES: [(&str, u32, u32); 3] =
-    [("batnet-tiny-camvid.onnx", 480, 360), ("batnet-tiny-camvid.onnx", 640, 480), ("batnet-tiny-sim.onnx", 160, 120)];
+/// CamVid model also a camera of another size (resize in and out); the full BatNet
+/// (`batnet-camvid.onnx`, int8 weights) at its own size for Tables 3–4.
+const CASES: [(&str, u32, u32); 4] = [
+    ("batnet-tiny-camvid.onnx", 480, 360),
+    ("batnet-tiny-camvid.onnx", 640, 480),
+    ("batnet-tiny-sim.onnx", 160, 120),
+    ("batnet-camvid.onnx", 480, 360),
+];
 
 fn segnet(c: &mut Criterion) {
     if let Err(e) = ort_dylib::locate_from_search_roots() {

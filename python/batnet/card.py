@@ -1,7 +1,7 @@
 """Write a model card (`models/NAME.md`) from a training run and the ONNX evaluation.
 
     python -m batnet.card --run-dir RUN --onnx ../models/batnet-tiny-camvid.onnx \
-        --status "training continues" [--fp32-onnx-miou 0.4123]
+        --status "training continues" [--fp32-onnx-miou 0.4123] [--compare fp16 0.4120 33.9]
 
 Every figure in the card is read from files (the run's history and args, the checkpoint, the
 reference JSON written by `batnet.reference`); `--note` adds free text.
@@ -41,6 +41,13 @@ def main(argv=None) -> None:
     ap.add_argument("--status", required=True, help="where training stands, one sentence")
     ap.add_argument("--fp32-onnx-miou", type=float, default=None,
                     help="val mIoU of the same weights exported in fp32 (to report the fp16 effect)")
+    ap.add_argument("--compare", nargs=3, action="append", default=[], metavar=("WEIGHTS", "MIOU", "MIB"),
+                    help="val mIoU (ONNX Runtime) and file size of the same weights exported in another "
+                         "format, e.g. fp16 0.4120 33.9")
+    ap.add_argument("--torch-miou", type=float, default=None,
+                    help="val mIoU of the checkpoint measured with `batnet.evaluate --checkpoint` "
+                         "(default: the figure training recorded for it)")
+    ap.add_argument("--hardware", default=None, help="how it was trained (threads, nice, other load)")
     ap.add_argument("--note", action="append", default=[])
     args = ap.parse_args(argv)
 
@@ -64,29 +71,46 @@ def main(argv=None) -> None:
     per_class = "\n".join(
         f"| {name} | {100 * ref['val_iou_onnx'][name]:.1f} |" for name in CAMVID_NAMES
     )
+    weights = meta.get("chiro.weights", "?")
     fp = ""
     if args.fp32_onnx_miou is not None:
         fp = (f"\nThe same weights exported with fp32 weights score {100 * args.fp32_onnx_miou:.2f} % "
-              f"(fp16 minus fp32: {100 * (ref['val_miou_onnx'] - args.fp32_onnx_miou):+.2f} points).")
+              f"({weights} minus fp32: {100 * (ref['val_miou_onnx'] - args.fp32_onnx_miou):+.2f} points).")
+    for fmt, miou, mib in args.compare:
+        fp += (f"\nThe same weights exported with {fmt} weights ({float(mib):.1f} MiB) score "
+               f"{100 * float(miou):.2f} % val mIoU with ONNX Runtime ({weights} minus {fmt}: "
+               f"{100 * (ref['val_miou_onnx'] - float(miou)):+.2f} points).")
     notes = "\n".join(f"- {n}" for n in args.note)
+    tiny = run_args.get("model") == "batnet-tiny"
+    title, paper_m = ("BatNet-tiny", 4.9) if tiny else ("BatNet", 17.1)
+    pt = args.onnx.with_suffix(".pt")
+    pt_text = f", PyTorch weights `{pt.name}`" if pt.exists() else ", no PyTorch weights in the repository (size)"
+    hardware = args.hardware or f"{os.cpu_count()} cores shared with other jobs, 2 torch threads at nice 19"
+    torch_miou = best["val_miou"] if args.torch_miou is None else args.torch_miou
+    torch_how = ("`batnet.evaluate --checkpoint`, fp32" if args.torch_miou is not None
+                 else "PyTorch, fp32, recorded by training")
+    evals = [r for r in history if "val_miou" in r]
+    curve = ", ".join(f"{r['epoch']}: {100 * r['val_miou']:.1f}" for r in evals)
     text = f"""# {stem}
 
-BatNet-tiny (paper "Perceiving like a Bat", section 4, Table 1) trained from scratch on
+{title} (paper "Perceiving like a Bat", section 4, Table 1) trained from scratch on
 CamVid. {args.status}
 
 | | |
 |---|---|
-| file | `{args.onnx.name}` ({size_mb:.1f} MiB, {meta.get('chiro.weights', '?')} weights, fp32 compute), label map `{stem}.labels.json`, PyTorch weights `{stem}.pt` |
-| architecture | `{run_args.get('model')}`, ablation `{run_args.get('ablation')}`, {params / 1e6:.2f} M parameters (paper: 4.9 M) |
+| file | `{args.onnx.name}` ({size_mb:.1f} MiB, {weights} weights, fp32 compute), label map `{stem}.labels.json`{pt_text} |
+| architecture | `{run_args.get('model')}`, ablation `{run_args.get('ablation')}`, {params / 1e6:.2f} M parameters (paper: {paper_m} M) |
 | input | `image` float32 [batch, 3, {h}, {w}], RGB in [0, 1] (normalization inside); output `probs` [batch, 11, {h}, {w}] softmax |
 | data | `../shared/data/camvid` train (367 images, 480×360 as shipped there) for training, val (101) for the figures below; the paper's test split is not available here |
 | recipe | AdamW lr {run_args.get('lr')} weight decay {run_args.get('weight_decay')}, poly power {run_args.get('poly_power')}, batch {run_args.get('batch')}, random scale {{0.5, 0.75, 1, 1.25, 1.5}} of 360×480, crop {run_args.get('crop')}, color jitter 0.4, horizontal flip; cross-entropy ignoring void (11) + 0.4 × auxiliary head |
 | weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule (the best val mIoU so far) |
 | training so far | {last['epoch']} epochs, {last['train_seconds'] / 60:.0f} min of training wall time |
-| hardware | CPU only: {cpu_name()}, {os.cpu_count()} cores shared with other jobs, 2 torch threads at nice 19 |
-| val mIoU (PyTorch, fp32, at the best epoch) | {100 * best['val_miou']:.2f} % |
+| hardware | CPU only: {cpu_name()}, {hardware} |
+| val mIoU ({torch_how}, the shipped epoch) | {100 * torch_miou:.2f} % |
 | val mIoU (ONNX Runtime, this file) | {100 * ref['val_miou_onnx']:.2f} % |
 {fp}
+
+Val mIoU by epoch (PyTorch, this run): {curve}.
 
 Per-class IoU on CamVid val (ONNX Runtime, this file):
 

@@ -51,6 +51,8 @@ def evaluate_onnx(path: Path, pairs, threads: int = 2, num_classes: int = NUM_CL
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
+    # As chiro-segnet loads models: constant DequantizeLinear (int8 weights) folded at load.
+    opts.add_session_config_entry("session.disable_quant_qdq", "1")
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     h, w = inp.shape[2], inp.shape[3]

@@ -7,12 +7,16 @@ output `probs` float32 [batch, classes, H, W], softmax class probabilities at th
 Batch is dynamic, H and W fixed (default 360 x 480, CamVid as shipped here). Opset 17.
 
 `--weights fp16` (default) stores the weights as float16 behind Cast nodes: the file halves,
-ONNX Runtime folds the casts at load, and all arithmetic stays float32. Batch norms that
-follow a convolution are folded into it in PyTorch first (the exporter would do it after
-any rounding), then the weights are rounded to fp16 in PyTorch too: the PyTorch model that
-the check compares against holds exactly the weights of the file, so "matches to 1e-4" is a
-statement about the graph, and the rounding's own effect is measured separately
-(`evaluate --checkpoint` against `evaluate --onnx`).
+ONNX Runtime folds the casts at load, and all arithmetic stays float32. `--weights int8`
+stores them as int8 with one float32 scale per output channel (symmetric, weight-only QDQ:
+a DequantizeLinear node per weight, activations stay float32): a quarter of fp32, for the full
+BatNet (17.8 M parameters: 17 MiB instead of 34 MiB in fp16).
+
+Batch norms that follow a convolution are folded into it in PyTorch first (the exporter would
+do it after any rounding), then the weights are rounded to fp16 (or to the int8 grid) in
+PyTorch too: the PyTorch model that the check compares against holds exactly the weights of
+the file, so "matches to 1e-4" is a statement about the graph, and the rounding's own effect
+is measured separately (`evaluate --checkpoint` against `evaluate --onnx`).
 
 Writes MODEL.labels.json beside the model (the chiro-types label-map format): CamVid's, or
 with `--data-format sim --data DIR` the sim export's own `label_map.json`.
@@ -38,6 +42,8 @@ OPSET = 17
 TOLERANCE = 1e-4
 # Initializers smaller than this stay float32 (BN statistics, biases: nothing to gain).
 FP16_MIN_ELEMENTS = 1024
+INT8_MAX = 127
+WEIGHT_FORMATS = ("fp16", "int8", "fp32")
 
 
 class WithSoftmax(torch.nn.Module):
@@ -137,6 +143,63 @@ def round_weights_fp16(model: torch.nn.Module) -> None:
                 p.copy_(p.half().float())
 
 
+def int8_quantize(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 per output channel (axis 0): `w ~ q * scale` with `q` in [-127, 127]
+    and one float32 scale per row (an all-zero row gets scale 1)."""
+    flat = np.asarray(w, dtype=np.float32).reshape(w.shape[0], -1)
+    scale = (np.abs(flat).max(axis=1) / np.float32(INT8_MAX)).astype(np.float32)
+    scale[scale == 0] = 1.0
+    q = np.clip(np.rint(flat / scale[:, None]), -INT8_MAX, INT8_MAX).astype(np.int8)
+    return q.reshape(w.shape), scale
+
+
+def int8_dequantize(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """What ONNX's DequantizeLinear (zero point 0, axis 0) computes, in float32."""
+    return q.astype(np.float32) * scale.reshape(-1, *([1] * (q.ndim - 1)))
+
+
+def round_weights_int8(model: torch.nn.Module) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """What the int8 file holds, in place: every large floating parameter (the same ones as
+    fp16 rounds) replaced by its dequantized int8 value. Returns `{parameter name: (q,
+    scale)}` for `weights_to_int8`, so that the file stores exactly these integers."""
+    quant = {}
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() > 1 and p.numel() >= FP16_MIN_ELEMENTS:
+                q, scale = int8_quantize(p.detach().cpu().numpy())
+                p.copy_(torch.from_numpy(int8_dequantize(q, scale)))
+                quant[name] = (q, scale)
+    return quant
+
+
+def weights_to_int8(model_proto: onnx.ModelProto, quant: dict[str, tuple[np.ndarray, np.ndarray]]) -> int:
+    """Replace each float initializer named like a parameter in `quant` (the exporter keeps
+    parameter names; the graph wraps the network as `net`) by int8 + scale behind a
+    DequantizeLinear. Initializers not found stay float32. Returns how many were replaced;
+    raises if one does not hold its rounded values (the reference would be off)."""
+    graph = model_proto.graph
+    keep, deq = [], []
+    for init in graph.initializer:
+        entry = quant.get(init.name.removeprefix("net."))
+        if entry is None or init.data_type != TensorProto.FLOAT:
+            keep.append(init)
+            continue
+        q, scale = entry
+        arr = numpy_helper.to_array(init)
+        if arr.shape != q.shape or not np.array_equal(arr, int8_dequantize(q, scale)):
+            raise SystemExit(f"initializer {init.name} does not hold its rounded int8 weights")
+        keep.append(numpy_helper.from_array(q, init.name + "_int8"))
+        keep.append(numpy_helper.from_array(scale, init.name + "_scale"))
+        deq.append(helper.make_node("DequantizeLinear", [init.name + "_int8", init.name + "_scale"],
+                                    [init.name], axis=0))
+    del graph.initializer[:]
+    graph.initializer.extend(keep)
+    nodes = list(graph.node)
+    del graph.node[:]
+    graph.node.extend(deq + nodes)
+    return len(deq)
+
+
 def weights_to_fp16(model_proto: onnx.ModelProto) -> None:
     graph = model_proto.graph
     keep, casts = [], []
@@ -156,7 +219,10 @@ def weights_to_fp16(model_proto: onnx.ModelProto) -> None:
     graph.node.extend(casts + nodes)
 
 
-def export(model: BatNet, out: Path, hw: tuple[int, int], fp16: bool, meta: dict) -> None:
+def export(model: BatNet, out: Path, hw: tuple[int, int], fp16: bool, meta: dict,
+           int8: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+    """`int8`: what `round_weights_int8` returned (the model already holds those weights);
+    it takes precedence over `fp16`."""
     wrapped = WithSoftmax(model).eval()
     dummy = torch.rand(1, 3, *hw)
     torch.onnx.export(
@@ -170,7 +236,12 @@ def export(model: BatNet, out: Path, hw: tuple[int, int], fp16: bool, meta: dict
     if n_bn_graph != n_bn:
         raise SystemExit(f"the exporter folded {n_bn - n_bn_graph} batch norms that "
                          "fold_batchnorms missed: the fp16 reference would not be exact")
-    if fp16:
+    if int8 is not None:
+        n = weights_to_int8(proto, int8)
+        if n != len(int8):
+            print(f"note: {len(int8) - n} of {len(int8)} int8-rounded weights are not initializers "
+                  "of their own name and stay float32")
+    elif fp16:
         weights_to_fp16(proto)
     # The exporter leaves the output's class and spatial dims symbolic; consumers validate
     # them against the label map, so they are written out.
@@ -202,7 +273,7 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--size", type=int, nargs=2, default=(360, 480), metavar=("H", "W"))
-    ap.add_argument("--weights", choices=("fp16", "fp32"), default="fp16")
+    ap.add_argument("--weights", choices=WEIGHT_FORMATS, default="fp16")
     ap.add_argument("--data-format", default="camvid", choices=("camvid", "sim"),
                     help="the data set the model was trained on: its label map is written, and two of "
                          "its val images are part of the check")
@@ -226,8 +297,11 @@ def main(argv=None) -> None:
         torch.save({"model": half, **keep}, args.torch_weights)
         print(f"wrote {args.torch_weights} (fp16 PyTorch weights, epoch {ck.get('epoch', '?')})")
     folded = fold_batchnorms(model)
+    int8 = None
     if args.weights == "fp16":
         round_weights_fp16(model)
+    elif args.weights == "int8":
+        int8 = round_weights_int8(model)
     meta = {
         "chiro.input": "image: float32 [batch, 3, H, W], RGB in [0, 1], normalization inside",
         "chiro.output": "probs: float32 [batch, classes, H, W], softmax",
@@ -237,7 +311,7 @@ def main(argv=None) -> None:
         "chiro.label_map": json.dumps(source.label_map, separators=(",", ":")),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    export(model, args.out, tuple(args.size), args.weights == "fp16", meta)
+    export(model, args.out, tuple(args.size), args.weights == "fp16", meta, int8)
     labels_path = args.out.with_suffix(".labels.json")
     write_label_map(labels_path, source.label_map)
 

@@ -26,7 +26,7 @@ import shutil
 
 from .data import load_pair, open_source, synthetic_image, to_chw_float
 from .evaluate import evaluate_onnx
-from .export import WithSoftmax, fold_batchnorms, load_inference_model, round_weights_fp16
+from .export import WithSoftmax, fold_batchnorms, load_inference_model, round_weights_fp16, round_weights_int8
 
 SAMPLES = 256
 VAL_IMAGE = "0016E5_07959.png"
@@ -45,6 +45,9 @@ def main(argv=None) -> None:
     ap.add_argument("--data-format", default="camvid", choices=("camvid", "sim"))
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--frames", type=int, default=8, help="sim: held-out frames stored for CI")
+    ap.add_argument("--ci-val-images", type=int, default=None,
+                    help="CamVid: also record the mIoU of the first N val images, which the CI test "
+                         "checks instead of all 101 (for a model too slow for the whole split in CI)")
     args = ap.parse_args(argv)
     source = open_source(args.data_format, args.data)
     torch.set_num_threads(args.threads)
@@ -55,6 +58,8 @@ def main(argv=None) -> None:
     fold_batchnorms(model)
     if meta.get("chiro.weights") == "fp16":
         round_weights_fp16(model)
+    elif meta.get("chiro.weights") == "int8":
+        round_weights_int8(model)
     net = WithSoftmax(model).eval()
     dims = proto.graph.input[0].type.tensor_type.shape.dim
     h, w = dims[2].dim_value, dims[3].dim_value
@@ -102,7 +107,16 @@ def main(argv=None) -> None:
             ref["inputs"][name]["image_png"] = image_pngs[name]
 
     pairs = [load_pair(*p) for p in val_pairs]
-    cm = evaluate_onnx(args.onnx, pairs, args.threads, source.num_classes, source.ignore_id)
+    if args.ci_val_images is not None and source.fmt == "camvid":
+        n = args.ci_val_images
+        head = evaluate_onnx(args.onnx, pairs[:n], args.threads, source.num_classes, source.ignore_id)
+        cm = evaluate_onnx(args.onnx, pairs[n:], args.threads, source.num_classes, source.ignore_id)
+        cm.mat += head.mat
+        ref["ci_val_images"] = n
+        ref["ci_val_miou_onnx"] = head.miou()
+        print(f"first {n} val images: mIoU {100 * head.miou():.2f}")
+    else:
+        cm = evaluate_onnx(args.onnx, pairs, args.threads, source.num_classes, source.ignore_id)
     ref["val_miou_onnx"] = cm.miou()
     ref["val_iou_onnx"] = dict(zip(source.names, [None if np.isnan(v) else float(v) for v in cm.iou()]))
     ref["val_frames"] = len(pairs)

@@ -65,6 +65,8 @@ def time_model(path: Path, threads: int, warmup: int, runs: int) -> list[float]:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
+    # As chiro-segnet loads models: constant DequantizeLinear (int8 weights) folded at load.
+    opts.add_session_config_entry("session.disable_quant_qdq", "1")
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
     x = np.random.default_rng(0).random((1, 3, inp.shape[2], inp.shape[3]), dtype=np.float32)

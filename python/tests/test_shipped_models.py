@@ -51,6 +51,8 @@ def shipped(request):
         f"{path.name} changed since its reference was written: rerun python -m batnet.reference")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 2
+    # As chiro-segnet loads models: constant DequantizeLinear (int8 weights) folded at load.
+    opts.add_session_config_entry("session.disable_quant_qdq", "1")
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     labels = read_label_map(path.with_suffix(".labels.json"))
     return ref, sess, labels
@@ -134,17 +136,23 @@ def test_stored_sim_frames_miou_holds(shipped):
 
 
 def test_camvid_val_miou_holds(shipped):
+    """All of val, or for a model too slow for that in CI (the full BatNet) the first
+    `ci_val_images` val images, against the figure `batnet.reference` recorded for them."""
     ref, sess, labels = shipped
     if "val_miou_onnx" not in ref or ref.get("dataset", "camvid") != "camvid":
         pytest.skip(f"{ref['model']} has no CamVid val figure")
     root = _camvid_or_skip()
     cm = ConfusionMatrix(len(labels["classes"]), labels["ignore_id"])
     h, w = ref["input_hw"]
-    for img, lbl in camvid_pairs(root, "val"):
+    pairs = camvid_pairs(root, "val")
+    want = ref["val_miou_onnx"]
+    if "ci_val_images" in ref:
+        pairs, want = pairs[: ref["ci_val_images"]], ref["ci_val_miou_onnx"]
+    for img, lbl in pairs:
         rgb, gt = load_pair(img, lbl)
         if rgb.shape[:2] != (h, w):
             pytest.fail(f"{img.name} is {rgb.shape[:2]}, the model takes {(h, w)}")
         probs = sess.run(None, {"image": to_chw_float(rgb)[None]})[0][0]
         cm.update(gt, probs.argmax(0))
-    assert cm.miou() >= ref["val_miou_onnx"] - MIOU_MARGIN, (
-        f"val mIoU {100 * cm.miou():.2f} < recorded {100 * ref['val_miou_onnx']:.2f}")
+    assert cm.miou() >= want - MIOU_MARGIN, (
+        f"val mIoU {100 * cm.miou():.2f} on {len(pairs)} images < recorded {100 * want:.2f}")

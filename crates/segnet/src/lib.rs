@@ -3,7 +3,9 @@
 //! A [`Segmenter`] loads a BatNet ONNX model and its label map (`MODEL.labels.json` beside
 //! it), checks the model's input and output shapes against the map, and turns an RGB image
 //! into per-pixel class ids and class probabilities (planar `C×H×W`, the form the TSDF
-//! fuses), at the model's resolution or at the camera's.
+//! fuses), at the model's resolution or at the camera's. Models with fp16 or int8 weights
+//! (`python -m batnet.export --weights fp16|int8`) run in float32; int8 weights are
+//! dequantized once at load.
 //!
 //! The ONNX Runtime library is loaded at run time (`ort`'s `load-dynamic`): from
 //! `ORT_DYLIB_PATH`, else from a project Python venv (`.venv/`), where the PyPI

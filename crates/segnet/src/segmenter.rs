@@ -142,6 +142,10 @@ pub struct Segmenter {
     scratch: Scratch,
 }
 
+/// ONNX Runtime session option (`kOrtSessionOptionsDisableQuantQDQ`): no QDQ fusions, so
+/// DequantizeLinear nodes of constant weights are constant-folded at load.
+const DISABLE_QDQ_KEY: &str = "session.disable_quant_qdq";
+
 /// Reads a static dimension: `Some(n)` for `n > 0`, `None` for a dynamic one.
 fn fixed(dim: i64) -> Option<usize> {
     usize::try_from(dim).ok().filter(|&d| d > 0)
@@ -162,6 +166,12 @@ impl Segmenter {
         let env = environment(config)?;
         let model_err = |source: ort::Error| SegnetError::Model { path: model.to_owned(), source };
         let mut builder = Session::builder(env).map_err(model_err)?;
+        // Models with int8 weights (`batnet.export --weights int8`) dequantize them with
+        // DequantizeLinear nodes on constants; ONNX Runtime keeps such nodes by default (for
+        // its QDQ fusions, which need quantized activations, which chiro's models do not have),
+        // so each run would dequantize again and convolutions could not pre-pack their weights
+        // (about 30 % slower on CPU). This folds them at load; other models are unaffected.
+        builder = builder.with_config_entry(DISABLE_QDQ_KEY, "1").map_err(|e| model_err(e.into()))?;
         if config.intra_threads > 0 {
             builder = builder.with_intra_threads(config.intra_threads).map_err(|e| model_err(e.into()))?;
         }
