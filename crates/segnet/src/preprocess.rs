@@ -106,17 +106,38 @@ pub fn resize_planar(
     taps(src_w, dst_w, &mut scratch.xs);
     taps(src_h, dst_h, &mut scratch.ys);
     scratch.row.resize(dst_w * 2, 0.0);
+    let xs = &scratch.xs;
+    // Source rows resized horizontally once each and kept while the output rows use them
+    // (consecutive output rows share source rows); the same arithmetic, in the same order, as
+    // interpolating each output pixel from its four neighbours.
+    let horizontal = |row: &[f32], out: &mut [f32]| {
+        for (d, tx) in out.iter_mut().zip(xs) {
+            *d = row[tx.i0] + tx.w1 * (row[tx.i1] - row[tx.i0]);
+        }
+    };
+    let (slot_a, slot_b) = scratch.row.split_at_mut(dst_w);
     for c in 0..classes {
         let src = &data[c * src_plane..(c + 1) * src_plane];
         let dst = &mut out[c * dst_plane..(c + 1) * dst_plane];
+        let (mut top, mut bottom) = (&mut *slot_a, &mut *slot_b);
+        let (mut top_row, mut bottom_row) = (usize::MAX, usize::MAX);
         for (y, ty) in scratch.ys.iter().enumerate() {
-            let r0 = &src[ty.i0 * src_w..(ty.i0 + 1) * src_w];
-            let r1 = &src[ty.i1 * src_w..(ty.i1 + 1) * src_w];
+            if ty.i0 != top_row {
+                if ty.i0 == bottom_row {
+                    std::mem::swap(&mut top, &mut bottom);
+                    (top_row, bottom_row) = (bottom_row, usize::MAX);
+                } else {
+                    horizontal(&src[ty.i0 * src_w..(ty.i0 + 1) * src_w], top);
+                    top_row = ty.i0;
+                }
+            }
+            if ty.i1 != bottom_row {
+                horizontal(&src[ty.i1 * src_w..(ty.i1 + 1) * src_w], bottom);
+                bottom_row = ty.i1;
+            }
             let drow = &mut dst[y * dst_w..(y + 1) * dst_w];
-            for (d, tx) in drow.iter_mut().zip(&scratch.xs) {
-                let top = r0[tx.i0] + tx.w1 * (r0[tx.i1] - r0[tx.i0]);
-                let bottom = r1[tx.i0] + tx.w1 * (r1[tx.i1] - r1[tx.i0]);
-                *d = top + ty.w1 * (bottom - top);
+            for ((d, &t), &b) in drow.iter_mut().zip(top.iter()).zip(bottom.iter()) {
+                *d = t + ty.w1 * (b - t);
             }
         }
     }
@@ -206,6 +227,32 @@ mod tests {
         for i in 0..plane {
             let s: f32 = (0..3).map(|c| out[c * plane + i]).sum();
             assert!((s - 1.0).abs() < 1e-5, "pixel {i}: {s}");
+        }
+    }
+
+    /// The row-cached resize gives bit for bit the four-neighbour formula, up and down.
+    #[test]
+    fn resize_equals_the_four_neighbour_formula() {
+        let (classes, sw, sh) = (2, 7, 5);
+        let data: Vec<f32> = (0..classes * sw * sh).map(|i| ((i * 37) % 11) as f32 / 7.0).collect();
+        for (dw, dh) in [(13, 9), (3, 2), (7, 5), (16, 4), (4, 11)] {
+            let mut out = Vec::new();
+            resize_planar(&data, classes, sw, sh, dw, dh, &mut Scratch::default(), &mut out);
+            let (mut xs, mut ys) = (Vec::new(), Vec::new());
+            taps(sw, dw, &mut xs);
+            taps(sh, dh, &mut ys);
+            for c in 0..classes {
+                let src = &data[c * sw * sh..(c + 1) * sw * sh];
+                for (y, ty) in ys.iter().enumerate() {
+                    for (x, tx) in xs.iter().enumerate() {
+                        let p = |yy: usize, xx: usize| src[yy * sw + xx];
+                        let top = p(ty.i0, tx.i0) + tx.w1 * (p(ty.i0, tx.i1) - p(ty.i0, tx.i0));
+                        let bottom = p(ty.i1, tx.i0) + tx.w1 * (p(ty.i1, tx.i1) - p(ty.i1, tx.i0));
+                        let want = top + ty.w1 * (bottom - top);
+                        assert_eq!(out[c * dw * dh + y * dw + x].to_bits(), want.to_bits(), "{dw}x{dh} c{c} ({x},{y})");
+                    }
+                }
+            }
         }
     }
 
