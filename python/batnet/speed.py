@@ -59,25 +59,39 @@ def export_all(out: Path, only: list[str] | None) -> None:
         print(f"wrote {path} ({params / 1e6:.2f} M parameters)", flush=True)
 
 
-def time_model(path: Path, threads: int, warmup: int, runs: int) -> list[float]:
+def session(path: Path, threads: int, fold_qdq: bool = True):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    # As chiro-segnet loads models: constant DequantizeLinear (int8 weights) folded at load.
-    opts.add_session_config_entry("session.disable_quant_qdq", "1")
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    inp = sess.get_inputs()[0]
-    x = np.random.default_rng(0).random((1, 3, inp.shape[2], inp.shape[3]), dtype=np.float32)
-    for _ in range(warmup):
-        sess.run(None, {inp.name: x})
-    times = []
+    if fold_qdq:
+        # As chiro-segnet loads models: constant DequantizeLinear (int8 weights) folded at load.
+        opts.add_session_config_entry("session.disable_quant_qdq", "1")
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def time_sessions(sessions: list, warmup: int, runs: int) -> list[list[float]]:
+    """Times `run` of each session on the same random image, the sessions in turn for each
+    of `runs` rounds (so that load changes hit all of them alike)."""
+    inputs = []
+    for sess in sessions:
+        inp = sess.get_inputs()[0]
+        x = np.random.default_rng(0).random((1, 3, inp.shape[2], inp.shape[3]), dtype=np.float32)
+        inputs.append({inp.name: x})
+        for _ in range(warmup):
+            sess.run(None, inputs[-1])
+    times = [[] for _ in sessions]
     for _ in range(runs):
-        t0 = time.perf_counter()
-        sess.run(None, {inp.name: x})
-        times.append(time.perf_counter() - t0)
+        for sess, feed, ts in zip(sessions, inputs, times):
+            t0 = time.perf_counter()
+            sess.run(None, feed)
+            ts.append(time.perf_counter() - t0)
     return times
+
+
+def time_model(path: Path, threads: int, warmup: int, runs: int) -> list[float]:
+    return time_sessions([session(path, threads)], warmup, runs)[0]
 
 
 def time_all(directory: Path, threads: list[int], warmup: int, runs: int, only: list[str] | None) -> dict:
@@ -153,16 +167,22 @@ def main(argv=None) -> None:
     t.add_argument("--only", nargs="*", default=None)
     t.add_argument("--json", type=Path, default=None, help="write the figures here")
     r = sub.add_parser("run", help="onnxruntime's `run` alone on a shipped model (the Rust bench's peer)")
-    r.add_argument("--model", type=Path, required=True)
+    r.add_argument("--model", type=Path, nargs="+", required=True,
+                   help="one or more models, timed in turn round by round")
+    r.add_argument("--keep-qdq", action="store_true",
+                   help="also time each model without folding constant DequantizeLinear at load")
     r.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     r.add_argument("--warmup", type=int, default=3)
     r.add_argument("--runs", type=int, default=20)
     args = ap.parse_args(argv)
     if args.cmd == "run":
         for t in args.threads:
-            ts = time_model(args.model, t, args.warmup, args.runs)
-            print(f"{args.model.name} threads {t}: run median {1e3 * statistics.median(ts):.2f} ms "
-                  f"(min {1e3 * min(ts):.2f}, max {1e3 * max(ts):.2f}, {args.runs} runs)", flush=True)
+            cases = [(m, True) for m in args.model] + ([(m, False) for m in args.model] if args.keep_qdq else [])
+            all_ts = time_sessions([session(m, t, fold) for m, fold in cases], args.warmup, args.runs)
+            for (m, fold), ts in zip(cases, all_ts):
+                how = "" if fold else " (DequantizeLinear not folded)"
+                print(f"{m.name}{how} threads {t}: run median {1e3 * statistics.median(ts):.2f} ms "
+                      f"(min {1e3 * min(ts):.2f}, max {1e3 * max(ts):.2f}, {args.runs} runs)", flush=True)
         return
     if args.cmd == "export":
         export_all(args.out, args.only)
