@@ -20,11 +20,13 @@
 //! Deterministic: the block list is sorted, each block is written by one task from read-only
 //! frame data, so the volume is byte-identical for any thread count.
 //!
-//! Speed: a block's voxels are walked a row of 8 at a time in fixed-size lane arrays, so the
-//! projection, the depth lookup, the depth test and the distance compile to SIMD on the baseline
-//! targets (SSE2 on x86-64, NEON on aarch64; no target-cpu flags); pinhole rays are computed, not
-//! read from a table; the band allocation handles 8 sampled pixels at once. BENCHMARKS.md has the
-//! figures against Open3D.
+//! Speed: a block's 512 voxels are projected, looked up in the depth image (padded so that the
+//! lookup has no branch), tested and given their distance in flat loops that compile to SIMD on
+//! the baseline targets (SSE2 on x86-64, NEON on aarch64; no target-cpu flags), and on x86-64
+//! CPUs with AVX2 (detected at run time) to 8-lane AVX2 as well, with the same result to the bit;
+//! a row of 8 voxels with a measurement is then fused at once.
+//! Pinhole rays are computed, not read from a table; the band allocation handles 8 sampled
+//! pixels at once. BENCHMARKS.md has the figures against Open3D.
 
 use chiro_types::{ImageView, PinholeCamera, ProbabilityView, Rgb8};
 use rayon::prelude::*;
@@ -38,7 +40,7 @@ use crate::layer::{Block, Layer, VOXELS_PER_BLOCK};
 use crate::map::VolumetricMap;
 use crate::rays::RayCache;
 use crate::semantic::{SemanticBlock, SemanticLayer, log_likelihood_units};
-use crate::voxel::{FusableVoxel, Measurement};
+use crate::voxel::{FusableVoxel, RowMeasurements};
 use crate::{BlockIndex, FreeSpace, TsdfConfig, TsdfError, VOXELS_PER_SIDE, WeightMode};
 
 /// With [`FreeSpace::Carve`], a free-space ray (block by block) is cast from the camera at every
@@ -70,7 +72,8 @@ fn floor_small(x: f32) -> i32 {
 /// Per-frame constants every block task reads.
 struct Ctx<'a> {
     /// Depth of the usable pixels of the kind being integrated, 0 elsewhere: the one per-pixel
-    /// array every voxel reads (1.2 MB at 640×480).
+    /// array every voxel reads (1.2 MB at 640×480), row-major, followed by one padding 0 that a
+    /// voxel off the image reads (so the lookup needs no branch).
     zbuf: &'a [f32],
     /// Class per pixel (with semantics only; empty otherwise).
     labels: &'a [u8],
@@ -149,12 +152,48 @@ impl Ctx<'_> {
 
     /// Fuses the frame into one block's voxels; returns the voxels updated.
     ///
-    /// The voxels are walked a row of [`VOXELS_PER_SIDE`] (along the block's x) at a time in
-    /// fixed-size lane arrays, so that the projection, the depth test and the distance of a row
-    /// compile to SIMD on the baseline targets (SSE2, NEON); only the voxels that pass the depth
-    /// test go through the scalar fusion.
+    /// Two stages: the projection, the depth lookup, the depth test and the distance of all the
+    /// block's voxels in flat loops (SIMD on the baseline targets, SSE2 and NEON), then the rows
+    /// of [`VOXELS_PER_SIDE`] voxels (along the block's x) with a voxel that passed, each fused at
+    /// once ([`FusableVoxel::fuse_row`]).
+    ///
+    /// On x86-64 CPUs with AVX2 (detected at run time) the same code runs compiled for AVX2
+    /// (8 lanes instead of 4). The arithmetic is the same IEEE operations in the same order (no
+    /// FMA contraction), so the volume is byte-identical with and without it.
     #[inline(never)]
     fn integrate_block<V: FusableVoxel>(
+        &self,
+        index: BlockIndex,
+        voxels: &mut [V; VOXELS_PER_BLOCK],
+        semantic: Option<&mut Option<SemanticBlock>>,
+        kind: u8,
+        free_here: bool,
+    ) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.integrate_block_avx2(index, voxels, semantic, kind, free_here) };
+        }
+        self.integrate_block_lanes(index, voxels, semantic, kind, free_here)
+    }
+
+    /// [`Self::integrate_block_lanes`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn integrate_block_avx2<V: FusableVoxel>(
+        &self,
+        index: BlockIndex,
+        voxels: &mut [V; VOXELS_PER_BLOCK],
+        semantic: Option<&mut Option<SemanticBlock>>,
+        kind: u8,
+        free_here: bool,
+    ) -> usize {
+        self.integrate_block_lanes(index, voxels, semantic, kind, free_here)
+    }
+
+    /// The body of [`Self::integrate_block`], inlined into each instruction-set variant.
+    #[inline(always)]
+    fn integrate_block_lanes<V: FusableVoxel>(
         &self,
         index: BlockIndex,
         voxels: &mut [V; VOXELS_PER_BLOCK],
@@ -174,55 +213,88 @@ impl Ctx<'_> {
         // floor_small needs coordinates under 2²²: wider images are cut there (no camera has them).
         let (w_f, h_f) = ((self.width as f32).min(SMALL_MAX), (self.height as f32).min(SMALL_MAX));
         let width = i32::try_from(self.width).unwrap_or(i32::MAX);
-        // An index past the depth buffer: its lookup reads "no depth".
-        let outside = u32::try_from(self.zbuf.len()).unwrap_or(u32::MAX);
-        let lane: [f32; L] = std::array::from_fn(|i| i as f32);
-        let mut updated = 0;
-        for row in 0..L * L {
-            let (fy_row, fz_row) = ((row % L) as f32, (row / L) as f32);
-            let o = [
-                base[0] + fy_row * ey[0] + fz_row * ez[0],
-                base[1] + fy_row * ey[1] + fz_row * ez[1],
-                base[2] + fy_row * ey[2] + fz_row * ez[2],
-            ];
-            let px: [f32; L] = std::array::from_fn(|i| o[0] + lane[i] * ex[0]);
-            let py: [f32; L] = std::array::from_fn(|i| o[1] + lane[i] * ex[1]);
-            let pz: [f32; L] = std::array::from_fn(|i| o[2] + lane[i] * ex[2]);
-            // Nearest pixel of each voxel centre (`outside` where it is behind the camera or off
-            // the image).
-            let mut ui = [0u32; L];
-            let mut vi = [0u32; L];
-            let mut pix = [outside; L];
-            if self.pinhole {
-                for i in 0..L {
-                    let inv = 1.0 / pz[i];
-                    let u = fx * px[i] * inv + cx + 0.5;
-                    let v = fy * py[i] * inv + cy + 0.5;
-                    let ok = pz[i] > 1e-6 && u >= 0.0 && v >= 0.0 && u < w_f && v < h_f;
-                    let (uu, vv) = if ok { (floor_small(u), floor_small(v)) } else { (0, 0) };
-                    ui[i] = uu as u32;
-                    vi[i] = vv as u32;
-                    pix[i] = if ok { (vv * width + uu) as u32 } else { outside };
-                }
-            } else {
-                for i in 0..L {
-                    if let Some((u, v)) = self.pixel([px[i], py[i], pz[i]]) {
-                        ui[i] = u as u32;
-                        vi[i] = v as u32;
-                        pix[i] = u32::try_from(v * self.width + u).unwrap_or(outside);
-                    }
+        // The padding element after the image's pixels: its lookup reads "no depth".
+        let Some(last) = self.zbuf.len().checked_sub(1) else { return 0 };
+        let outside = u32::try_from(last).unwrap_or(u32::MAX);
+        // Stage 1, the whole block in one flat loop (which the compiler vectorizes cleanly): each
+        // voxel centre in the camera frame, its nearest pixel (`outside` where it is behind the
+        // camera or off the image) and that pixel's depth where the voxel passes the cheap test
+        // below (0 elsewhere).
+        const N: usize = VOXELS_PER_BLOCK;
+        let mut px = [0f32; N];
+        let mut py = [0f32; N];
+        let mut pz = [0f32; N];
+        let mut ui = [0u32; N];
+        let mut vi = [0u32; N];
+        let mut pix = [outside; N];
+        let mut zk = [0f32; N];
+        for j in 0..N {
+            // The same operations in the same order as a row origin plus a lane step.
+            let (fx_l, fy_row, fz_row) = ((j % L) as f32, ((j / L) % L) as f32, (j / (L * L)) as f32);
+            px[j] = (base[0] + fy_row * ey[0] + fz_row * ez[0]) + fx_l * ex[0];
+            py[j] = (base[1] + fy_row * ey[1] + fz_row * ez[1]) + fx_l * ex[1];
+            pz[j] = (base[2] + fy_row * ey[2] + fz_row * ez[2]) + fx_l * ex[2];
+        }
+        if self.pinhole {
+            for j in 0..N {
+                let inv = 1.0 / pz[j];
+                let u = fx * px[j] * inv + cx + 0.5;
+                let v = fy * py[j] * inv + cy + 0.5;
+                let ok = pz[j] > 1e-6 && u >= 0.0 && v >= 0.0 && u < w_f && v < h_f;
+                let (uu, vv) = if ok { (floor_small(u), floor_small(v)) } else { (0, 0) };
+                ui[j] = uu as u32;
+                vi[j] = vv as u32;
+                pix[j] = if ok { (vv * width + uu) as u32 } else { outside };
+            }
+        } else {
+            for j in 0..N {
+                if let Some((u, v)) = self.pixel([px[j], py[j], pz[j]]) {
+                    ui[j] = u as u32;
+                    vi[j] = v as u32;
+                    pix[j] = u32::try_from(v * self.width + u).unwrap_or(outside);
                 }
             }
-            let zm: [f32; L] = std::array::from_fn(|i| self.zbuf.get(pix[i] as usize).copied().unwrap_or(0.0));
-            // Cheap rejection by the projective distance z − p_z: the distance along the ray
-            // differs from it by the factor |r| ≥ 1 and by the half-pixel offset of the centre
-            // from the pixel's ray (millimetres), far inside the one-voxel margin. The buffer
-            // holds no NaN (only depths within the ray limits, 0 elsewhere).
+        }
+        // Cheap rejection by the projective distance z − p_z: the distance along the ray differs
+        // from it by the factor |r| ≥ 1 and by the half-pixel offset of the centre from the
+        // pixel's ray (millimetres), far inside the one-voxel margin. The buffer holds no NaN
+        // (only depths within the ray limits, 0 elsewhere).
+        for j in 0..N {
+            // SAFETY: the index is clamped to `outside`, the buffer's last element.
+            let z = unsafe { *self.zbuf.get_unchecked(pix[j].min(outside) as usize) };
+            let dz = z - pz[j];
+            let k = z > 0.0 && dz >= -reject_m && (free_here || dz <= reject_m);
+            zk[j] = if k { z } else { 0.0 };
+        }
+        let mut sdf_all = [0f32; N];
+        if self.pinhole {
+            for j in 0..N {
+                let rx = (ui[j] as f32 - cx) * inv_fx;
+                let ry = (vi[j] as f32 - cy) * inv_fy;
+                let n = (rx * rx + ry * ry + 1.0).sqrt();
+                let inv_n = 1.0 / n;
+                sdf_all[j] = zk[j] * n - (px[j] * (rx * inv_n) + py[j] * (ry * inv_n) + pz[j] * inv_n);
+            }
+        }
+        // Stage 2, a row of L voxels (along the block's x) at a time: the rows with a voxel that
+        // passed are fused.
+        let mut updated = 0;
+        for row in 0..L * L {
+            let at = row * L;
+            let (Some(zm), Some(px), Some(py), Some(pz), Some(ui), Some(vi), Some(pix)) = (
+                lanes::<f32>(&zk, at),
+                lanes::<f32>(&px, at),
+                lanes::<f32>(&py, at),
+                lanes::<f32>(&pz, at),
+                lanes::<u32>(&ui, at),
+                lanes::<u32>(&vi, at),
+                lanes::<u32>(&pix, at),
+            ) else {
+                continue;
+            };
             let mut keep = 0u32;
-            for i in 0..L {
-                let dz = zm[i] - pz[i];
-                let k = zm[i] > 0.0 && dz >= -reject_m && (free_here || dz <= reject_m);
-                keep |= u32::from(k) << i;
+            for (i, z) in zm.iter().enumerate() {
+                keep |= u32::from(*z > 0.0) << i;
             }
             if keep == 0 {
                 continue;
@@ -231,12 +303,8 @@ impl Ctx<'_> {
             // computed rather than loaded (one array less to miss in).
             let mut sdf = [0f32; L];
             if self.pinhole {
-                for i in 0..L {
-                    let rx = (ui[i] as f32 - cx) * inv_fx;
-                    let ry = (vi[i] as f32 - cy) * inv_fy;
-                    let n = (rx * rx + ry * ry + 1.0).sqrt();
-                    let inv_n = 1.0 / n;
-                    sdf[i] = zm[i] * n - (px[i] * (rx * inv_n) + py[i] * (ry * inv_n) + pz[i] * inv_n);
+                if let Some(s) = lanes::<f32>(&sdf_all, at) {
+                    sdf = *s;
                 }
             } else {
                 for i in 0..L {
@@ -247,58 +315,89 @@ impl Ctx<'_> {
                     }
                 }
             }
-            while keep != 0 {
-                let i = keep.trailing_zeros() as usize;
-                keep &= keep - 1;
-                let (sdf, z_m, u, v) = (sdf[i], zm[i], ui[i] as usize, vi[i] as usize);
-                if sdf.is_nan() || sdf < -tau || (sdf >= tau && !free_here) {
-                    continue;
+            // The pixel's weight (Eq. 11 or 1/z²) with voxblox's drop-off behind the surface, and
+            // the lanes that take a measurement: within [−τ, τ) (or free space where it is
+            // fused), with a positive weight; NaN fails every test.
+            let weight: [f32; L] = std::array::from_fn(|i| {
+                let mut w = if self.inverse_square { 1.0 / (zm[i] * zm[i]) } else { 1.0 };
+                if self.dropoff && sdf[i] < -self.vs {
+                    w *= (tau + sdf[i]) / (tau - self.vs);
                 }
-                let here = row * L + i;
-                let Some(vox) = voxels.get_mut(here) else { continue };
-                let mut weight = if self.inverse_square { 1.0 / (z_m * z_m) } else { 1.0 };
-                if self.dropoff && sdf < -self.vs {
-                    weight *= (tau + sdf) / (tau - self.vs);
-                }
-                if weight.is_nan() || weight <= 0.0 {
-                    continue;
-                }
-                let near_surface = sdf < tau;
-                // Colors are fused only near the surface: read the image only there.
-                let color = if near_surface {
-                    self.color
-                        .as_ref()
-                        .and_then(|c| c.row_bytes(v as u32))
+                w
+            });
+            let mut fuse = 0u32;
+            let mut near = 0u32;
+            for i in 0..L {
+                let ok = sdf[i] >= -tau && (sdf[i] < tau || free_here) && weight[i] > 0.0;
+                fuse |= u32::from(ok) << i;
+                near |= u32::from(sdf[i] < tau) << i;
+            }
+            let fuse = fuse & keep;
+            if fuse == 0 {
+                continue;
+            }
+            let near = near & fuse;
+            let mut m = RowMeasurements {
+                mask: fuse,
+                sdf_m: std::array::from_fn(|i| sdf[i].min(tau)),
+                weight,
+                color: [GRAY; L],
+                near_surface: near,
+                label: [0; L],
+                free_limit_m,
+                stamp_ns: self.stamp_ns,
+            };
+            // Colors are fused only near the surface: the image is read only there.
+            if let Some(c) = self.color.as_ref() {
+                let mut lanes = near;
+                while lanes != 0 {
+                    let i = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    let u = ui[i] as usize;
+                    m.color[i] = c
+                        .row_bytes(vi[i])
                         .and_then(|row| row.get(3 * u..3 * u + 3))
-                        .map_or(GRAY, |c| [c[0], c[1], c[2]])
-                } else {
-                    GRAY
-                };
-                let pixel = pix[i] as usize;
-                let m = Measurement {
-                    sdf_m: sdf.min(tau),
-                    weight,
-                    color,
-                    near_surface,
-                    free_limit_m,
-                    label: self.labels.get(pixel).copied().unwrap_or(0),
-                    stamp_ns: self.stamp_ns,
-                };
-                vox.fuse(&m, self.max_weight);
-                updated += 1;
-                if let (true, Some(sem), Some(slot)) = (with_semantics, self.sem, semantic.as_deref_mut())
-                    && m.sdf_m.abs() <= self.semantic_band_m
-                {
-                    let (qx, qy) = sem.pixel(u as u32, v as u32, self.width as u32, self.height as u32);
+                        .map_or(GRAY, |c| [c[0], c[1], c[2]]);
+                }
+            }
+            if !self.labels.is_empty() {
+                let mut lanes = fuse;
+                while lanes != 0 {
+                    let i = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    m.label[i] = self.labels.get(pix[i] as usize).copied().unwrap_or(0);
+                }
+            }
+            let Some(row_voxels) = voxels.get_mut(row * L..row * L + L).and_then(|r| <&mut [V; L]>::try_from(r).ok())
+            else {
+                continue;
+            };
+            V::fuse_row(row_voxels, &m, self.max_weight);
+            updated += fuse.count_ones() as usize;
+            if let (true, Some(sem), Some(slot)) = (with_semantics, self.sem, semantic.as_deref_mut()) {
+                let mut lanes = fuse;
+                while lanes != 0 {
+                    let i = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    if m.sdf_m[i].abs() > self.semantic_band_m {
+                        continue;
+                    }
+                    let (qx, qy) = sem.pixel(ui[i], vi[i], self.width as u32, self.height as u32);
                     let at = (qy as usize * sem.probs.width() as usize + qx as usize) * self.classes;
                     if let Some(l) = self.ll.get(at..at + self.classes) {
-                        slot.get_or_insert_with(|| SemanticBlock::new(self.classes)).fuse(here, l);
+                        slot.get_or_insert_with(|| SemanticBlock::new(self.classes)).fuse(row * L + i, l);
                     }
                 }
             }
         }
         updated
     }
+}
+
+/// The [`VOXELS_PER_SIDE`] lanes of `all` from `at` (one row of a block).
+#[inline(always)]
+fn lanes<T>(all: &[T; VOXELS_PER_BLOCK], at: usize) -> Option<&[T; VOXELS_PER_SIDE]> {
+    all.get(at..at + VOXELS_PER_SIDE).and_then(|r| r.try_into().ok())
 }
 
 /// A block's share of one frame.
@@ -462,11 +561,15 @@ impl ProjectiveIntegrator {
         let (min_z, max_z) = (self.cfg.min_ray_length_m as f32, self.cfg.max_ray_length_m as f32);
         let n = w as usize * h as usize;
         let row_len = w.max(1) as usize;
-        // Every element is written below: resizing keeps last frame's buffers without clearing.
-        self.zbuf.resize(n, 0.0);
+        // Every pixel is written below: resizing keeps last frame's buffers without clearing. The
+        // depth buffers end in one padding 0 (see [`Ctx::zbuf`]), outside the rows written.
+        self.zbuf.resize(n + 1, 0.0);
         let m = if sem.is_some() { n } else { 0 };
         self.labels.resize(m, 0);
-        self.zdyn.resize(m, 0.0);
+        self.zdyn.resize(m + 1, 0.0);
+        for pad in [self.zbuf.last_mut(), self.zdyn.last_mut()].into_iter().flatten() {
+            *pad = 0.0;
+        }
         let check_rays = frame.camera.distortion != chiro_types::Distortion::None && !self.rays.all_finite();
         let per_row = |labels: &mut [u8], zdyn: &mut [f32], zrow: &mut [f32], y: usize| {
             let y = y as u32;
@@ -504,10 +607,10 @@ impl ProjectiveIntegrator {
         };
         let sum = |a: [usize; 4], b: [usize; 4]| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]];
         if sem.is_some() {
-            self.zbuf
+            self.zbuf[..n]
                 .par_chunks_mut(row_len)
                 .zip(self.labels.par_chunks_mut(row_len))
-                .zip(self.zdyn.par_chunks_mut(row_len))
+                .zip(self.zdyn[..n].par_chunks_mut(row_len))
                 .enumerate()
                 .map(|(y, ((zrow, labels), zdyn))| {
                     labels.fill(0);
@@ -515,7 +618,7 @@ impl ProjectiveIntegrator {
                 })
                 .reduce(|| [0usize; 4], sum)
         } else {
-            self.zbuf
+            self.zbuf[..n]
                 .par_chunks_mut(row_len)
                 .enumerate()
                 .map(|(y, zrow)| per_row(&mut [], &mut [], zrow, y))
