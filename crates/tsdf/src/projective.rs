@@ -69,6 +69,22 @@ fn floor_small(x: f32) -> i32 {
     (t.to_bits() as i32 - MAGIC.to_bits() as i32) - i32::from(rounded > x)
 }
 
+/// Each voxel's local coordinates (x, y, z in 0..8) as floats, in the block's linear order: read
+/// by the projection loop rather than converted from the index there.
+static LOCAL_COORDS: [[f32; VOXELS_PER_BLOCK]; 3] = local_coords();
+
+const fn local_coords() -> [[f32; VOXELS_PER_BLOCK]; 3] {
+    let mut c = [[0f32; VOXELS_PER_BLOCK]; 3];
+    let mut j = 0;
+    while j < VOXELS_PER_BLOCK {
+        c[0][j] = (j % VOXELS_PER_SIDE) as f32;
+        c[1][j] = ((j / VOXELS_PER_SIDE) % VOXELS_PER_SIDE) as f32;
+        c[2][j] = (j / (VOXELS_PER_SIDE * VOXELS_PER_SIDE)) as f32;
+        j += 1;
+    }
+    c
+}
+
 /// Per-frame constants every block task reads.
 struct Ctx<'a> {
     /// Depth of the usable pixels of the kind being integrated, 0 elsewhere: the one per-pixel
@@ -230,7 +246,7 @@ impl Ctx<'_> {
         let mut zk = [0f32; N];
         for j in 0..N {
             // The same operations in the same order as a row origin plus a lane step.
-            let (fx_l, fy_row, fz_row) = ((j % L) as f32, ((j / L) % L) as f32, (j / (L * L)) as f32);
+            let (fx_l, fy_row, fz_row) = (LOCAL_COORDS[0][j], LOCAL_COORDS[1][j], LOCAL_COORDS[2][j]);
             px[j] = (base[0] + fy_row * ey[0] + fz_row * ez[0]) + fx_l * ex[0];
             py[j] = (base[1] + fy_row * ey[1] + fz_row * ez[1]) + fx_l * ex[1];
             pz[j] = (base[2] + fy_row * ey[2] + fz_row * ez[2]) + fx_l * ex[2];
