@@ -32,8 +32,27 @@ impl Depth<'_> {
 
     /// Writes row `y`'s depths in metres into `out` where they lie in `[min_z, max_z]` (and, when
     /// given, the pixel's ray is finite), 0 elsewhere; returns how many pixels were written with a
-    /// depth. One tight loop per encoding that compiles to SIMD.
+    /// depth. One tight loop per encoding that compiles to SIMD, and to AVX2 as well on x86-64
+    /// CPUs that have it (detected at run time; the same IEEE operations, so the same depths).
     pub(crate) fn row_into(&self, y: u32, min_z: f32, max_z: f32, rays: Option<&[[f32; 4]]>, out: &mut [f32]) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.row_into_avx2(y, min_z, max_z, rays, out) };
+        }
+        self.row_into_lanes(y, min_z, max_z, rays, out)
+    }
+
+    /// [`Self::row_into_lanes`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn row_into_avx2(&self, y: u32, min_z: f32, max_z: f32, rays: Option<&[[f32; 4]]>, out: &mut [f32]) -> usize {
+        self.row_into_lanes(y, min_z, max_z, rays, out)
+    }
+
+    /// The body of [`Self::row_into`], inlined into each instruction-set variant.
+    #[inline(always)]
+    fn row_into_lanes(&self, y: u32, min_z: f32, max_z: f32, rays: Option<&[[f32; 4]]>, out: &mut [f32]) -> usize {
         // u32 lanes: a usize counter would make the loops work on 64-bit halves.
         let mut valid = 0u32;
         let written = match self {
