@@ -48,6 +48,8 @@ def main(argv=None) -> None:
                     help="val mIoU of the checkpoint measured with `batnet.evaluate --checkpoint` "
                          "(default: the figure training recorded for it)")
     ap.add_argument("--hardware", default=None, help="how it was trained (threads, nice, other load)")
+    ap.add_argument("--which-weights", default="the best val mIoU so far",
+                    help="why these weights were shipped (CamVid card)")
     ap.add_argument("--note", action="append", default=[])
     args = ap.parse_args(argv)
 
@@ -91,6 +93,13 @@ def main(argv=None) -> None:
                  else "PyTorch, fp32, recorded by training")
     evals = [r for r in history if "val_miou" in r]
     curve = ", ".join(f"{r['epoch']}: {100 * r['val_miou']:.1f}" for r in evals)
+    curve = (f"Val mIoU by epoch (PyTorch, this run): {curve}." if evals
+             else "No val evaluation during training yet (every few epochs; see the run's history).")
+    goal = ("Goal (issue 6): at least 60 % val mIoU from scratch. The paper reports 77.9 % on CamVid test\n"
+            "with its own training at 960×720 (train+val, GPU); DDRNet-23-slim 74.4 % with ImageNet\n"
+            "pretraining." if tiny else
+            "Issue 6 asks for the full BatNet trained as far as time and hardware allow. The paper reports\n"
+            "80.2 % on CamVid test with its own training at 960×720 (train+val, GPU; BatNet-tiny 77.9 %).")
     text = f"""# {stem}
 
 {title} (paper "Perceiving like a Bat", section 4, Table 1) trained from scratch on
@@ -103,14 +112,14 @@ CamVid. {args.status}
 | input | `image` float32 [batch, 3, {h}, {w}], RGB in [0, 1] (normalization inside); output `probs` [batch, 11, {h}, {w}] softmax |
 | data | `../shared/data/camvid` train (367 images, 480×360 as shipped there) for training, val (101) for the figures below; the paper's test split is not available here |
 | recipe | AdamW lr {run_args.get('lr')} weight decay {run_args.get('weight_decay')}, poly power {run_args.get('poly_power')}, batch {run_args.get('batch')}, random scale {{0.5, 0.75, 1, 1.25, 1.5}} of 360×480, crop {run_args.get('crop')}, color jitter 0.4, horizontal flip; cross-entropy ignoring void (11) + 0.4 × auxiliary head |
-| weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule (the best val mIoU so far) |
+| weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule ({args.which_weights}) |
 | training so far | {last['epoch']} epochs, {last['train_seconds'] / 60:.0f} min of training wall time |
 | hardware | CPU only: {cpu_name()}, {hardware} |
 | val mIoU ({torch_how}, the shipped epoch) | {100 * torch_miou:.2f} % |
 | val mIoU (ONNX Runtime, this file) | {100 * ref['val_miou_onnx']:.2f} % |
 {fp}
 
-Val mIoU by epoch (PyTorch, this run): {curve}.
+{curve}
 
 Per-class IoU on CamVid val (ONNX Runtime, this file):
 
@@ -122,9 +131,7 @@ Checks (`python/tests/test_shipped_models.py`, `crates/segnet/tests/segnet.rs`):
 and chiro-segnet match PyTorch (the file's weights) to 1e-4 in probability on a synthetic
 image and on val image `{next(k for k in ref['inputs'] if k != 'synthetic')}`; val mIoU holds.
 
-Goal (issue 6): at least 60 % val mIoU from scratch. The paper reports 77.9 % on CamVid test
-with its own training at 960×720 (train+val, GPU); DDRNet-23-slim 74.4 % with ImageNet
-pretraining.
+{goal}
 {notes}
 """
     out = args.onnx.with_suffix(".md")
