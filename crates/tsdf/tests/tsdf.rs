@@ -477,6 +477,88 @@ fn ply_files_binary_and_ascii_are_read_by_open3d() {
     }
 }
 
+/// MeshLab (through pymeshlab, its Python binding, from `<repo>/.venv`) reads the PLY files of a
+/// semantic mesh whose vertices are colored by their label (the label map's colors, as a
+/// semantic map is shown), binary and ASCII, with the `label` property (which MeshLab skips):
+/// the same vertex and face counts, every vertex within 1e-5 m, every color and every face
+/// exactly. Skipped (with a message) when that Python or pymeshlab is missing.
+#[test]
+fn ply_files_binary_and_ascii_with_label_colors_are_read_by_meshlab() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = repo.join(".venv/bin/python");
+    let has_pymeshlab =
+        std::process::Command::new(&python).args(["-c", "import pymeshlab"]).output().is_ok_and(|o| o.status.success());
+    if !has_pymeshlab {
+        println!("SKIPPED: {} cannot import pymeshlab", python.display());
+        return;
+    }
+    // The semantic plane of the test below: class 0 on the left half, class 1 on the right.
+    let plane = Plane { point: Point3::new(0.0, 0.0, 0.0), normal: Vector3::z() };
+    let p = look_at(Point3::new(0.0, 0.0, 1.0), Point3::new(0.0, 0.0, 0.0));
+    let d = render(&plane, &p);
+    let mut probs = vec![0.0f32; 3 * (W * H) as usize];
+    for y in 0..H {
+        for x in 0..W {
+            let best = usize::from(x >= W / 2);
+            for c in 0..3 {
+                probs[c * (W * H) as usize + (y * W + x) as usize] = if c == best { 0.8 } else { 0.1 };
+            }
+        }
+    }
+    let c = cfg(0.04, 0.16, true);
+    let labels = two_class_map();
+    let mut map = VolumetricMap::with_semantics(c.clone(), labels.clone()).unwrap();
+    let pv = ProbabilityView::new(3, W, H, &probs).unwrap();
+    let mut mi = MergedIntegrator::new(c);
+    for i in 0..3 {
+        mi.integrate(&mut map, &frame(&d, p, f64::from(i)), Some(&pv)).unwrap();
+    }
+    let mut mesher = Mesher::default();
+    mesher.update(map.tsdf(), map.semantic());
+    let mut mesh = mesher.combined();
+    assert!(mesh.triangles.len() > 100, "{}", mesh.triangles.len());
+    const UNKNOWN: [u8; 3] = [128, 128, 128];
+    mesh.colors = mesh.labels.iter().map(|l| l.map_or(UNKNOWN, |l| labels.color(l))).collect();
+    // Both classes are on the mesh, in their own colors: the check can see a color mix-up.
+    for l in [Label(0), Label(1)] {
+        assert!(mesh.colors.contains(&labels.color(l)), "{l:?} missing");
+    }
+    assert_ne!(labels.color(Label(0)), labels.color(Label(1)));
+    let script = "import json, sys, pymeshlab\n\
+                  ms = pymeshlab.MeshSet()\n\
+                  ms.load_new_mesh(sys.argv[1])\n\
+                  m = ms.current_mesh()\n\
+                  print(json.dumps({'vertices': m.vertex_number(), 'faces': m.face_number(), \
+                  'has_color': m.has_vertex_color(), 'v': m.vertex_matrix().tolist(), \
+                  'c': (m.vertex_color_matrix()[:, :3] * 255).round().astype(int).tolist(), \
+                  'f': m.face_matrix().tolist()}))";
+    let tmp = tempfile::tempdir().unwrap();
+    for format in [PlyFormat::BinaryLittleEndian, PlyFormat::Ascii] {
+        let path = tmp.path().join(format!("{format:?}.ply"));
+        write_ply(std::fs::File::create(&path).unwrap(), &mesh, format, true).unwrap();
+        let out = std::process::Command::new(&python).args(["-c", script]).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{format:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["vertices"].as_u64(), Some(mesh.positions.len() as u64), "{format:?}");
+        assert_eq!(v["faces"].as_u64(), Some(mesh.triangles.len() as u64), "{format:?}");
+        assert_eq!(v["has_color"].as_bool(), Some(true), "{format:?}");
+        let (vs, cs, fs) = (v["v"].as_array().unwrap(), v["c"].as_array().unwrap(), v["f"].as_array().unwrap());
+        assert_eq!((vs.len(), cs.len(), fs.len()), (mesh.positions.len(), mesh.colors.len(), mesh.triangles.len()));
+        for (i, ((pv, cv), (pos, col))) in vs.iter().zip(cs).zip(mesh.positions.iter().zip(&mesh.colors)).enumerate() {
+            for k in 0..3 {
+                let x = pv[k].as_f64().unwrap();
+                assert!((x - f64::from(pos[k])).abs() < 1e-5, "{format:?} vertex {i}: {pv} vs {pos:?}");
+                assert_eq!(cv[k].as_u64(), Some(u64::from(col[k])), "{format:?} color {i}: {cv} vs {col:?}");
+            }
+        }
+        for (i, (fv, t)) in fs.iter().zip(&mesh.triangles).enumerate() {
+            for k in 0..3 {
+                assert_eq!(fv[k].as_u64(), Some(u64::from(t[k])), "{format:?} face {i}: {fv} vs {t:?}");
+            }
+        }
+    }
+}
+
 #[test]
 fn semantic_labels_follow_the_probabilities_and_live_near_the_surface() {
     let plane = Plane { point: Point3::new(0.0, 0.0, 0.0), normal: Vector3::z() };
