@@ -14,18 +14,26 @@
 //! `δe = −D_e⁻¹ (g_e + H_er δr)` — the same step as the full system up to rounding.
 //!
 //! Everything that depends on the graph only (the ordering, which factor slot goes where, the
-//! `H_re` segments, the sparsity pattern of the reduced matrix and faer's symbolic Cholesky) is
-//! built once per solve; each iteration fills preallocated buffers from [`Factor::linearize_into`].
+//! `H_re` segments, the sparsity pattern of the reduced matrix, where each factor block and each
+//! Schur update lands in it, and faer's symbolic Cholesky, kept across solves while the pattern
+//! stays) is built once per solve; each iteration fills preallocated buffers from
+//! [`Factor::normal_into`] (per-factor `JᵀJ`, `Jᵀr`) and factorizes into a reused buffer.
 
 // The block loops index several buffers at computed offsets at once.
 #![allow(clippy::needless_range_loop)]
 
 use std::collections::{BTreeSet, HashMap, HashSet};
 
-use faer::Side;
-use faer::linalg::solvers::Solve;
+use std::sync::Arc;
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
 use faer::sparse::SparseColMat;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::linalg::SupernodalThreshold;
+use faer::sparse::linalg::cholesky::{
+    CholeskySymbolicParams, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
+};
+use faer::{Conj, Par, Side};
 use nalgebra::{DMatrix, DVector};
 
 use super::WindowError;
@@ -81,6 +89,12 @@ struct Structure {
     /// where that column of the block starts.
     pair_start: Vec<usize>,
     pair_pos: Vec<usize>,
+    /// Per eliminated scalar (`schur_pos[schur_start[e]..schur_start[e + 1]]`): for each pair
+    /// of its `H_re` segments (a, b) with b's offset ≤ a's, in segment order, and each column of
+    /// b, the CSC position where that column of the block starts (so that the Schur update
+    /// writes contiguous runs without searching the pattern).
+    schur_start: Vec<usize>,
+    schur_pos: Vec<usize>,
 }
 
 fn missing(id: VarId) -> WindowError {
@@ -201,6 +215,8 @@ impl Structure {
             diag_pos: Vec::new(),
             pair_start: Vec::new(),
             pair_pos: Vec::new(),
+            schur_start: Vec::new(),
+            schur_pos: Vec::new(),
         };
         st.build_pattern();
         let mut pair_start = Vec::with_capacity(st.dims.len() + 1);
@@ -225,6 +241,26 @@ impl Structure {
         pair_start.push(pair_pos.len());
         st.pair_start = pair_start;
         st.pair_pos = pair_pos;
+        let mut schur_start = Vec::with_capacity(st.n_e + 1);
+        let mut schur_pos = Vec::new();
+        for e in 0..st.n_e {
+            schur_start.push(schur_pos.len());
+            let segs = &st.segments[st.seg_start[e]..st.seg_start[e + 1]];
+            for &(oa, _, _) in segs {
+                for &(ob, db, _) in segs {
+                    if ob > oa {
+                        continue;
+                    }
+                    for jj in 0..db {
+                        let i0 = if oa == ob { jj } else { 0 };
+                        schur_pos.push(st.pos(oa + i0, ob + jj));
+                    }
+                }
+            }
+        }
+        schur_start.push(schur_pos.len());
+        st.schur_start = schur_start;
+        st.schur_pos = schur_pos;
         Ok(st)
     }
 
@@ -232,27 +268,6 @@ impl Structure {
     fn pos(&self, row: usize, col: usize) -> usize {
         let (a, b) = (self.col_ptr[col], self.col_ptr[col + 1]);
         a + self.row_idx[a..b].partition_point(|&r| r < row)
-    }
-
-    /// Adds block (`oa`, `da`) × (`ob`, `db`) (`ob ≤ oa`) into the CSC `values`, entry (i, j) as
-    /// `f(i, j)`, lower triangle only. The pattern holds every such block whole, so the rows of a
-    /// block are contiguous within each column.
-    #[inline]
-    fn add_block(
-        &self,
-        values: &mut [f64],
-        (oa, da): (usize, usize),
-        (ob, db): (usize, usize),
-        mut f: impl FnMut(usize, usize) -> f64,
-    ) {
-        for jj in 0..db {
-            let c = ob + jj;
-            let i0 = if oa == ob { jj } else { 0 };
-            let k0 = self.pos(oa + i0, c);
-            for i in i0..da {
-                values[k0 + i - i0] += f(i, jj);
-            }
-        }
     }
 
     /// The lower-triangle sparsity pattern of the reduced matrix (blocks that share a factor
@@ -404,6 +419,11 @@ fn assemble(graph: &Graph, factors: &[&dyn Factor], st: &Structure, buf: &mut Bu
                                     let i0 = if oa == ob { jj } else { 0 };
                                     let Some(&k0) = pairs.next() else { return Err(WindowError::Singular) };
                                     let c = b.column + jj;
+                                    // An all-zero Jacobian column (zero on the diagonal of JᵀJ)
+                                    // adds nothing.
+                                    if hl_at(c, c) == 0.0 {
+                                        continue;
+                                    }
                                     for (dst, i) in h[k0..k0 + da - i0].iter_mut().zip(i0..da) {
                                         *dst += hl_at(a.column + i, c);
                                     }
@@ -435,10 +455,20 @@ fn slot_dim(s: Slot) -> usize {
     }
 }
 
-/// The reduced solver: dense (nalgebra) or sparse with the symbolic factorization reused.
+/// The reduced solver: dense (nalgebra) or sparse with the symbolic factorization reused (one
+/// per solve, so the size difference of the variants does not matter).
+#[allow(clippy::large_enum_variant)]
 enum Reduced {
     Dense,
-    Sparse { matrix: SparseColMat<usize, f64>, symbolic: SymbolicLlt<usize> },
+    Sparse {
+        matrix: SparseColMat<usize, f64>,
+        symbolic: Arc<SymbolicCholesky<usize>>,
+        /// The factor's values and the factorization's and solve's workspace, reused by every
+        /// iteration of the solve.
+        l_values: Vec<f64>,
+        work: MemBuffer,
+        x: faer::Mat<f64>,
+    },
 }
 
 /// Solves the damped system with the eliminated scalars Schur-complemented; returns δ in the
@@ -467,6 +497,7 @@ fn damped_step(
             }
             let ge = buf.g[n_r + e];
             let segs = &st.segments[st.seg_start[e]..st.seg_start[e + 1]];
+            let mut at = st.schur_pos[st.schur_start[e]..st.schur_start[e + 1]].iter();
             for &(oa, da, pa) in segs {
                 let ha = &buf.hre[pa..pa + da];
                 for i in 0..da {
@@ -477,7 +508,19 @@ fn damped_step(
                         continue;
                     }
                     let hb = &buf.hre[pb..pb + db];
-                    st.add_block(sv, (oa, da), (ob, db), |i, jj| -ha[i] * hb[jj] * inv);
+                    for jj in 0..db {
+                        let Some(&k0) = at.next() else { return Err(WindowError::Singular) };
+                        // A column the landmark does not touch (a reprojection does not
+                        // depend on velocity) adds nothing.
+                        if hb[jj] == 0.0 {
+                            continue;
+                        }
+                        let w = hb[jj] * inv;
+                        let i0 = if oa == ob { jj } else { 0 };
+                        for (dst, x) in sv[k0..k0 + da - i0].iter_mut().zip(&ha[i0..]) {
+                            *dst -= x * w;
+                        }
+                    }
                 }
             }
         }
@@ -494,12 +537,24 @@ fn damped_step(
             }
             s.cholesky().ok_or(WindowError::Singular)?.solve(&rhs)
         }
-        Reduced::Sparse { matrix, symbolic } => {
+        Reduced::Sparse { matrix, symbolic, l_values, work, x } => {
             matrix.val_mut().copy_from_slice(&buf.s);
-            let llt = Llt::try_new_with_symbolic(symbolic.clone(), matrix.as_ref(), Side::Lower)
+            let stack = MemStack::new(work);
+            let llt = symbolic
+                .factorize_numeric_llt(
+                    l_values,
+                    matrix.as_ref(),
+                    Side::Lower,
+                    LltRegularization::default(),
+                    Par::Seq,
+                    stack,
+                    Default::default(),
+                )
                 .map_err(|_| WindowError::Singular)?;
-            let mut x = faer::Mat::<f64>::from_fn(n_r, 1, |r, _| rhs[r]);
-            llt.solve_in_place(x.as_mut());
+            for r in 0..n_r {
+                x[(r, 0)] = rhs[r];
+            }
+            llt.solve_in_place_with_conj(Conj::No, x.as_mut(), Par::Seq, MemStack::new(work));
             DVector::from_fn(n_r, |r, _| x[(r, 0)])
         }
     };
@@ -566,18 +621,41 @@ fn reduced_solver(
             let symbolic = match &cache.symbolic {
                 Some(s) if cache.col_ptr == st.col_ptr && cache.row_idx == st.row_idx => {
                     cache.hits += 1;
-                    s.clone()
+                    Arc::clone(s)
                 }
                 _ => {
-                    let s = SymbolicLlt::try_new(matrix.symbolic(), Side::Lower).map_err(|_| WindowError::Singular)?;
+                    // The reduced matrix of a visual window is nearly dense once the landmarks
+                    // are eliminated: there the supernodal (blocked) factorization is the faster
+                    // one (faer's heuristic picks the simplicial one at this size); a banded
+                    // IMU/GNSS window keeps faer's choice.
+                    let n = st.n_r as f64;
+                    let dense = st.row_idx.len() as f64 > 0.25 * n * (n + 1.0) / 2.0;
+                    let params = CholeskySymbolicParams {
+                        supernodal_flop_ratio_threshold: if dense {
+                            SupernodalThreshold::FORCE_SUPERNODAL
+                        } else {
+                            SupernodalThreshold::AUTO
+                        },
+                        ..Default::default()
+                    };
+                    let s = factorize_symbolic_cholesky(matrix.symbolic(), Side::Lower, SymmetricOrdering::Amd, params)
+                        .map_err(|_| WindowError::Singular)?;
+                    let s = Arc::new(s);
                     cache.col_ptr.clone_from(&st.col_ptr);
                     cache.row_idx.clone_from(&st.row_idx);
-                    cache.symbolic = Some(s.clone());
+                    cache.symbolic = Some(Arc::clone(&s));
                     cache.misses += 1;
                     s
                 }
             };
-            Reduced::Sparse { matrix, symbolic }
+            let req = faer::dyn_stack::StackReq::any_of(&[
+                symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
+                symbolic.solve_in_place_scratch::<f64>(1, Par::Seq),
+            ]);
+            let work = MemBuffer::try_new(req).map_err(|_| WindowError::Singular)?;
+            let l_values = vec![0.0; symbolic.len_val()];
+            let x = faer::Mat::<f64>::zeros(st.n_r, 1);
+            Reduced::Sparse { matrix, symbolic, l_values, work, x }
         }
     })
 }

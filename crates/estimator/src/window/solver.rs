@@ -30,7 +30,7 @@ pub struct Graph {
 pub(super) struct SymbolicCache {
     pub(super) col_ptr: Vec<usize>,
     pub(super) row_idx: Vec<usize>,
-    pub(super) symbolic: Option<SymbolicLlt<usize>>,
+    pub(super) symbolic: Option<std::sync::Arc<faer::sparse::linalg::cholesky::SymbolicCholesky<usize>>>,
     /// Solves that reused it, and that had to factorize anew.
     pub(super) hits: usize,
     pub(super) misses: usize,

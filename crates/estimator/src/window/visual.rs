@@ -387,6 +387,66 @@ impl Factor for ReprojectionFactor {
     fn residual_norm_squared(&self, values: &Values) -> Result<f64, WindowError> {
         Ok((self.transform(values)?.residual * self.sqrt_info).norm_squared())
     }
+    fn normal_into(
+        &self,
+        values: &Values,
+        width: usize,
+        _scratch: (&mut [f64], &mut [f64]),
+        hessian: &mut [f64],
+        gradient: &mut [f64],
+    ) -> Result<f64, WindowError> {
+        // Only the columns a reprojection depends on: rotation and position of the two
+        // keyframes (not their velocities), λ, and the optional extrinsic and time offset.
+        let p = self.project(values)?;
+        let s = self.sqrt_info;
+        let (Some(h), Some(g)) = (hessian.get_mut(..width * width), gradient.get_mut(..width)) else {
+            return Err(WindowError::BadCovariance { factor: "reprojection normal equations (buffer size)" });
+        };
+        let mut cols = [[0.0f64; 2]; 26];
+        let mut at = [0usize; 26];
+        let mut n = 0;
+        let mut push = |full: usize, c: &[f64]| {
+            if let (Some(dst), Some(i)) = (cols.get_mut(n), at.get_mut(n)) {
+                *dst = [c[0] * s, c[1] * s];
+                *i = full;
+                n += 1;
+            }
+        };
+        for (base, m) in [(0, &p.anchor), (9, &p.observing)] {
+            for c in [0, 1, 2, 6, 7, 8] {
+                push(base + c, m.column(c).as_slice());
+            }
+        }
+        push(18, p.lambda.as_slice());
+        let mut next = 19;
+        if self.extrinsic_key.is_some() {
+            for c in 0..6 {
+                push(next + c, p.extrinsic.column(c).as_slice());
+            }
+            next += 6;
+        }
+        if self.time_offset_key.is_some() {
+            push(next, p.time_offset.as_slice());
+            next += 1;
+        }
+        if next != width {
+            return Err(WindowError::BadCovariance { factor: "reprojection normal equations (width)" });
+        }
+        let r = [p.residual.x * s, p.residual.y * s];
+        h.fill(0.0);
+        g.fill(0.0);
+        for a in 0..n {
+            let (ca, fa) = (cols[a], at[a]);
+            g[fa] = ca[0] * r[0] + ca[1] * r[1];
+            for b in a..n {
+                let (cb, fb) = (cols[b], at[b]);
+                let v = ca[0] * cb[0] + ca[1] * cb[1];
+                h[fa * width + fb] = v;
+                h[fb * width + fa] = v;
+            }
+        }
+        Ok(r[0] * r[0] + r[1] * r[1])
+    }
     fn linearize_into(&self, values: &Values, residual: &mut [f64], jacobian: &mut [f64]) -> Result<(), WindowError> {
         let p = self.project(values)?;
         let s = self.sqrt_info;
