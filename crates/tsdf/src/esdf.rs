@@ -24,11 +24,15 @@
 //! site itself, so it is within about one voxel of the true Euclidean distance.
 //!
 //! [`Esdf::update`] recomputes the whole region. [`Esdf::update_incremental`] recomputes only
-//! what the TSDF changes since its last call can reach: the changed blocks dilated by the blocks
-//! [`EsdfConfig::max_distance_m`] spans, seeded from the stored distances of the blocks around
-//! them. This is a local re-computation, not voxblox's raise/lower wavefronts (which repair
-//! voxel by voxel); its cost follows the change, not the map, and it is tested against the full
-//! recomputation.
+//! what the TSDF changes since its last call can reach: the voxels whose seed codes changed (what
+//! the field reads of a voxel: observed, its distance within a voxel of the surface, else its
+//! side; a weight that grows or a free-space distance that moves is no change), and the blocks
+//! within [`EsdfConfig::max_distance_m`] of them, seeded from the stored distances of the border
+//! voxels next to them. This is a local re-computation, not voxblox's raise/lower wavefronts
+//! (which repair voxel by voxel); its cost follows the change, not the map, and it is tested
+//! against the full recomputation. With a moving camera every surface voxel in view changes
+//! every frame, so in a room most of the region is recomputed either way (the example
+//! `esdf_timing` measures both side by side).
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
@@ -36,7 +40,7 @@ use std::collections::BinaryHeap;
 use nalgebra::Point3;
 
 use crate::hash::BlockMap;
-use crate::layer::{Layer, linear};
+use crate::layer::{Layer, VOXELS_PER_BLOCK, linear};
 use crate::voxel::TsdfVoxel;
 use crate::{BlockIndex, GlobalVoxelIndex, VOXELS_PER_SIDE};
 
@@ -71,8 +75,35 @@ pub struct EsdfVoxel {
 pub struct Esdf {
     cfg: EsdfConfig,
     layer: Layer<EsdfVoxel>,
-    /// The TSDF generation the last [`Esdf::update_incremental`] saw.
-    seen_generation: u64,
+    /// Per ESDF block, what its voxels were seeded from ([`seed_codes`]): a TSDF block whose
+    /// codes are unchanged gives the same field, however its weights or far distances moved.
+    /// With the TSDF block's generation then.
+    seeded_from: BlockMap<BlockIndex, (u64, Box<[u32; VOXELS_PER_BLOCK]>)>,
+}
+
+/// [`seed_codes`] of a voxel the TSDF has not observed (a NaN pattern: no seed distance has it).
+const CODE_UNOBSERVED: u32 = 0x7fc0_0000;
+/// [`seed_codes`] of an observed voxel farther than a voxel in front of the surface (+∞).
+const CODE_FREE: u32 = 0x7f80_0000;
+/// [`seed_codes`] of an observed voxel farther than a voxel behind the surface (−∞).
+const CODE_INSIDE: u32 = 0xff80_0000;
+
+/// Everything the field takes from a TSDF block, one code per voxel: unobserved; a seed (within
+/// one voxel of the surface) with its distance's bits; or the side of the surface of any other
+/// observed voxel. [`Esdf`]'s re-seeding reads nothing else.
+fn seed_codes(tb: &crate::layer::Block<TsdfVoxel>, min_weight: f32, voxel_size_m: f32) -> [u32; VOXELS_PER_BLOCK] {
+    std::array::from_fn(|lin| {
+        let Some(t) = tb.voxels().get(lin) else { return CODE_UNOBSERVED };
+        if !(t.weight >= min_weight && t.sdf_m.is_finite()) {
+            CODE_UNOBSERVED
+        } else if t.sdf_m.abs() <= voxel_size_m {
+            t.sdf_m.to_bits()
+        } else if t.sdf_m.is_sign_negative() {
+            CODE_INSIDE
+        } else {
+            CODE_FREE
+        }
+    })
 }
 
 /// What one [`Esdf::update_incremental`] did.
@@ -86,6 +117,9 @@ pub struct EsdfUpdateStats {
     /// [`EsdfConfig::max_distance_m`].
     pub recomputed_blocks: usize,
 }
+
+/// A box of voxels, lowest and highest coordinates (inclusive).
+type VoxelBox = ([i32; 3], [i32; 3]);
 
 /// The 26 neighbouring block offsets.
 const NEIGHBOURS_26: [(i32, i32, i32); 26] = {
@@ -121,7 +155,7 @@ impl Ord for Dist {
 impl Esdf {
     /// An empty field with the TSDF's voxel size.
     pub fn new(cfg: EsdfConfig, voxel_size_m: f64) -> Self {
-        Esdf { cfg, layer: Layer::new(voxel_size_m), seen_generation: 0 }
+        Esdf { cfg, layer: Layer::new(voxel_size_m), seeded_from: BlockMap::default() }
     }
 
     /// The voxels.
@@ -151,18 +185,21 @@ impl Esdf {
     pub fn update(&mut self, tsdf: &Layer<TsdfVoxel>, center: &Point3<f64>, radius_m: f64) -> usize {
         let region = Self::region(tsdf, center, radius_m);
         self.recompute(tsdf, &region, &[]);
-        self.seen_generation = tsdf.generation();
         region.len()
     }
 
     /// The incremental update: only the blocks of the region around `center` that a TSDF change
-    /// since the last call can affect are recomputed — the changed blocks (changed TSDF, new to
-    /// the region, or gone from the TSDF) dilated by as many blocks as
-    /// [`EsdfConfig::max_distance_m`] spans, plus one; the region's other blocks keep their
-    /// distances and seed the recomputation from its border. Distances beyond
-    /// `max_distance_m` saturate, so no change reaches farther, and the result is what
-    /// [`Esdf::update`] computes over the whole region up to the order in which equal-distance
-    /// sites are taken (tested against it).
+    /// since the last call can affect are recomputed. A change is a voxel whose seed code (what
+    /// the field reads of it: observed or not, its distance within a voxel of the surface, else
+    /// its side) differs from what its block was last seeded from — a weight that grows, or a
+    /// free-space distance that moves, is none — or a whole block new to the region or gone
+    /// from the TSDF. Recomputed are the region blocks within [`EsdfConfig::max_distance_m`]
+    /// plus a voxel of a changed voxel (Euclidean, from the changed voxels' box per block);
+    /// the region's other blocks keep their distances and seed the recomputation from its
+    /// border, which lies farther than `max_distance_m` from every change, so no site it holds
+    /// was changed. Distances beyond `max_distance_m` saturate, so no change reaches farther, and
+    /// the result is what [`Esdf::update`] computes over the whole region up to the order in
+    /// which equal-distance sites are taken (tested against it).
     pub fn update_incremental(
         &mut self,
         tsdf: &Layer<TsdfVoxel>,
@@ -171,36 +208,78 @@ impl Esdf {
     ) -> EsdfUpdateStats {
         let region = Self::region(tsdf, center, radius_m);
         let in_region: BlockMap<BlockIndex, ()> = region.iter().map(|k| (*k, ())).collect();
-        let mut changed: Vec<BlockIndex> = region
-            .iter()
-            .copied()
-            .filter(|k| {
-                tsdf.block(*k).is_some_and(|b| b.generation() > self.seen_generation) || self.layer.block(*k).is_none()
-            })
-            .collect();
+        let vs = tsdf.voxel_size_m() as f32;
+        const WHOLE: VoxelBox = ([0; 3], [VOXELS_PER_SIDE as i32 - 1; 3]);
+        // Per changed block, the box (local voxel coordinates) of its changed voxels.
+        let mut changed: Vec<(BlockIndex, VoxelBox)> = Vec::new();
+        for &k in &region {
+            let Some(tb) = tsdf.block(k) else { continue };
+            let seeded = self.seeded_from.get(&k).filter(|_| self.layer.block(k).is_some());
+            match seeded {
+                None => changed.push((k, WHOLE)),
+                Some((generation, _)) if tb.generation() <= *generation => {}
+                Some((_, old)) => {
+                    let new = seed_codes(tb, self.cfg.min_weight, vs);
+                    let mut lo = [i32::MAX; 3];
+                    let mut hi = [i32::MIN; 3];
+                    for (lin, (a, b)) in old.iter().zip(new.iter()).enumerate() {
+                        if a != b {
+                            let l = [lin % VOXELS_PER_SIDE, (lin / VOXELS_PER_SIDE) % VOXELS_PER_SIDE, lin / 64];
+                            for axis in 0..3 {
+                                lo[axis] = lo[axis].min(l[axis] as i32);
+                                hi[axis] = hi[axis].max(l[axis] as i32);
+                            }
+                        }
+                    }
+                    if lo[0] <= hi[0] {
+                        changed.push((k, (lo, hi)));
+                    } else if let Some(entry) = self.seeded_from.get_mut(&k) {
+                        // Same codes: the block's field is unchanged; later calls compare from here.
+                        entry.0 = tb.generation();
+                    }
+                }
+            }
+        }
         // ESDF blocks whose TSDF block was pruned: drop them, their neighbours must be redone.
         for k in self.layer.sorted_indices() {
             if tsdf.block(k).is_none() {
                 self.layer.take_block(k);
-                changed.push(k);
+                self.seeded_from.remove(&k);
+                changed.push((k, WHOLE));
             }
         }
         let mut stats =
             EsdfUpdateStats { region_blocks: region.len(), changed_blocks: changed.len(), ..Default::default() };
-        self.seen_generation = tsdf.generation();
         if changed.is_empty() {
             return stats;
         }
-        // Dilate: every region block within `steps` blocks (Chebyshev) of a change. A border
-        // block is then more than `max_distance_m` from every changed voxel, so no site it holds
-        // lies in a changed block.
-        let bs = tsdf.block_size_m() as f32;
-        let steps = (self.cfg.max_distance_m / bs).ceil() as i32 + 1;
+        // Every region block within `max_distance_m` plus a voxel of a changed voxel: the gap
+        // between the block's voxel centres and the changed box, per axis, then Euclidean, which
+        // is the least distance between a voxel centre of each. A border block is then farther
+        // than that from every changed voxel.
+        let side = VOXELS_PER_SIDE as i32;
+        let reach_voxels = self.cfg.max_distance_m / vs + 1.0;
+        let reach_sq = reach_voxels * reach_voxels;
+        let boxes: Vec<VoxelBox> = changed
+            .iter()
+            .map(|(c, (lo, hi))| {
+                let o = [c.x * side, c.y * side, c.z * side];
+                ([o[0] + lo[0], o[1] + lo[1], o[2] + lo[2]], [o[0] + hi[0], o[1] + hi[1], o[2] + hi[2]])
+            })
+            .collect();
         let affected: BlockMap<BlockIndex, ()> = region
             .iter()
             .copied()
             .filter(|k| {
-                changed.iter().any(|c| (k.x - c.x).abs().max((k.y - c.y).abs()).max((k.z - c.z).abs()) <= steps)
+                let lo = [k.x * side, k.y * side, k.z * side];
+                boxes.iter().any(|(clo, chi)| {
+                    let mut gap_sq = 0f32;
+                    for axis in 0..3 {
+                        let gap = (clo[axis] - (lo[axis] + side - 1)).max(lo[axis] - chi[axis]).max(0) as f32;
+                        gap_sq += gap * gap;
+                    }
+                    gap_sq <= reach_sq
+                })
             })
             .map(|k| (k, ()))
             .collect();
@@ -234,6 +313,7 @@ impl Esdf {
         let mut heap: BinaryHeap<Reverse<(Dist, GlobalVoxelIndex)>> = BinaryHeap::new();
         for &k in region {
             let Some(tb) = tsdf.block(k) else { continue };
+            self.seeded_from.insert(k, (tb.generation(), Box::new(seed_codes(tb, self.cfg.min_weight, vs))));
             let eb = self.layer.allocate(k);
             eb.touch(generation);
             let voxels = eb.voxels_mut();
@@ -259,12 +339,32 @@ impl Esdf {
             }
         }
         let in_region: BlockMap<BlockIndex, ()> = region.iter().map(|k| (*k, ())).collect();
+        // Border voxels are sources only where one of their 26 neighbours is recomputed: the
+        // others relax nothing (the wavefront stays in the recomputed blocks), and leaving them out
+        // of the heap does not change the order of the rest.
+        let side = VOXELS_PER_SIDE;
+        let touches = |k: BlockIndex, l: [usize; 3]| {
+            let span = |c: usize| {
+                if c == 0 {
+                    -1..=0
+                } else if c == side - 1 {
+                    0..=1
+                } else {
+                    0..=0
+                }
+            };
+            span(l[2]).any(|dz| {
+                span(l[1]).any(|dy| {
+                    span(l[0]).any(|dx| (dx, dy, dz) != (0, 0, 0) && in_region.contains_key(&k.offset(dx, dy, dz)))
+                })
+            })
+        };
         for &k in border {
             let Some(eb) = self.layer.block(k) else { continue };
             for (lin, e) in eb.voxels().iter().enumerate() {
-                if e.observed && e.distance_m.abs() < max_d {
-                    let g = k.voxel([lin % 8, (lin / 8) % 8, lin / 64]);
-                    heap.push(Reverse((Dist(e.distance_m.abs()), g)));
+                let l = [lin % side, (lin / side) % side, lin / (side * side)];
+                if e.observed && e.distance_m.abs() < max_d && touches(k, l) {
+                    heap.push(Reverse((Dist(e.distance_m.abs()), k.voxel(l))));
                 }
             }
         }

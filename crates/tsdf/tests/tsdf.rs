@@ -1135,7 +1135,7 @@ fn incremental_esdf_matches_the_full_recomputation_frame_by_frame() {
         }
         println!("frame {i}: {st:?}, {n} observed voxels, {differ} differ, max {max_diff:.4} m");
         // Stated bound: the same distances, bit for bit (measured: 0 voxels differ on every
-        // frame, while 55–85 % of the region is recomputed from frame 2 on).
+        // frame, while 59–91 % of the region is recomputed from frame 1 on).
         assert!(n > 1000 && differ == 0 && max_diff == 0.0, "frame {i}: {differ} differ, max {max_diff}");
     }
     assert!(partial > 0, "some updates must recompute less than the whole region");
