@@ -28,11 +28,16 @@
 //! the process; during that reinitialization the estimates are the visual odometry poses
 //! chained to that pose (status degraded).
 //!
+//! **GNSS**: [`gnss_align`] takes the VIO trajectory into the world ENU frame (ψ and the
+//! anchor from SPP fixes); the VIO window itself has no GNSS factors yet.
+//!
 //! ```
 //! use chiro_estimator::vio::{Vio, VioConfig};
 //! let vio = Vio::new(VioConfig::default(), 500.0).unwrap();
 //! assert_eq!(vio.status().name(), "initializing");
 //! ```
+
+pub mod gnss_align;
 
 use std::collections::HashMap;
 
