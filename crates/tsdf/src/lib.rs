@@ -26,10 +26,12 @@
 //!   free space a ray marks is [`FreeSpace`]: the band only, also inside existing blocks (as
 //!   Open3D does), or the whole ray (which the ESDF needs).
 //! - [`Mesher`]: incremental marching cubes over the blocks changed since its last call, one
-//!   [`BlockMesh`] per block with per-vertex color and label; [`write_ply`] (binary or ASCII).
+//!   [`BlockMesh`] per block with per-vertex color and label; [`write_ply`] (binary or ASCII,
+//!   read back by Open3D and by MeshLab in the tests).
 //! - [`Esdf`]: a Euclidean distance field computed from the TSDF around a point (site
-//!   propagation, see [`esdf`]), fully ([`Esdf::update`]) or from the blocks changed since the
-//!   last call ([`Esdf::update_incremental`]); [`Esdf::distance_at`] answers queries.
+//!   propagation, see [`esdf`]), fully ([`Esdf::update`]) or only around the voxels whose seeds
+//!   changed since the last call ([`Esdf::update_incremental`]); [`Esdf::distance_at`] answers
+//!   queries.
 //! - A memory bound: [`VolumetricMap::prune`] drops blocks beyond a radius or over a budget and
 //!   counts them.
 //!
