@@ -503,6 +503,23 @@ impl ServiceTopic {
         ServiceTopic { topic: topic.to_owned(), encoding, schema, initial_bytes }
     }
 
+    /// How the channel's service is sized ([`ServiceSizing`]): deep buffers for small
+    /// messages (IMU, GNSS, poses), [`RECORDER_FRAME_BUFFER`] frames otherwise.
+    pub fn sizing(&self) -> ServiceSizing {
+        sizing_for(self.initial_bytes)
+    }
+
+    /// Samples a stage's subscriber of this channel holds unread: the whole buffer for small
+    /// messages, [`STAGE_FRAME_BUFFER`] frames otherwise (a slow stage drops the oldest).
+    pub fn stage_buffer(&self) -> usize {
+        if is_small(self.initial_bytes) { self.sizing().subscriber_buffer } else { STAGE_FRAME_BUFFER }
+    }
+
+    /// The iceoryx2 service name of this channel in the pipeline `prefix`.
+    pub fn service_name(&self, prefix: &str) -> String {
+        service_name(prefix, &self.topic)
+    }
+
     /// The [`Envelope`](crate::pipeline::Envelope) of a message of this channel.
     pub fn envelope(&self, log_time_ns: u64, data: &[u8]) -> crate::pipeline::Envelope {
         crate::pipeline::Envelope {
@@ -852,9 +869,11 @@ pub fn run_node(
     let mut subs = Vec::new();
     for st in &services {
         if stage.accepts(&st.topic) {
-            let sizing = sizing_for(st.initial_bytes);
-            let buffer = if is_small(st.initial_bytes) { sizing.subscriber_buffer } else { STAGE_FRAME_BUFFER };
-            subs.push((st, node.subscriber_with_buffer(&service_name(prefix, &st.topic), sizing, buffer)?, None));
+            subs.push((
+                st,
+                node.subscriber_with_buffer(&st.service_name(prefix), st.sizing(), st.stage_buffer())?,
+                None,
+            ));
         }
     }
     let mut pubs: std::collections::BTreeMap<String, FramePublisher> = std::collections::BTreeMap::new();
