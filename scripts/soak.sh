@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Soak: `chiro run LOG --loop N` for DURATION_S seconds (default 600), its resident memory
-# sampled every PERIOD_S (default 10) seconds from /proc; prints every sample and then the
-# first, last and largest RSS. Not part of the test suite (it takes ten minutes).
+# sampled every PERIOD_S (default 10) seconds from /proc (VmRSS and its parts: anonymous memory,
+# which is the heap and thread stacks, file-backed pages and shared memory); prints every sample
+# and then the first, last and largest RSS. Not part of the test suite (it takes ten minutes).
+# Where the heap goes is tests/soak_heap.rs's business (a counting allocator, lock-step passes).
 #
 #   scripts/soak.sh LOG.mcap [DURATION_S] [PERIOD_S]
 #   CHIRO=target/release/chiro CONFIG=my.toml PACE=realtime nice -n 10 scripts/soak.sh sim.mcap
@@ -21,8 +23,9 @@ args=(run "$log" -o "$out" --pace "${PACE:-fast}" --loop 1000000)
 pid=$!
 trap 'kill -TERM $pid 2>/dev/null || true' EXIT
 rss_kb() { awk '/^VmRSS:/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0; }
+parts_kb() { awk '/^(RssAnon|RssFile|RssShmem):/ {printf " %s", $2}' "/proc/$pid/status" 2>/dev/null; }
 first=""; last=0; max=0; t=0
-echo "t_s rss_kb"
+echo "t_s rss_kb anon_kb file_kb shmem_kb"
 while [ "$t" -le "$duration_s" ]; do
   if ! kill -0 "$pid" 2>/dev/null; then
     echo "chiro run ended early:"; cat /tmp/soak-run.$$.log; exit 1
@@ -31,7 +34,7 @@ while [ "$t" -le "$duration_s" ]; do
   [ -z "$first" ] && first=$r
   last=$r
   [ "$r" -gt "$max" ] && max=$r
-  echo "$t $r"
+  echo "$t $r$(parts_kb)"
   [ "$t" -ge "$duration_s" ] && break
   sleep "$period_s"
   t=$((t + period_s))
