@@ -306,3 +306,54 @@ fn estimator_stage_runs_as_its_own_process() {
     // Every IMU sample reached the stage (the IMU service's buffer holds 256 samples).
     assert!(d["processed"].as_u64().unwrap() >= msgs.iter().filter(|m| m.topic == topics::IMU).count() as u64, "{d}");
 }
+
+/// `chiro node segnet` as its own process between `chiro replay` (real time) and `chiro
+/// record`, with the shipped model trained on the simulator (`models/batnet-tiny-sim.onnx`):
+/// every colour frame the stage took gives one `mono8` label image of the frame's size, with
+/// the frame's stamp and classes of the model's label map; the label map goes out once; the
+/// stage's diagnostics count every frame (processed or dropped). Skipped, with a message, when
+/// ONNX Runtime is not found (the project venv's onnxruntime wheel, or `ORT_DYLIB_PATH`).
+#[test]
+fn segnet_stage_runs_as_its_own_process() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if let Err(e) = chiro_segnet::ort_dylib::locate(root) {
+        eprintln!("SKIP segnet_stage_runs_as_its_own_process: no ONNX Runtime: {e}");
+        return;
+    }
+    let model = root.join("models/batnet-tiny-sim.onnx");
+    let classes = chiro_types::labels::LabelMap::load(&root.join("models/batnet-tiny-sim.labels.json")).unwrap().len();
+    let tmp = tempfile::tempdir().unwrap();
+    let log = sim_log(tmp.path(), "apartment");
+    let cfg = tmp.path().join("segnet.toml");
+    std::fs::write(&cfg, format!("[segnet]\nmodel = {:?}\nintra_threads = 1\n", s(&model))).unwrap();
+    let out = tmp.path().join("rec.mcap");
+    let prefix = format!("chiro-segnet-node-{}", std::process::id());
+    let common = ["--prefix", &prefix, "-c", s(&cfg)];
+    let mut rec = Watched::spawn(&[&["-v", "record", "-o", s(&out)][..], &common].concat());
+    let mut seg = Watched::spawn(&[&["-v", "node", "segnet"][..], &common].concat());
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    // The model is loaded and every subscriber exists once the stage says so.
+    seg.wait_line(&["stage segnet: subscribed to", "processing"]);
+    ok(&[&["replay", s(&log)][..], &common].concat());
+    let summary = seg.terminate();
+    rec.terminate();
+    assert!(summary.contains("stage segnet:"), "{summary}");
+
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let color: Vec<u64> = msgs.iter().filter(|m| m.topic == topics::COLOR).map(|m| m.log_time_ns).collect();
+    assert_eq!(color.len(), 11, "the recorder lost inputs");
+    let labels: Vec<_> = msgs.iter().filter(|m| m.topic == topics::LABELS).collect();
+    let d = final_stage_diagnostics(&out, "segnet");
+    let (processed, dropped) = (d["processed"].as_u64().unwrap(), d["dropped"].as_u64().unwrap());
+    eprintln!("segnet node: {processed} processed, {dropped} dropped, {} label images; {d}", labels.len());
+    assert_eq!(processed + dropped, 11, "every frame is processed or counted as dropped: {d}");
+    assert!(processed >= 1 && d["mean_latency_us"].as_f64().is_some(), "{d}");
+    assert_eq!(labels.len() as u64, processed, "one label image per processed frame: {d}");
+    for m in &labels {
+        let img: chiro_runtime::wire::ImageMsg = chiro_runtime::wire::decode(&m.data).unwrap();
+        assert_eq!((img.width, img.height, img.step, img.encoding.as_str()), (160, 120, 160, "mono8"));
+        assert!(color.contains(&m.log_time_ns), "a label image at {} ns, no frame there", m.log_time_ns);
+        assert!(img.data.iter().all(|&l| usize::from(l) < classes), "label out of range (classes {classes})");
+    }
+    assert_eq!(msgs.iter().filter(|m| m.topic == topics::LABEL_MAP).count(), 1);
+}

@@ -882,6 +882,8 @@ pub fn run_node(
     let mut next_diag: Option<u64> = None;
     let mut last_t = 0u64;
     stage.start()?;
+    // A line to wait on: from here the stage receives what is published.
+    tracing::info!("stage {}: subscribed to {} service(s), processing", stage.name(), subs.len());
     let mut out = Vec::new();
     let mut publish =
         |out: &mut Vec<crate::pipeline::Envelope>, st: &mut crate::pipeline::StageStats| -> Result<(), IpcError> {
