@@ -14,6 +14,12 @@ use chiro_runtime::wire::{Header, PoseStampedMsg, Quaternion, Vector3};
 
 const CHUNK_BYTES: u64 = 4096;
 
+/// How long a test waits for one event (a line on a child's stderr, a process's exit, a file
+/// size): generous, because under a load of 14 on two cores a debug `chiro` has taken more
+/// than a minute to start and set up its services, but bounded, so a hang fails the test with
+/// what was seen instead of blocking the suite.
+const EVENT_TIMEOUT: Duration = Duration::from_secs(240);
+
 fn chiro() -> Command {
     Command::new(env!("CARGO_BIN_EXE_chiro"))
 }
@@ -45,7 +51,7 @@ fn wait_for_bytes(path: &Path, bytes: u64, child: &mut Child) {
             "the process ended before writing {bytes} B to {}",
             path.display()
         );
-        assert!(t0.elapsed() < Duration::from_secs(60), "{} did not reach {bytes} B", path.display());
+        assert!(t0.elapsed() < EVENT_TIMEOUT, "{} did not reach {bytes} B", path.display());
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -180,7 +186,7 @@ fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
         if let Some(st) = child.try_wait().unwrap() {
             return st;
         }
-        assert!(t0.elapsed() < Duration::from_secs(30), "no exit 30 s after SIGTERM");
+        assert!(t0.elapsed() < EVENT_TIMEOUT, "no exit {EVENT_TIMEOUT:?} after SIGTERM");
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -299,26 +305,47 @@ impl Watched {
         Watched { child, lines, seen: Vec::new() }
     }
 
-    /// Waits (at most 60 s) for a stderr line with every one of `words`; returns it.
+    /// Waits (at most [`EVENT_TIMEOUT`]) for a stderr line with every one of `words`; returns
+    /// it. Fails early, with what was seen, if the child exits without writing it.
     fn wait_line(&mut self, words: &[&str]) -> String {
         let t0 = Instant::now();
         loop {
             if let Some(l) = self.seen.iter().find(|l| words.iter().all(|w| l.contains(w))) {
                 return l.clone();
             }
-            let left = Duration::from_secs(60).checked_sub(t0.elapsed());
+            let left = EVENT_TIMEOUT.checked_sub(t0.elapsed());
             match left.map(|d| self.lines.recv_timeout(d)) {
                 Some(Ok(l)) => self.seen.push(l),
-                _ => panic!("no stderr line with {words:?} in 60 s; seen:\n{}", self.seen.join("\n")),
+                Some(Err(std::sync::mpsc::RecvTimeoutError::Disconnected)) => panic!(
+                    "the child exited ({:?}) without a stderr line with {words:?}; seen:\n{}",
+                    self.child.try_wait(),
+                    self.seen.join("\n")
+                ),
+                _ => panic!("no stderr line with {words:?} in {EVENT_TIMEOUT:?}; seen:\n{}", self.seen.join("\n")),
             }
         }
+    }
+
+    /// Waits (at most [`EVENT_TIMEOUT`]) for the child to exit; its status and stdout.
+    fn finish(mut self) -> (std::process::ExitStatus, String) {
+        let st = wait_exit(&mut self.child);
+        let mut out = String::new();
+        if let Some(mut stdout) = self.child.stdout.take() {
+            std::io::Read::read_to_string(&mut stdout, &mut out).unwrap();
+        }
+        // The rest of stderr, for the failure message.
+        while let Ok(l) = self.lines.recv_timeout(Duration::from_secs(1)) {
+            self.seen.push(l);
+        }
+        (st, format!("{out}\n{}", self.seen.join("\n")))
     }
 }
 
 /// A stage process killed with -9 is reported by the recorder, which keeps running: a warning
 /// naming the stage, a `/chiro/diagnostics` message with the count and the count in its final
 /// summary; its stale resources are removed so the stage starts again and its poses reach
-/// the recording.
+/// the recording. Every step waits on an event (a log line, an exit), each bounded by
+/// [`EVENT_TIMEOUT`]; there are no fixed sleeps.
 #[test]
 fn a_killed_stage_process_is_reported_by_the_recorder() {
     let d = tmp();
@@ -329,22 +356,27 @@ fn a_killed_stage_process_is_reported_by_the_recorder() {
     rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
     let mut node = Watched::spawn(chiro().args(["-v", "node", "pose", "--prefix", &prefix]));
     node.wait_line(&["chiro-node-pose@", "dead node(s) cleaned"]);
-    node.child.kill().unwrap(); // SIGKILL
     let pid = node.child.id();
+    // The recorder has seen the first node running before it is killed.
+    rec.wait_line(&["stage pose", &format!("process {pid}"), "is running"]);
+    node.child.kill().unwrap(); // SIGKILL
     node.child.wait().unwrap();
     let warning = rec.wait_line(&["stage pose", "died"]);
     assert!(warning.contains(&format!("process {pid}")) && warning.contains("WARN"), "{warning}");
 
     let mut node = Watched::spawn(chiro().args(["-v", "node", "pose", "--prefix", &prefix]));
     node.wait_line(&["chiro-node-pose@", "dead node(s) cleaned"]);
-    let replay = chiro().args(["replay", "--prefix", &prefix]).arg(&input).output().unwrap();
-    assert!(replay.status.success(), "{}", String::from_utf8_lossy(&replay.stderr));
+    let restarted = node.child.id();
+    rec.wait_line(&["stage pose", &format!("process {restarted}"), "is running"]);
+    let replay = Watched::spawn(chiro().args(["replay", "--prefix", &prefix]).arg(&input));
+    let (st, text) = replay.finish();
+    assert!(st.success(), "replay: {text}");
     sigterm(&node.child);
-    assert!(wait_exit(&mut node.child).success(), "the restarted node did not end cleanly");
+    let (st, text) = node.finish();
+    assert!(st.success(), "the restarted node did not end cleanly: {text}");
     sigterm(&rec.child);
-    assert!(wait_exit(&mut rec.child).success());
-    let mut summary = String::new();
-    std::io::Read::read_to_string(&mut rec.child.stdout.take().unwrap(), &mut summary).unwrap();
+    let (st, summary) = rec.finish();
+    assert!(st.success(), "{summary}");
     assert!(summary.contains("dead stage processes: 1 (pose)"), "{summary}");
 
     let msgs = chiro_runtime::log::read_messages(&out).unwrap();
