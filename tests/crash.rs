@@ -453,3 +453,53 @@ fn a_killed_tsdf_process_restarts_and_its_mesh_continues() {
     let started = events.iter().filter(|v| v["event"] == "stage_started").count();
     assert_eq!((died, started), (1, 2), "{events:?}");
 }
+
+/// `chiro node pose --restart` supervises the stage: its process killed with -9 is reported by
+/// the recorder (which keeps running) and started again by the supervisor alone, without
+/// touching the recorder; the restarted process's poses reach the recording; SIGTERM to the
+/// supervisor ends the stage cleanly and then the supervisor. Waits on events only.
+#[test]
+fn a_supervised_stage_process_is_restarted_automatically() {
+    let d = tmp();
+    let (input, out) = (d.path().join("in.mcap"), d.path().join("rec.mcap"));
+    pose_log(&input, 100); // 1 s in real time
+    let prefix = format!("chiro-supervised-{}", std::process::id());
+    let mut rec = Watched::spawn(chiro().args(["-v", "record", "--prefix", &prefix, "-o"]).arg(&out));
+    rec.wait_line(&["chiro-record@", "dead node(s) cleaned"]);
+    let mut sup = Watched::spawn(chiro().args(["-v", "node", "pose", "--restart", "--prefix", &prefix]));
+    let pid_in = |line: &str| -> u32 {
+        line.split("as process ").nth(1).unwrap().split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let first = pid_in(&sup.wait_line(&["supervisor: stage pose started as process", "0 restart(s)"]));
+    rec.wait_line(&["stage pose", &format!("process {first}"), "is running"]);
+    let st = Command::new("kill").args(["-KILL", &first.to_string()]).status().unwrap();
+    assert!(st.success());
+    rec.wait_line(&["stage pose", "died", &format!("process {first}")]);
+    sup.wait_line(&["supervisor: stage pose", &format!("process {first}"), "died", "restarting"]);
+    let second = pid_in(&sup.wait_line(&["supervisor: stage pose started as process", "1 restart(s)"]));
+    assert_ne!(first, second);
+    rec.wait_line(&["stage pose", &format!("process {second}"), "is running"]);
+    sup.wait_line(&["stage pose: subscribed to", "processing"]);
+    let replay = Watched::spawn(chiro().args(["replay", "--prefix", &prefix]).arg(&input));
+    let (st, text) = replay.finish();
+    assert!(st.success(), "replay: {text}");
+    sigterm(&sup.child);
+    let (st, text) = sup.finish();
+    assert!(st.success(), "the supervisor did not end cleanly: {text}");
+    assert!(text.contains(&format!("stage pose (process {second}) ended")), "{text}");
+    sigterm(&rec.child);
+    let (st, summary) = rec.finish();
+    assert!(st.success(), "{summary}");
+    assert!(summary.contains("dead stage processes: 1 (pose)"), "{summary}");
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let died: Vec<serde_json::Value> = msgs
+        .iter()
+        .filter(|m| m.topic == topics::DIAGNOSTICS)
+        .filter_map(|m| serde_json::from_slice(&m.data).ok())
+        .filter(|v: &serde_json::Value| v["event"] == "stage_died")
+        .collect();
+    assert_eq!(died.len(), 1, "{died:?}");
+    assert_eq!((died[0]["stage"].as_str(), died[0]["pid"].as_u64()), (Some("pose"), Some(u64::from(first))));
+    assert_eq!(msgs.iter().filter(|m| m.topic == topics::GROUND_TRUTH_POSE).count(), 100);
+    assert!(msgs.iter().any(|m| m.topic == topics::POSE), "no poses from the restarted process");
+}

@@ -39,11 +39,83 @@ pub struct NodeArgs {
     /// Service name prefix (run several pipelines side by side).
     #[arg(long, default_value = "chiro")]
     pub prefix: String,
+    /// Supervise the stage: run it as a child process and start it again, without touching the
+    /// other stages, when it dies (killed, crashed, or ended with an error), at most
+    /// `--max-restarts` times. Before each restart it waits (at most 2 s) until the recorder has
+    /// reported the death. Ctrl-C / SIGTERM end the child cleanly, then the supervisor.
+    #[arg(long)]
+    pub restart: bool,
+    /// With `--restart`: how many times the stage is started again.
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub max_restarts: u32,
+}
+
+/// How long the supervisor waits for the recorder to report a dead stage before restarting it.
+const REPORT_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// `--restart`: the stage as a child process (the same command line without `--restart`),
+/// started again when it dies.
+fn supervise(args: &NodeArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::time::{Duration, Instant};
+    let exe = std::env::current_exe().context("the chiro executable")?;
+    let child_args: Vec<std::ffi::OsString> = std::env::args_os().skip(1).filter(|a| a != "--restart").collect();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let _signals = chiro_runtime::ipc::stop_on_termination(stop.clone()).map_err(|e| anyhow::anyhow!(e))?;
+    let stage = format!("{:?}", args.stage).to_lowercase();
+    let mut restarts = 0;
+    loop {
+        let mut child = std::process::Command::new(&exe)
+            .args(&child_args)
+            .spawn()
+            .with_context(|| format!("starting stage {stage}: {}", exe.display()))?;
+        let pid = child.id();
+        tracing::info!("supervisor: stage {stage} started as process {pid} ({restarts} restart(s) so far)");
+        let status = loop {
+            if let Some(st) = child.try_wait().context("waiting for the stage process")? {
+                break st;
+            }
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                // Forward the termination; the stage finishes its outputs and exits.
+                let _ = std::process::Command::new("kill").args(["-TERM", &pid.to_string()]).status();
+                let st = child.wait().context("waiting for the stage process")?;
+                tracing::info!("supervisor: stage {stage} (process {pid}) ended ({st}) on termination");
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        if status.success() {
+            tracing::info!("supervisor: stage {stage} (process {pid}) ended normally");
+            return Ok(());
+        }
+        if restarts >= args.max_restarts {
+            anyhow::bail!("stage {stage} (process {pid}) died ({status}) after {restarts} restart(s): giving up");
+        }
+        restarts += 1;
+        tracing::warn!(
+            "supervisor: stage {stage} (process {pid}) died ({status}); restarting it (restart {restarts} of at most {})",
+            args.max_restarts
+        );
+        // Let the recorder find and report the dead node first (it checks every 100 ms).
+        let t0 = Instant::now();
+        while t0.elapsed() < REPORT_WAIT
+            && chiro_runtime::ipc::dead_node_pids(&args.prefix).contains(&i64::from(pid))
+            && !stop.load(std::sync::atomic::Ordering::Relaxed)
+        {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            return Ok(());
+        }
+    }
 }
 
 pub fn run(args: NodeArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use chiro_runtime::stages::StageName;
+    if args.restart {
+        return supervise(&args);
+    }
     let cfg = match &args.config {
         Some(path) => chiro_runtime::config::Config::load(path)?,
         None => chiro_runtime::config::Config::default(),

@@ -809,6 +809,29 @@ pub fn record(
     Ok(report)
 }
 
+/// The process ids of the nodes of the pipeline `prefix` (node names `ROLE@PREFIX`) that died
+/// and whose stale resources nobody has removed yet (the recorder removes them within
+/// [`DEAD_NODE_CHECK_PERIOD`], reporting each). Removes nothing. A supervisor that restarts a
+/// dead stage waits for its pid to leave this list, so that the recorder sees the death before
+/// the new process (which cleans dead nodes of its pipeline when it starts) could hide it.
+pub fn dead_node_pids(prefix: &str) -> Vec<i64> {
+    use iceoryx2::node::NodeView;
+    let mut pids = Vec::new();
+    let listed = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state
+            && let Some(details) = view.details().clone()
+            && scope_of(details.name().as_str()) == prefix
+        {
+            pids.push(i64::from(details.process_id().value()));
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::debug!("iceoryx2 node list: {e:?}");
+    }
+    pids
+}
+
 /// Sets `stop` once Ctrl-C or SIGTERM arrives, from a thread that waits on an iceoryx2 node
 /// (whose signal handler catches both): how `chiro run` finishes its output log on a signal.
 /// Dropping the returned guard ends the thread and closes its node (so a finished run leaves

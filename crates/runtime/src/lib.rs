@@ -52,16 +52,18 @@
 //!   same iceoryx2 services ([`ipc::run_node`], channels [`ipc::service_topics`]); each node
 //!   publishes its own diagnostics (latency, drops from sequence gaps, the stage's counters)
 //!   and the recorder writes `stage_started` / `stage_died` events, so a stage killed mid-run is
-//!   reported and started again without the others.
+//!   reported and started again without the others: by hand, or automatically by `chiro node
+//!   <stage> --restart` (a supervisor that waits for the recorder to report the death,
+//!   [`ipc::dead_node_pids`], and starts the stage again, at most `--max-restarts` times).
 //! - The TSDF stage's integrator is chiro-tsdf's projective one by default (`[tsdf] integrator
 //!   = "merged"` for the paper's); `[tsdf] max_blocks` / `keep_radius_m` bound the map, the
 //!   dropped blocks counted in the stage's diagnostics. The scene graph also goes out as
 //!   deltas (`/chiro/hsg/delta`, [`tsdf_stage::HsgDelta`]).
 //!
 //! Not built yet: visual factors in the estimator stage in GNSS/IMU mode (it subscribes to the
-//! images but ignores them); automatic restart of a dead stage process (it is reported, and
-//! restarted by hand with `chiro node`); the HSG process keeps its own map (chiro-tsdf has no
-//! way to ship its volume between processes).
+//! images but ignores them); restart of a dead stage thread inside `chiro run` (one process:
+//! a stage that must be restartable runs as `chiro node <stage> --restart`); the HSG process
+//! keeps its own map (chiro-tsdf has no way to ship its volume between processes).
 //!
 //! ```
 //! use chiro_runtime::config::Config;
