@@ -17,7 +17,8 @@
 //! stage is built once and reused (it keeps no state between frames), the others fresh per
 //! pass (the TSDF map and the scene graph start empty, as in a run).
 //!
-//! `cargo bench --bench pipeline -- --warm-up-time 1 --measurement-time 3` (under 2 minutes).
+//! `cargo bench --bench pipeline -- --warm-up-time 1 --measurement-time 3 --noplot` (85 s at a
+//! load of 7 on the 2-core dev VM, build excluded; criterion's plots add about a minute).
 
 #![allow(clippy::expect_used)] // a bench that cannot set up has nothing to measure
 
