@@ -59,6 +59,10 @@ pub struct DemoArgs {
     /// Simulator seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Fly the same path K times faster: the simulator's speed, heading-rate and (K²)
+    /// acceleration limits scaled, so the trajectory is the default one in K times less time.
+    #[arg(long = "flight-speedup", default_value_t = 1.0, value_name = "K")]
+    pub flight_speedup: f64,
     /// The BatNet ONNX model that labels the frames (its label map `MODEL.labels.json` beside it
     /// must be the simulator's). A relative path is tried from the current directory, then from
     /// the chiro source tree. Needs ONNX Runtime (`ORT_DYLIB_PATH` or the project `.venv/`,
@@ -409,6 +413,21 @@ fn driver_config(spp: &SppConfig, origin: chiro_types::geo::Geodetic) -> chiro_e
     }
 }
 
+/// The simulator's flight limits for a flight `k` times faster along the same path (speed and
+/// heading rate times `k`, acceleration times `k²`: every knot interval divided by `k`).
+fn flight_limits(k: f64) -> anyhow::Result<chiro_sim::FlightLimits> {
+    if !(k.is_finite() && k > 0.0) {
+        bail!("--flight-speedup must be a finite number > 0, is {k}");
+    }
+    let d = chiro_sim::FlightLimits::default();
+    Ok(chiro_sim::FlightLimits {
+        max_speed_mps: d.max_speed_mps * k,
+        max_accel_mps2: d.max_accel_mps2 * k * k,
+        max_yaw_rate_rad_s: d.max_yaw_rate_rad_s * k,
+        ..d
+    })
+}
+
 /// `model` as given when it exists, else relative to the chiro source tree (the default
 /// `models/...` from any directory).
 fn resolve_model(model: &Path) -> PathBuf {
@@ -435,6 +454,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         duration_s: args.duration_s,
         width,
         height,
+        flight: flight_limits(args.flight_speedup)?,
         ..SimConfig::default()
     };
     let sim = Simulation::new(config).context("setting up the simulation")?;
@@ -1411,4 +1431,23 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     );
     println!("  {:<40} report", report_path.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::flight_limits;
+
+    #[test]
+    fn flight_speedup_scales_the_limits_and_refuses_nonsense() {
+        let d = chiro_sim::FlightLimits::default();
+        assert_eq!(flight_limits(1.0).unwrap(), d, "K = 1 is the simulator's own flight");
+        let f = flight_limits(2.0).unwrap();
+        assert_eq!(
+            (f.max_speed_mps, f.max_accel_mps2, f.max_yaw_rate_rad_s, f.spacing_m),
+            (2.0 * d.max_speed_mps, 4.0 * d.max_accel_mps2, 2.0 * d.max_yaw_rate_rad_s, d.spacing_m)
+        );
+        for k in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(flight_limits(k).unwrap_err().to_string().contains("--flight-speedup"), "{k}");
+        }
+    }
 }
