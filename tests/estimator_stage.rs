@@ -267,15 +267,110 @@ fn bad_input_is_skipped_counted_and_degrades() {
     assert!(statuses(&out).iter().all(|v| v["status"] == "initializing"));
 }
 
+/// `truth ≈ R·est + t` (Umeyama, no scale) over matched pairs; the RMS of the residuals.
+fn ate_se3_m(est: &[[f64; 8]], truth: &BTreeMap<i64, [f64; 3]>) -> (f64, usize) {
+    use nalgebra::{Matrix3, Vector3};
+    let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = est
+        .iter()
+        .filter_map(|r| {
+            let t = (r[0] * 1e9).round() as i64;
+            let (_, p) = truth.range(t - 1_000_000..=t + 1_000_000).next()?;
+            Some((Vector3::new(r[1], r[2], r[3]), Vector3::new(p[0], p[1], p[2])))
+        })
+        .collect();
+    let n = pairs.len() as f64;
+    let me = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
+    let mt = pairs.iter().map(|p| p.1).sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (e, g) in &pairs {
+        h += (g - mt) * (e - me).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let d = (u * vt).determinant().signum();
+    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
+    let t = mt - r * me;
+    let sum: f64 = pairs.iter().map(|(e, g)| (r * e + t - g).norm_squared()).sum();
+    ((sum / n.max(1.0)).sqrt(), pairs.len())
+}
+
+/// `mode = "vio"` (configs/vio.toml) through `chiro run` on a simulated indoor flight with
+/// rendered images: camera + IMU, no GNSS; ATE after SE(3) alignment against the sim's truth.
+#[test]
+fn vio_through_chiro_run_on_a_rendered_sim_flight() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("sim.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "320x240", "-o", s(&log)]);
+    let out = tmp.path().join("out.mcap");
+    // configs/vio.toml, with a coarse TSDF map (the TSDF stage runs too; at 5 cm it takes
+    // most of the run's time in a debug build).
+    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
+    let cfg = tmp.path().join("vio.toml");
+    std::fs::write(&cfg, format!("{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n"))
+        .unwrap();
+    let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    assert!(text.contains("stage estimator"), "{text}");
+    let tum = tmp.path().join("est.tum");
+    ok(&["export", "trajectory", s(&out), "--format", "tum", "-o", s(&tum)]);
+    let est = read_tum(&tum);
+    let truth = truth(&log);
+    let (ate, matched) = ate_se3_m(&est, &truth);
+    let st = statuses(&out);
+    let last = st.last().unwrap();
+    eprintln!(
+        "vio via chiro run: {} estimates, {matched} matched, ATE (SE(3) aligned) {ate:.3} m; last status {last}",
+        est.len()
+    );
+    assert!(st.iter().all(|v| v["mode"] == "vio"), "{st:?}");
+    assert!(st.iter().any(|v| v["status"] == "ok"), "{st:?}");
+    // Keyframes 0.3 s apart after an initialization of 8 keyframes (2.4 s), which starts late:
+    // the first seconds of the flight (take-off) give the front end few features with depth.
+    assert!(matched >= 20, "only {matched} of {} estimates matched the truth", est.len());
+    assert!(ate < 0.3, "ATE {ate:.3} m over {matched} estimates");
+    // The estimates are on the frames' stamps: each matches a truth sample within 1 ms.
+    assert_eq!(matched, est.len());
+    let evo = repo().join(".venv/bin/evo_ape");
+    if evo.is_file() {
+        let truth_tum = tmp.path().join("truth.tum");
+        let rows: String = truth
+            .iter()
+            .map(|(t, p)| format!("{:.9} {} {} {} 0 0 0 1\n", *t as f64 * 1e-9, p[0], p[1], p[2]))
+            .collect();
+        std::fs::write(&truth_tum, rows).unwrap();
+        let out =
+            Command::new(&evo).args(["tum", s(&truth_tum), s(&tum), "--t_max_diff", "0.002", "-a"]).output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        if text.contains("Degenerate covariance rank") {
+            // evo's Umeyama refuses a nearly straight stretch (rank of the position covariance
+            // below 2); ours (SVD with the reflection guard) does not need the rank.
+            eprintln!("evo_ape -a refused the stretch as degenerate (nearly straight); no oracle figure");
+            return;
+        }
+        assert!(out.status.success(), "evo_ape failed: {text}{}", String::from_utf8_lossy(&out.stderr));
+        let rmse: f64 = text
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("rmse").map(|v| v.trim().parse().unwrap()))
+            .expect("evo_ape prints rmse");
+        eprintln!("evo_ape -a rmse {rmse:.4} m (ours {ate:.4} m)");
+        assert!((rmse - ate).abs() < 0.01 * ate.max(0.1), "evo_ape {rmse} vs ours {ate}");
+    } else {
+        eprintln!("skipping the evo_ape oracle: {} not installed (pip install evo)", evo.display());
+    }
+}
+
 #[test]
 fn config_is_printed_and_validated() {
     let text = ok(&["run", "--print-config"]);
     assert!(text.contains("[estimator]") && text.contains("window_keyframes") && text.contains("origin_llh"), "{text}");
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("c.toml");
+    // `vio` is accepted (it was reserved before the stage ran it); a bad value is refused.
     std::fs::write(&cfg, "[estimator]\nmode = \"vio\"\n").unwrap();
     let (success, text) = chiro_env(&["run", "--print-config", "-c", s(&cfg)], &[]);
-    assert!(!success && text.contains("reserved"), "{text}");
+    assert!(success && text.contains("mode = \"vio\""), "{text}");
+    std::fs::write(&cfg, "[estimator]\nwindow_keyframes = 1\nmode = \"vio\"\n").unwrap();
+    let (success, text) = chiro_env(&["run", "--print-config", "-c", s(&cfg)], &[]);
+    assert!(!success && text.contains("window_keyframes"), "{text}");
     std::fs::write(&cfg, "[estimator]\nwindow_size = 3\n").unwrap();
     let (success, text) = chiro_env(&["run", "--print-config", "-c", s(&cfg)], &[]);
     assert!(!success && text.contains("window_size"), "{text}");

@@ -8,8 +8,11 @@
 //! depth and camera info are used in mode `rgbd-odometry` ([`chiro_estimator::rgbd`]: the visual
 //! front end and the window's visual factors with depth, camera only): each colour frame is paired
 //! with the depth image of the same stamp (a colour frame whose depth never comes is processed
-//! without depth, counted in [`Skips::depth_missing`]), and every frame gets a pose. In the other
-//! modes they are counted only.
+//! without depth, counted in [`Skips::depth_missing`]), and every frame gets a pose. In mode
+//! `vio` ([`chiro_estimator::vio`], camera + IMU, no GNSS) the same colour/depth pairs go through
+//! the front end into the visual–inertial window with the IMU; the IMU is taken on the image
+//! stamp scale (the messages' header stamps, not GPS time), one estimate per keyframe, the world
+//! frame gravity-aligned at the first keyframe. In the other modes they are counted only.
 //!
 //! Outputs, only once the window is initialized (before that, [`STATUS`] alone):
 //! - [`topics::POSE`] `geometry_msgs/PoseStamped` `world_from_body` in the world ENU frame
@@ -33,6 +36,7 @@ use chiro_estimator::driver::{Driver, DriverConfig, DriverMode, Estimate, Status
 use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, ubx};
 use chiro_estimator::preintegration::ImuNoise;
 use chiro_estimator::rgbd::{RgbdConfig, RgbdEstimate, RgbdOdometry};
+use chiro_estimator::vio::{Vio, VioConfig};
 use chiro_estimator::vision::DepthInput;
 use chiro_estimator::window::WindowConfig;
 use chiro_estimator::window::gnss_input::GnssInputConfig;
@@ -77,7 +81,8 @@ pub enum EstimatorMode {
     /// RGB-D odometry: camera only (colour + depth + camera info), no IMU, no GNSS; the world
     /// frame is the first camera frame and the body is the camera.
     RgbdOdometry,
-    /// Reserved: visual-inertial (the visual front end, not built yet).
+    /// Visual–inertial odometry: camera (colour + depth + camera info) and IMU, no GNSS; the
+    /// world frame is gravity-aligned with the first keyframe's yaw and position.
     Vio,
 }
 
@@ -87,7 +92,7 @@ pub enum EstimatorMode {
 pub struct EstimatorStageConfig {
     /// Run the stage (default false; with it, `/chiro/pose` and `/tf` are the estimator's).
     pub enabled: bool,
-    /// `auto` (default), `gnss-imu`, `imu`, `off`, `rgbd-odometry`; `vio` is reserved.
+    /// `auto` (default), `gnss-imu`, `imu`, `off`, `rgbd-odometry`, `vio`.
     pub mode: EstimatorMode,
     /// Keyframes in the sliding window before the oldest is marginalized (10).
     pub window_keyframes: usize,
@@ -180,12 +185,6 @@ impl EstimatorStageConfig {
 
     /// Range checks; errors name the field.
     pub fn validate(&self) -> Result<(), String> {
-        if self.mode == EstimatorMode::Vio {
-            return Err(
-                "estimator.mode \"vio\" is reserved (visual-inertial is not built yet; use auto, gnss-imu, imu, off or rgbd-odometry)"
-                    .into(),
-            );
-        }
         let positive = [
             ("accel_noise_density", self.accel_noise_density),
             ("gyro_noise_density", self.gyro_noise_density),
@@ -342,6 +341,10 @@ pub struct EstimatorStage {
     rgbd_status: Option<Option<String>>,
     /// `rgbd-odometry`: the latest estimate's stamp.
     rgbd_last_stamp: Option<Stamp>,
+    /// `vio`: the driver runs the VIO (built when the camera info came).
+    vio_ready: bool,
+    /// `vio`: the header of the frame last given to the VIO (its keyframe estimate's stamp).
+    frame_header: Option<Header>,
 }
 
 impl std::fmt::Debug for EstimatorStage {
@@ -450,6 +453,8 @@ impl EstimatorStage {
             pending_color: None,
             rgbd_status: None,
             rgbd_last_stamp: None,
+            vio_ready: false,
+            frame_header: None,
         })
     }
 
@@ -476,6 +481,7 @@ impl EstimatorStage {
             (EstimatorMode::GnssImu, _) => "gnss-imu",
             (EstimatorMode::Imu, _) => "imu",
             (EstimatorMode::RgbdOdometry, _) => "rgbd-odometry",
+            (EstimatorMode::Vio, _) => "vio",
             _ => "off",
         }
     }
@@ -488,6 +494,8 @@ impl EstimatorStage {
                 Some(None) => Status::Ok,
                 Some(Some(r)) => Status::Degraded(r.clone()),
             }
+        } else if self.cfg.mode == EstimatorMode::Vio && !self.vio_ready {
+            Status::Initializing("waiting for camera info".into())
         } else {
             self.driver.status().clone()
         };
@@ -525,7 +533,11 @@ impl EstimatorStage {
 
     fn publish(&mut self, e: Estimate, log_time_ns: u64, out: &mut Vec<Envelope>) {
         self.estimates += 1;
-        let header = gps_header(e.time_s, "world");
+        // VIO runs on the image stamps: its keyframe is the frame just given to it.
+        let header = match (&self.frame_header, self.cfg.mode) {
+            (Some(h), EstimatorMode::Vio) => Header { frame_id: "world".into(), ..h.clone() },
+            _ => gps_header(e.time_s, "world"),
+        };
         if !self.origin_sent
             && let Some(world) = self.driver.world()
         {
@@ -552,6 +564,15 @@ impl EstimatorStage {
             rotation: pose.orientation,
         };
         out.push(Envelope::ros(topics::TF, log_time_ns, &TfMessage { transforms: vec![tf] }));
+        if self.cfg.mode == EstimatorMode::Vio {
+            let c = Isometry3::from_parts(Translation3::from(e.position_m), e.orientation) * self.body_from_camera;
+            let msg = PoseStampedMsg {
+                header: header.clone(),
+                position: v3(&c.translation.vector),
+                orientation: quat(&c.rotation),
+            };
+            out.push(Envelope::ros(CAMERA_POSE, log_time_ns, &msg));
+        }
         let st = self.current_status();
         let flat = |m: &Option<nalgebra::Matrix3<f64>>| m.map(|m| m.transpose().iter().copied().collect::<Vec<f64>>());
         let state = serde_json::json!({
@@ -602,11 +623,22 @@ impl EstimatorStage {
             Ok(m) => m,
             Err(e) => return self.skip("imu", e.to_string()),
         };
+        let a = Vector3::new(msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z);
+        let g = Vector3::new(msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z);
+        if self.cfg.mode == EstimatorMode::Vio {
+            // On the image stamp scale (the frames' header stamps), as the VIO pairs them.
+            if !self.vio_ready {
+                return self.maybe_status(input.log_time_ns, &msg.header, false, out);
+            }
+            let t = header_stamp(&msg.header).as_secs_f64();
+            if let Err(e) = self.driver.push_imu(t, a, g) {
+                self.skip("imu", e.to_string());
+            }
+            return self.maybe_status(input.log_time_ns, &msg.header, false, out);
+        }
         let Some(t) = to_gps_s(header_stamp(&msg.header)) else {
             return self.skip("imu", "stamp before the GPS epoch".into());
         };
-        let a = Vector3::new(msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z);
-        let g = Vector3::new(msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z);
         let first = *self.first_imu_s.get_or_insert(t);
         if self.cfg.mode == EstimatorMode::Auto
             && !self.gnss_seen
@@ -711,6 +743,34 @@ impl EstimatorStage {
 impl EstimatorStage {
     fn on_rgbd_input(&mut self, input: &Envelope, out: &mut Vec<Envelope>) {
         match &*input.topic {
+            t if t == topics::COLOR_INFO && self.cfg.mode == EstimatorMode::Vio => {
+                if self.vio_ready {
+                    return;
+                }
+                let made = wire::decode::<wire::CameraInfoMsg>(&input.data)
+                    .map_err(|e| e.to_string())
+                    .and_then(|i| {
+                        PinholeCamera::from_ros(i.width, i.height, &i.k, &i.distortion_model, &i.d)
+                            .map_err(|e| e.to_string())
+                    })
+                    .and_then(|cam| {
+                        let dc = self.cfg.driver_config(DriverMode::Vio)?;
+                        let cfg = VioConfig {
+                            window: WindowConfig { relative_tolerance: 1e-9, ..dc.window },
+                            body_from_camera: self.body_from_camera,
+                            ..VioConfig::default()
+                        };
+                        let vio = Vio::with_camera(cfg, cam)?;
+                        Driver::with_vio(dc, vio)
+                    });
+                match made {
+                    Ok(d) => {
+                        self.driver = d;
+                        self.vio_ready = true;
+                    }
+                    Err(e) => self.skip("camera", format!("camera_info: {e}")),
+                }
+            }
             t if t == topics::COLOR_INFO => {
                 if self.rgbd.is_some() {
                     return;
@@ -801,6 +861,22 @@ impl EstimatorStage {
             },
             None => None,
         };
+        if self.cfg.mode == EstimatorMode::Vio {
+            if !self.vio_ready {
+                self.skip("camera", "a colour frame before the camera info".into());
+                return self.maybe_status(log_time_ns, &header, false, out);
+            }
+            self.frame_header = Some(header.clone());
+            match self.driver.push_frame(header_stamp(&header), &view, dview.map(DepthInput::Mm)) {
+                Ok(Some(e)) => self.publish(e, log_time_ns, out),
+                Ok(None) => self.maybe_status(log_time_ns, &header, false, out),
+                Err(e) => {
+                    self.skip("camera", e.to_string());
+                    self.maybe_status(log_time_ns, &header, false, out);
+                }
+            }
+            return;
+        }
         let Some(odo) = self.rgbd.as_mut() else {
             self.skip("camera", "a colour frame before the camera info".into());
             return self.maybe_status(log_time_ns, &header, false, out);
@@ -899,6 +975,12 @@ impl Stage for EstimatorStage {
             self.on_rgbd_input(input, out);
             return Ok(());
         }
+        if self.cfg.mode == EstimatorMode::Vio
+            && [topics::COLOR, topics::COLOR_INFO, topics::DEPTH].contains(&&*input.topic)
+        {
+            self.on_rgbd_input(input, out);
+            return Ok(());
+        }
         match &*input.topic {
             t if t == topics::IMU => self.on_imu(input, out),
             GNSS_RAW => match wire::decode::<GnssEpochMsg>(&input.data) {
@@ -967,8 +1049,13 @@ impl Stage for EstimatorStage {
             self.maybe_status(self.last_log_time_ns, &header, true, out);
             return Ok(());
         }
-        let header =
-            self.latest.as_ref().map_or_else(|| Header::new(Stamp::ZERO, "world"), |e| gps_header(e.time_s, "world"));
+        let header = match (self.cfg.mode, &self.frame_header) {
+            (EstimatorMode::Vio, Some(h)) => Header { frame_id: "world".into(), ..h.clone() },
+            _ => self
+                .latest
+                .as_ref()
+                .map_or_else(|| Header::new(Stamp::ZERO, "world"), |e| gps_header(e.time_s, "world")),
+        };
         self.maybe_status(self.last_log_time_ns, &header, true, out);
         Ok(())
     }
@@ -982,8 +1069,7 @@ mod tests {
     fn config_defaults_validate_and_errors_name_the_field() {
         assert!(EstimatorStageConfig::default().validate().is_ok());
         assert!(EstimatorStageConfig { mode: EstimatorMode::RgbdOdometry, ..Default::default() }.validate().is_ok());
-        let e = EstimatorStageConfig { mode: EstimatorMode::Vio, ..Default::default() }.validate().unwrap_err();
-        assert!(e.contains("reserved"), "{e}");
+        EstimatorStageConfig { mode: EstimatorMode::Vio, ..Default::default() }.validate().unwrap();
         let e = EstimatorStageConfig { pseudorange_sigma_m: -1.0, ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.pseudorange_sigma_m"), "{e}");
         let e = EstimatorStageConfig { origin_llh: vec![1.0], ..Default::default() }.validate().unwrap_err();
