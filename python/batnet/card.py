@@ -100,6 +100,9 @@ def main(argv=None) -> None:
             "pretraining." if tiny else
             "Issue 6 asks for the full BatNet trained as far as time and hardware allow. The paper reports\n"
             "80.2 % on CamVid test with its own training at 960×720 (train+val, GPU; BatNet-tiny 77.9 %).")
+    holds = ("val mIoU holds" if "ci_val_images" not in ref else
+             f"the mIoU of the first {ref['ci_val_images']} val images holds "
+             f"({100 * ref['ci_val_miou_onnx']:.2f} %; all of val is too slow for CI)")
     text = f"""# {stem}
 
 {title} (paper "Perceiving like a Bat", section 4, Table 1) trained from scratch on
@@ -113,7 +116,7 @@ CamVid. {args.status}
 | data | `../shared/data/camvid` train (367 images, 480×360 as shipped there) for training, val (101) for the figures below; the paper's test split is not available here |
 | recipe | AdamW lr {run_args.get('lr')} weight decay {run_args.get('weight_decay')}, poly power {run_args.get('poly_power')}, batch {run_args.get('batch')}, random scale {{0.5, 0.75, 1, 1.25, 1.5}} of 360×480, crop {run_args.get('crop')}, color jitter 0.4, horizontal flip; cross-entropy ignoring void (11) + 0.4 × auxiliary head |
 | weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule ({args.which_weights}) |
-| training so far | {last['epoch']} epochs, {last['train_seconds'] / 60:.0f} min of training wall time |
+| training so far | {last['epoch']} epoch{'' if last['epoch'] == 1 else 's'}, {last['train_seconds'] / 60:.0f} min of training wall time |
 | hardware | CPU only: {cpu_name()}, {hardware} |
 | val mIoU ({torch_how}, the shipped epoch) | {100 * torch_miou:.2f} % |
 | val mIoU (ONNX Runtime, this file) | {100 * ref['val_miou_onnx']:.2f} % |
@@ -129,7 +132,7 @@ Per-class IoU on CamVid val (ONNX Runtime, this file):
 
 Checks (`python/tests/test_shipped_models.py`, `crates/segnet/tests/segnet.rs`): ONNX Runtime
 and chiro-segnet match PyTorch (the file's weights) to 1e-4 in probability on a synthetic
-image and on val image `{next(k for k in ref['inputs'] if k != 'synthetic')}`; val mIoU holds.
+image and on val image `{next(k for k in ref['inputs'] if k != 'synthetic')}`; {holds}.
 
 {goal}
 {notes}
