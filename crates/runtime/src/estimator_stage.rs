@@ -1010,9 +1010,14 @@ impl Stage for EstimatorStage {
             }
             TF_STATIC => {
                 // body → camera (the first transform whose child is a camera frame).
-                if let Ok(m) = wire::decode::<TfMessage>(&input.data)
-                    && let Some(t) = m.transforms.iter().find(|t| t.child_frame_id.contains("camera"))
-                {
+                let m = match wire::decode::<TfMessage>(&input.data) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        self.skip("camera", format!("{TF_STATIC}: {e}"));
+                        return Ok(());
+                    }
+                };
+                if let Some(t) = m.transforms.iter().find(|t| t.child_frame_id.contains("camera")) {
                     let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
                         t.rotation.w,
                         t.rotation.x,
@@ -1020,7 +1025,18 @@ impl Stage for EstimatorStage {
                         t.rotation.z,
                     ));
                     let p = Vector3::new(t.translation.x, t.translation.y, t.translation.z);
-                    if p.iter().all(|v| v.is_finite()) && q.coords.iter().all(|v| v.is_finite()) {
+                    if !(p.iter().all(|v| v.is_finite()) && q.coords.iter().all(|v| v.is_finite())) {
+                        self.skip("camera", format!("{TF_STATIC}: non-finite body-to-camera transform"));
+                    } else if self.vio_ready && Isometry3::from_parts(Translation3::from(p), q) != self.body_from_camera
+                    {
+                        // The VIO was built with the extrinsics known at the camera info.
+                        self.skip(
+                            "camera",
+                            format!(
+                                "{TF_STATIC} arrived after the camera info: the VIO keeps its body-to-camera transform"
+                            ),
+                        );
+                    } else {
                         self.body_from_camera = Isometry3::from_parts(Translation3::from(p), q);
                     }
                 }
@@ -1075,6 +1091,23 @@ mod tests {
         let e = EstimatorStageConfig { origin_llh: vec![1.0], ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.origin_llh"), "{e}");
         assert!(EstimatorStageConfig { origin_llh: vec![35.0, 139.0, 40.0], ..Default::default() }.validate().is_ok());
+    }
+
+    #[test]
+    fn a_malformed_tf_static_is_a_counted_camera_skip_naming_the_topic() {
+        let mut stage = EstimatorStage::new(&EstimatorStageConfig::default()).unwrap();
+        let input = Envelope {
+            topic: TF_STATIC.into(),
+            message_encoding: "cdr".into(),
+            schema: None,
+            log_time_ns: 1,
+            data: vec![0xff_u8; 3].into(),
+        };
+        let mut out = Vec::new();
+        stage.process(&input, &mut out).unwrap();
+        assert_eq!(stage.skips().camera, 1);
+        assert!(stage.problem.as_deref().is_some_and(|p| p.contains(TF_STATIC)), "{:?}", stage.problem);
+        assert_eq!(stage.body_from_camera, Isometry3::identity());
     }
 
     #[test]
