@@ -55,6 +55,10 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", type=Path, default=None,
                     help="start from these weights (a checkpoint or a state dict), fresh optimizer")
+    ap.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                    help="also keep an exponential moving average of the weights (e.g. 0.995 per "
+                         "iteration, buffers included); each evaluation scores both and best.pt keeps "
+                         "whichever is better")
     ap.add_argument("--stop-after-min", type=float, default=None,
                     help="save and exit after this many minutes (resume later)")
     return ap.parse_args(argv)
@@ -87,6 +91,12 @@ def main(argv=None) -> None:
     cfg = make_config(args.model, args.ablation, num_classes=source.num_classes)
     model = BatNet(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    ema = None
+    if args.ema is not None:
+        if not 0.0 < args.ema < 1.0:
+            raise SystemExit(f"--ema {args.ema}: the decay must lie in (0, 1)")
+        ema = torch.optim.swa_utils.AveragedModel(
+            model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(args.ema), use_buffers=True)
 
     train = [load_pair(*p) for p in source.pairs("train")]
     val = [load_pair(*p) for p in source.pairs("val")]
@@ -105,6 +115,12 @@ def main(argv=None) -> None:
             log(f"schedule changed from {ck['total_iters']} to {total_iters} iterations")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
+        if ema is not None:
+            if "ema" in ck:
+                ema.load_state_dict(ck["ema"])
+            else:
+                ema = torch.optim.swa_utils.AveragedModel(
+                    model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(args.ema), use_buffers=True)
         state = ck["state"]
         rng = np.random.default_rng()
         rng.bit_generator.state = ck["rng"]
@@ -117,6 +133,9 @@ def main(argv=None) -> None:
             ck = torch.load(args.init, map_location=device, weights_only=False)
             weights = {k: v.float() if v.is_floating_point() else v for k, v in ck.get("model", ck).items()}
             model.load_state_dict(weights)
+            if ema is not None:
+                ema = torch.optim.swa_utils.AveragedModel(
+                    model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(args.ema), use_buffers=True)
             log(f"initialised from {args.init}")
 
     log(f"{args.model} ablation={args.ablation} params={count_parameters(model) / 1e6:.2f} M "
@@ -149,6 +168,8 @@ def main(argv=None) -> None:
             loss.backward()
             opt.step()
             losses.append(loss.item())
+            if ema is not None:
+                ema.update_parameters(model)
             state["iter"] += 1
         state["epoch"] += 1
         state["train_seconds"] += time.time() - t0
@@ -157,23 +178,28 @@ def main(argv=None) -> None:
         record = {"epoch": state["epoch"], "iter": state["iter"], "loss": float(np.mean(losses)),
                   "train_seconds": state["train_seconds"]}
         if state["epoch"] % args.eval_every == 0 or state["epoch"] == args.epochs:
-            cm = evaluate_torch(model, val, device, num_classes=source.num_classes, ignore_id=source.ignore_id)
-            miou = cm.miou()
-            record |= {"val_miou": miou, "val_iou": [float(v) for v in cm.iou()]}
-            msg += f" | val mIoU {100 * miou:.2f}"
-            if miou > state["best_miou"]:
-                state["best_miou"] = miou
-                save_atomic({"model": model.state_dict(), "config": asdict(cfg), "epoch": state["epoch"],
-                             "val_miou": miou, "train_seconds": state["train_seconds"]},
-                            args.run_dir / "best.pt")
-                msg += " (best)"
-            log(cm.report(source.names))
+            candidates = [("", model)] + ([("ema ", ema.module)] if ema is not None else [])
+            for tag, net in candidates:
+                cm = evaluate_torch(net, val, device, num_classes=source.num_classes, ignore_id=source.ignore_id)
+                miou = cm.miou()
+                key = "val_miou" if not tag else "ema_val_miou"
+                record |= {key: miou, key.replace("miou", "iou"): [float(v) for v in cm.iou()]}
+                msg += f" | {tag}val mIoU {100 * miou:.2f}"
+                if miou > state["best_miou"]:
+                    state["best_miou"] = miou
+                    save_atomic({"model": net.state_dict(), "config": asdict(cfg), "epoch": state["epoch"],
+                                 "val_miou": miou, "train_seconds": state["train_seconds"],
+                                 "ema": args.ema if tag else None},
+                                args.run_dir / "best.pt")
+                    msg += " (best)"
+                log(f"{tag}{cm.report(source.names)}")
         log(msg)
         with open(args.run_dir / "history.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "state": state,
                      "config": asdict(cfg), "total_iters": total_iters, "rng": rng.bit_generator.state,
-                     "torch_rng": torch.get_rng_state()}, last)
+                     "torch_rng": torch.get_rng_state()}
+                    | ({"ema": ema.state_dict()} if ema is not None else {}), last)
         if args.stop_after_min is not None and (time.time() - t_start) / 60 > args.stop_after_min:
             log(f"stopping after {args.stop_after_min} min as asked; rerun the command to resume")
             return
