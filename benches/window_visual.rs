@@ -7,7 +7,9 @@
 //! built once per solve, residual-only trial costs) with faer's sparse Cholesky or nalgebra's
 //! dense Cholesky on the reduced system, and, as the baseline, the previous implementation
 //! (`schur_complement: false`: full system, `HashMap` assembly, re-linearizing cost) on the
-//! same problem.
+//! same problem. Stopping rules: the defaults (`SolverConfig::default()`, Ceres-like) and, as
+//! their baseline, the previous tolerances (`SolverConfig::previous_rule`, with which LM ran all
+//! 30 iterations); the arm's iterations and final cost are printed first.
 // A bench is a test harness: a failed setup should stop it loudly.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
@@ -32,12 +34,29 @@ fn window_visual(c: &mut Criterion) {
         w.graph.num_factors(),
         report.dimension
     );
-    for (name, linear_solver, schur_complement) in [
-        ("schur_sparse_cholesky", LinearSolver::SparseCholesky, true),
-        ("schur_dense_cholesky", LinearSolver::DenseCholesky, true),
-        ("previous_full_sparse_cholesky", LinearSolver::SparseCholesky, false),
+    // The stopping rules: the defaults (Ceres-like relative cost decrease 1e-6 etc.) and, as the
+    // baseline, the previous tolerances (1e-9 relative: LM ran its 30 iterations).
+    let base = SolverConfig { max_iterations: 30, ..SolverConfig::default() };
+    for (name, cfg) in [("stopping_rules", base), ("previous_rule", base.previous_rule())] {
+        let mut w = window(&p, KEYFRAMES - 1, true);
+        let (pim, obs) = &p.frames[KEYFRAMES - 1];
+        let i = w.add_keyframe(t(KEYFRAMES - 1), pim.clone().expect("pim"), None).expect("keyframe");
+        w.add_features(i, obs).expect("features");
+        w.activate_pending_landmarks().expect("activate");
+        let r = window_solver::solve(&mut w.graph, &cfg).expect("solve");
+        eprintln!(
+            "new keyframe, {name}: {} iterations, cost {:.9} -> {:.9}",
+            r.iterations, r.initial_cost, r.final_cost
+        );
+    }
+    for (name, linear_solver, schur_complement, previous) in [
+        ("schur_sparse_cholesky", LinearSolver::SparseCholesky, true, false),
+        ("schur_sparse_cholesky_previous_rule", LinearSolver::SparseCholesky, true, true),
+        ("schur_dense_cholesky", LinearSolver::DenseCholesky, true, false),
+        ("previous_full_sparse_cholesky", LinearSolver::SparseCholesky, false, true),
     ] {
-        let config = SolverConfig { linear_solver, schur_complement, max_iterations: 30, ..SolverConfig::default() };
+        let config = SolverConfig { linear_solver, schur_complement, ..base };
+        let config = if previous { config.previous_rule() } else { config };
         let mut group = c.benchmark_group("window_visual_10kf");
         group.sample_size(10);
         // Steady state: keyframe 10 and its features join a window solved up to keyframe 9.

@@ -1,7 +1,8 @@
 //! The `window_visual` bench's steady-state arm (a new keyframe and its features join a
 //! 10-keyframe window solved up to the previous keyframe; Schur complement, sparse and dense
-//! Cholesky) timed in the solving thread's CPU time (`/proc/thread-self/schedstat`), so that a
-//! loaded machine still gives comparable figures. Same problem as `benches/window_visual.rs`
+//! Cholesky; sparse also with the previous stopping rule, the baseline) timed in the solving
+//! thread's CPU time (`/proc/thread-self/schedstat`), so that a loaded machine still gives
+//! comparable figures. Same problem as `benches/window_visual.rs`
 //! (`benches/common/window_visual_problem.rs`). On this VM schedstat advances in 4 ms scheduler
 //! ticks, so each figure is a multiple of 4 ms: compare medians over many repetitions.
 //!
@@ -19,9 +20,14 @@ use problem::{KEYFRAMES, problem, t, window};
 fn main() {
     let p = problem();
     let reps: usize = std::env::var("REPS").ok().and_then(|s| s.parse().ok()).unwrap_or(20);
-    for (name, linear_solver) in [("sparse", LinearSolver::SparseCholesky), ("dense", LinearSolver::DenseCholesky)] {
+    for (name, linear_solver, previous) in [
+        ("sparse", LinearSolver::SparseCholesky, false),
+        ("sparse, previous stopping rule", LinearSolver::SparseCholesky, true),
+        ("dense", LinearSolver::DenseCholesky, false),
+    ] {
         let config =
             SolverConfig { linear_solver, schur_complement: true, max_iterations: 30, ..SolverConfig::default() };
+        let config = if previous { config.previous_rule() } else { config };
         let mut times = Vec::new();
         let mut rep = None;
         for _ in 0..reps {

@@ -683,7 +683,7 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
             let factors: Vec<&dyn Factor> = graph.factors().map(|(_, f)| f).collect();
             assemble(graph, &factors, &st, &mut buf)?;
             stale = false;
-            if config.gradient_tolerance > 0.0 && buf.g.iter().all(|g| g.abs() <= config.gradient_tolerance) {
+            if config.gradient_converged(buf.g.as_slice()) {
                 break;
             }
         }
@@ -699,7 +699,7 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
             lambda = (lambda * 10.0).max(1e-6);
             continue;
         }
-        if delta.norm() < config.step_tolerance {
+        if config.step_converged(delta.norm()) {
             break;
         }
         let trial = retract_all(&graph.values, &st.ordering, &delta)?;
@@ -713,7 +713,7 @@ pub fn solve(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, Wi
             nu = 2.0;
             cost = if graph.update_factors() { graph.cost()? } else { new_cost };
             stale = true;
-            if actual <= config.relative_tolerance * cost || actual <= config.absolute_tolerance {
+            if config.cost_converged(actual, cost) {
                 break;
             }
         } else {

@@ -127,21 +127,45 @@ pub enum LinearSolver {
 }
 
 /// Levenberg–Marquardt settings.
+///
+/// # Stopping rules
+///
+/// A solve ends at the first of these, as in Ceres Solver and GTSAM (every cost here is
+/// ½ Σ ρ(‖r‖²) over the whitened residuals r, so it is dimensionless, in units of χ²/2):
+///
+/// - **cost** (Ceres' `function_tolerance`, GTSAM's relative/absolute error tolerances): after an
+///   accepted step that lowered the cost by `Δ`, stop when `Δ ≤ relative_tolerance · cost` (the
+///   cost after the step) or `Δ ≤ absolute_tolerance`;
+/// - **step** (Ceres' `parameter_tolerance`, here absolute): stop when the step's Euclidean norm
+///   in the tangent space (rad, m, m/s, 1/m, … mixed) is below `step_tolerance`;
+/// - **gradient** (Ceres' `gradient_tolerance`): stop, before factorizing, when the largest entry
+///   of the gradient `Jᵀ√ρ′r` (whitened units per tangent unit) is at or below
+///   `gradient_tolerance`;
+/// - **budget**: `max_iterations` trials (accepted or rejected), or damping λ above 10¹².
+///
+/// The defaults are Ceres' (relative 10⁻⁶, gradient 10⁻¹⁰, step 10⁻⁸), with an absolute floor of
+/// 10⁻¹⁰ for problems whose cost goes to zero (noise-free tests). [`SolverConfig::previous_rule`]
+/// gives the tolerances used before (relative 10⁻⁹, absolute 10⁻¹², step 10⁻¹⁰, no gradient
+/// check), with which LM practically always ran to `max_iterations`; it is kept as the benchmark
+/// baseline.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolverConfig {
     /// Most iterations (accepted or not).
     pub max_iterations: usize,
     /// Initial damping λ (relative to diag(H)).
     pub initial_lambda: f64,
-    /// Stop when the relative cost decrease falls below this.
+    /// Stop when an accepted step's cost decrease is at most this fraction of the cost after it
+    /// (dimensionless; Ceres' `function_tolerance`, default 10⁻⁶).
     pub relative_tolerance: f64,
-    /// Stop when the cost decrease falls below this.
+    /// Stop when an accepted step's cost decrease is at most this (cost units, χ²/2; default
+    /// 10⁻¹⁰).
     pub absolute_tolerance: f64,
-    /// Stop when the step norm falls below this.
+    /// Stop when the step norm (tangent units) falls below this (default 10⁻⁸).
     pub step_tolerance: f64,
     /// Stop, before factorizing, when the largest gradient entry ‖Jᵀr‖∞ (whitened units) is at
     /// or below this: the estimate is already a stationary point (a sliding window after a new
-    /// keyframe that only an IMU factor joined, at its prediction). 0 turns the check off.
+    /// keyframe that only an IMU factor joined, at its prediction). Default 10⁻¹⁰; 0 turns the
+    /// check off.
     pub gradient_tolerance: f64,
     /// The linear solver.
     pub linear_solver: LinearSolver,
@@ -158,13 +182,57 @@ impl Default for SolverConfig {
         SolverConfig {
             max_iterations: 50,
             initial_lambda: 1e-4,
+            relative_tolerance: 1e-6,
+            absolute_tolerance: 1e-10,
+            step_tolerance: 1e-8,
+            gradient_tolerance: 1e-10,
+            linear_solver: LinearSolver::SparseCholesky,
+            schur_complement: true,
+        }
+    }
+}
+
+impl SolverConfig {
+    /// These settings with the stopping tolerances used before the defaults above (relative
+    /// 10⁻⁹, absolute 10⁻¹², step 10⁻¹⁰, gradient check off): the benchmark baseline.
+    pub fn previous_rule(self) -> Self {
+        SolverConfig {
             relative_tolerance: 1e-9,
             absolute_tolerance: 1e-12,
             step_tolerance: 1e-10,
             gradient_tolerance: 0.0,
-            linear_solver: LinearSolver::SparseCholesky,
-            schur_complement: true,
+            ..self
         }
+    }
+    /// Checks the settings: at least one iteration, λ₀ ≥ 0 and tolerances finite and ≥ 0.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_iterations == 0 {
+            return Err("max_iterations must be at least 1".into());
+        }
+        for (name, v) in [
+            ("initial_lambda", self.initial_lambda),
+            ("relative_tolerance", self.relative_tolerance),
+            ("absolute_tolerance", self.absolute_tolerance),
+            ("step_tolerance", self.step_tolerance),
+            ("gradient_tolerance", self.gradient_tolerance),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} {v} must be finite and at least 0"));
+            }
+        }
+        Ok(())
+    }
+    /// The cost rule: an accepted step lowered the cost by `decrease` to `cost`.
+    pub(super) fn cost_converged(&self, decrease: f64, cost: f64) -> bool {
+        decrease <= self.relative_tolerance * cost || decrease <= self.absolute_tolerance
+    }
+    /// The step rule on the step's Euclidean norm.
+    pub(super) fn step_converged(&self, step_norm: f64) -> bool {
+        step_norm < self.step_tolerance
+    }
+    /// The gradient rule on the gradient's entries (off when `gradient_tolerance` is 0).
+    pub(super) fn gradient_converged(&self, gradient: &[f64]) -> bool {
+        self.gradient_tolerance > 0.0 && gradient.iter().all(|g| g.abs() <= self.gradient_tolerance)
     }
 }
 
@@ -395,7 +463,7 @@ fn solve_full(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, W
             lambda = (lambda * 10.0).max(1e-6);
             continue;
         }
-        if delta.norm() < config.step_tolerance {
+        if config.step_converged(delta.norm()) {
             break;
         }
         let trial = retract_all(&graph.values, &ordering, &delta)?;
@@ -409,7 +477,7 @@ fn solve_full(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, W
             lambda = lambda.max(1e-15);
             nu = 2.0;
             cost = if graph.update_factors() { graph.cost_linearized()? } else { new_cost };
-            if actual <= config.relative_tolerance * cost || actual <= config.absolute_tolerance {
+            if config.cost_converged(actual, cost) {
                 break;
             }
         } else {
@@ -429,4 +497,61 @@ fn solve_full(graph: &mut Graph, config: &SolverConfig) -> Result<SolveReport, W
 pub fn covariance(graph: &Graph, ordering: &Ordering) -> Result<DMatrix<f64>, WindowError> {
     let (h, _, _) = normal_equations(graph, ordering)?;
     h.cholesky().ok_or(WindowError::Singular).map(|c| c.inverse())
+}
+
+#[cfg(test)]
+mod stopping_tests {
+    use super::*;
+    use crate::window::factors::PriorFactor;
+
+    #[test]
+    fn stopping_rules_and_validation() {
+        let c = SolverConfig::default();
+        assert!(c.validate().is_ok());
+        // Relative: a decrease of 1e-7 of the cost stops, 1e-5 does not.
+        assert!(c.cost_converged(1e-7 * 1000.0, 1000.0));
+        assert!(!c.cost_converged(1e-5 * 1000.0, 1000.0));
+        // Absolute floor for costs going to zero.
+        assert!(c.cost_converged(1e-11, 1e-9));
+        assert!(!c.cost_converged(1e-9, 1e-9));
+        assert!(c.step_converged(1e-9) && !c.step_converged(1e-7));
+        assert!(c.gradient_converged(&[1e-11, -1e-11]) && !c.gradient_converged(&[1e-11, 1e-9]));
+        let old = c.previous_rule();
+        assert!(!old.gradient_converged(&[0.0]) && !old.cost_converged(1e-7 * 1000.0, 1000.0));
+        assert_eq!((old.max_iterations, old.linear_solver), (c.max_iterations, c.linear_solver));
+        for bad in [
+            SolverConfig { max_iterations: 0, ..c },
+            SolverConfig { relative_tolerance: f64::NAN, ..c },
+            SolverConfig { step_tolerance: -1.0, ..c },
+            SolverConfig { gradient_tolerance: f64::INFINITY, ..c },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+    }
+
+    /// A linear least-squares problem is solved by the first Gauss–Newton step: the default rules
+    /// stop right after it, at the previous rule's estimate.
+    #[test]
+    fn default_rules_stop_a_solved_problem_early_at_the_same_estimate() {
+        let build = || {
+            let mut g = Graph::new();
+            let ids: Vec<VarId> = (0..4).map(|_| g.values.insert(Variable::Scalar(0.0))).collect();
+            for (k, id) in ids.iter().enumerate() {
+                g.add(Box::new(PriorFactor::new(*id, Variable::Scalar(k as f64 + 0.5), &[0.1]).unwrap()));
+                g.add(Box::new(PriorFactor::new(*id, Variable::Scalar(k as f64 - 0.5), &[0.2]).unwrap()));
+            }
+            (g, ids)
+        };
+        let (mut a, ids) = build();
+        let (mut b, _) = build();
+        let new = solve(&mut a, &SolverConfig::default()).unwrap();
+        let old = solve(&mut b, &SolverConfig::default().previous_rule()).unwrap();
+        assert!(new.iterations < old.iterations, "{new:?} vs {old:?}");
+        assert!(new.iterations <= 3, "{new:?}");
+        assert!((new.final_cost - old.final_cost).abs() <= 1e-9 * old.final_cost, "{new:?} vs {old:?}");
+        for id in ids {
+            let (x, y) = (a.values.get(id).unwrap(), b.values.get(id).unwrap());
+            assert!(x.local(y).unwrap().norm() < 1e-6, "{x:?} vs {y:?}");
+        }
+    }
 }
