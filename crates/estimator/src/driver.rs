@@ -17,7 +17,37 @@
 //!
 //! In [`DriverMode::Vio`] ([`Driver::with_vio`]) the driver wraps [`crate::vio::Vio`]: IMU
 //! readings and camera frames ([`Driver::push_frame`]) or tracked features
-//! ([`Driver::push_features`]) in, one estimate per VIO keyframe out; GNSS epochs are ignored.
+//! ([`Driver::push_features`]) in, one estimate per VIO keyframe out. GNSS epochs
+//! ([`Driver::push_epoch`], then [`Driver::poll`] with the ephemerides) give SPP fixes (with
+//! Doppler velocity; PDOP-gated) that feed the GNSS–VI alignment online
+//! ([`crate::vio::gnss_fusion`]); from its first fit on, the estimates are in the world ENU
+//! frame ([`Driver::world`]); indoors (no fixes) the last alignment is kept. With
+//! [`crate::vio::gnss_fusion::VioGnssConfig::tightly_coupled`] the epochs' pseudoranges and
+//! Dopplers also go into the visual window. In this mode all times are on the camera stamp
+//! scale ([`chiro_types::Stamp::as_secs_f64`]: the IMU's, the frames', the estimates'); an
+//! epoch's GPS time is put on it with [`chiro_types::time::GpsTime::to_stamp`].
+//!
+//! ```
+//! use chiro_estimator::driver::{Driver, DriverConfig, DriverMode};
+//! use chiro_estimator::gnss::EphemerisStore;
+//! use chiro_estimator::vio::{Vio, VioConfig};
+//! use chiro_types::gnss::ObservationEpoch;
+//! use chiro_types::time::GpsTime;
+//! use nalgebra::Vector3;
+//!
+//! let vio = Vio::new(VioConfig::default(), 500.0).unwrap(); // or Vio::with_camera + push_frame
+//! let cfg = DriverConfig { mode: DriverMode::Vio, ..DriverConfig::default() };
+//! let mut driver = Driver::with_vio(cfg, vio).unwrap();
+//! let store = EphemerisStore::new(); // the broadcast ephemerides (and Klobuchar) seen so far
+//! let gps = GpsTime::from_secs_since_epoch(1.4e9).unwrap();
+//! let t = gps.to_stamp().as_secs_f64(); // the IMU and camera stamps' scale
+//! driver.push_imu(t, Vector3::new(0.0, 0.0, 9.81), Vector3::zeros()).unwrap();
+//! driver.push_epoch(&ObservationEpoch { time: Some(gps), observations: vec![] }).unwrap();
+//! // Estimates come from push_frame / push_features; poll feeds GNSS to the alignment.
+//! assert!(driver.poll(&store).unwrap().is_empty());
+//! assert!(driver.world().is_none(), "no fix yet: estimates in the VIO odometry frame");
+//! assert_eq!(driver.vio_gnss_counters().unwrap().epochs, 1);
+//! ```
 //!
 //! The visual front end plugs in at [`Driver::add_factor_to_latest`]: factors on the newest
 //! keyframe's variables ([`Driver::latest_keyframe`]) before the solve of the next keyframe.
@@ -41,8 +71,8 @@ pub enum DriverMode {
     GnssImu,
     /// IMU only (dead reckoning from a level start at rest).
     Imu,
-    /// IMU and an RGB-D camera, no GNSS ([`crate::vio`]); built with [`Driver::with_vio`].
-    /// GNSS epochs are accepted and ignored.
+    /// IMU and an RGB-D camera ([`crate::vio`]), with GNSS when epochs are given (the
+    /// GNSS–VI alignment, optionally tightly coupled); built with [`Driver::with_vio`].
     Vio,
 }
 
@@ -148,9 +178,17 @@ impl Status {
 }
 
 /// One keyframe's estimate in the world ENU frame.
+///
+/// Frames and times per mode: in [`DriverMode::GnssImu`] the world ENU frame
+/// ([`Driver::world`]: the configured origin or the anchor), times in GPS seconds since the
+/// GPS epoch. In [`DriverMode::Imu`] the levelled start frame. In [`DriverMode::Vio`] the
+/// world ENU frame once the GNSS–VI alignment has a fit ([`Driver::world`] is `Some` and
+/// `geodetic` is set), before that (or without GNSS) the VIO's gravity-aligned odometry
+/// frame (yaw and origin of its first keyframe); times on the camera stamp scale.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Estimate {
-    /// GPS seconds since the GPS epoch.
+    /// Time, s: GPS seconds since the GPS epoch; in [`DriverMode::Vio`] the camera stamp
+    /// scale ([`chiro_types::Stamp::as_secs_f64`]).
     pub time_s: f64,
     /// Body position in the world ENU frame, m.
     pub position_m: Vector3<f64>,
@@ -194,6 +232,8 @@ pub struct Driver {
     world: Option<EnuFrame>,
     /// The visual–inertial odometry in [`DriverMode::Vio`].
     vio: Option<Box<crate::vio::Vio>>,
+    /// Its GNSS side (alignment, tight coupling).
+    vio_gnss: Option<Box<crate::vio::gnss_fusion::VioGnssLink>>,
 }
 
 impl std::fmt::Debug for Driver {
@@ -235,6 +275,7 @@ impl Driver {
             last_epoch_s: None,
             world,
             vio: None,
+            vio_gnss: None,
         })
     }
 
@@ -248,8 +289,30 @@ impl Driver {
         let mut d = Driver::new(DriverConfig { mode: DriverMode::Imu, ..cfg })?;
         d.cfg.mode = DriverMode::Vio;
         d.status = vio.status().clone();
+        d.vio_gnss =
+            Some(Box::new(crate::vio::gnss_fusion::VioGnssLink::new(vio.config().gnss.clone(), d.cfg.origin)?));
         d.vio = Some(Box::new(vio));
         Ok(d)
+    }
+
+    /// The GNSS–VI alignment's current fit ([`DriverMode::Vio`], once it has one). With tight
+    /// coupling the world frame follows the window's ψ from the first fit on.
+    pub fn gnss_alignment(&self) -> Option<&crate::vio::gnss_align::GnssViAlignment> {
+        self.vio_gnss.as_ref().and_then(|g| g.aligner().alignment())
+    }
+
+    /// The GNSS counters of [`DriverMode::Vio`].
+    pub fn vio_gnss_counters(&self) -> Option<crate::vio::gnss_fusion::VioGnssCounters> {
+        self.vio_gnss.as_ref().map(|g| g.counters())
+    }
+
+    /// A VIO keyframe estimate (odometry frame): recorded for the GNSS pairing, returned in
+    /// the world frame once aligned.
+    fn vio_out(&mut self, e: Option<Estimate>) -> Option<Estimate> {
+        let e = e?;
+        let (Some(link), Some(vio)) = (self.vio_gnss.as_mut(), self.vio.as_ref()) else { return Some(e) };
+        link.record(&e);
+        Some(link.to_world(vio, e))
     }
 
     /// The VIO (in [`DriverMode::Vio`]).
@@ -269,7 +332,7 @@ impl Driver {
         let vio = self.vio.as_mut().ok_or(InputError::NoCamera)?;
         let r = vio.push_frame(stamp, color, depth);
         self.status = vio.status().clone();
-        r
+        r.map(|e| self.vio_out(e))
     }
 
     /// Tracked features of one camera frame ([`DriverMode::Vio`]), see
@@ -282,7 +345,7 @@ impl Driver {
         let vio = self.vio.as_mut().ok_or(InputError::NoCamera)?;
         let r = vio.push_features(time_s, features);
         self.status = vio.status().clone();
-        r
+        r.map(|e| self.vio_out(e))
     }
 
     /// The current status.
@@ -290,8 +353,13 @@ impl Driver {
         &self.status
     }
 
-    /// The world ENU frame, once known.
+    /// The world ENU frame, once known. In [`DriverMode::Vio`]: once the estimates are in it
+    /// (from the GNSS–VI alignment's first fit on; its origin is the configured one or the
+    /// first accepted SPP fix).
     pub fn world(&self) -> Option<&EnuFrame> {
+        if let Some(g) = &self.vio_gnss {
+            return g.world();
+        }
         self.world.as_ref()
     }
 
@@ -343,7 +411,9 @@ impl Driver {
         gyro: Vector3<f64>,
     ) -> Result<Option<Estimate>, InputError> {
         if let Some(v) = self.vio.as_mut() {
-            return v.push_imu(time_s, accel, gyro).map(|()| None);
+            v.push_imu(time_s, accel, gyro)?;
+            self.last_imu_s = Some(time_s);
+            return Ok(None);
         }
         check_imu(time_s, &accel, &gyro, self.last_imu_s)?;
         self.last_imu_s = Some(time_s);
@@ -414,6 +484,10 @@ impl Driver {
             return Err(InputError::NotIncreasing { what: "GNSS epoch", time_s: t, previous_s });
         }
         self.last_epoch_s = Some(t);
+        if let (Some(link), Some(gps)) = (self.vio_gnss.as_mut(), epoch.time) {
+            link.queue(gps.to_stamp().as_secs_f64(), epoch.clone());
+            return Ok(());
+        }
         if matches!(self.cfg.mode, DriverMode::Imu | DriverMode::Vio) {
             return Ok(());
         }
@@ -427,10 +501,16 @@ impl Driver {
 
     /// Processes the queued GNSS epochs the IMU has reached, with the ephemerides known now.
     /// Returns the estimates made (none before initialization; several when initialization
-    /// replays the buffered epochs).
+    /// replays the buffered epochs). In [`DriverMode::Vio`] it feeds the epochs to the GNSS–VI
+    /// alignment (and, tightly coupled, to the window) and returns none: the estimates come
+    /// from the camera keyframes.
     pub fn poll(&mut self, store: &EphemerisStore) -> Result<Vec<Estimate>, InputError> {
         let mut out = Vec::new();
         let imu_s = self.last_imu_s.unwrap_or(f64::NEG_INFINITY);
+        if let (Some(link), Some(vio)) = (self.vio_gnss.as_mut(), self.vio.as_mut()) {
+            link.poll(vio, store, &self.cfg.spp, &self.cfg.input, imu_s);
+            return Ok(out);
+        }
         while let Some(e) = self.queued.front() {
             let t = e.time.map_or(f64::INFINITY, |t| t.secs_since_epoch());
             if t > imu_s {
@@ -586,6 +666,10 @@ impl Driver {
     pub fn predict(&self, time_s: f64) -> Option<(Vector3<f64>, UnitQuaternion<f64>)> {
         if let Some(v) = &self.vio {
             let x = v.predict(time_s)?;
+            if let Some(w) = self.vio_gnss.as_ref().and_then(|g| g.world_from_odom(v)) {
+                let rot = Rotation3::from_matrix_unchecked(w.rotation * x.rotation.matrix());
+                return Some((w.rotation * x.position + w.translation, UnitQuaternion::from_rotation_matrix(&rot)));
+            }
             return Some((x.position, UnitQuaternion::from_rotation_matrix(&x.rotation)));
         }
         let State::Running { window, .. } = &self.state else { return None };

@@ -28,8 +28,15 @@
 //! the process; during that reinitialization the estimates are the visual odometry poses
 //! chained to that pose (status degraded).
 //!
-//! **GNSS**: [`gnss_align`] takes the VIO trajectory into the world ENU frame (ψ and the
-//! anchor from SPP fixes); the VIO window itself has no GNSS factors yet.
+//! **GNSS** ([`gnss_fusion`], driven by [`crate::driver::Driver`] in its `Vio` mode):
+//! [`gnss_align`] takes the VIO trajectory into the world ENU frame (ψ and the anchor from SPP
+//! fixes). With [`gnss_fusion::VioGnssConfig::tightly_coupled`] the window also gets GNSS
+//! factors: [`Vio::couple_gnss`] gives it the anchor and the alignment's ψ (as the prior of its
+//! ψ variable, see [`SlidingWindow::reset_yaw`]), and [`Vio::push_gnss`] attaches each epoch's
+//! pseudoranges and Dopplers to the keyframe nearest in time (clock bias and drift per
+//! constellation, linked by a random walk; the pseudoranges moved to the keyframe's time along
+//! the line of sight with its velocity). A reinitialization starts its window with the same
+//! anchor and the last ψ.
 //!
 //! ```
 //! use chiro_estimator::vio::{Vio, VioConfig};
@@ -38,6 +45,7 @@
 //! ```
 
 pub mod gnss_align;
+pub mod gnss_fusion;
 
 use std::collections::HashMap;
 
@@ -49,7 +57,7 @@ use crate::preintegration::{ImuBias, NavState, Preintegrated};
 use crate::vision::{DepthInput, FrontEnd, FrontEndConfig, FrontEndStatus};
 use crate::window::init::{ViAlignment, ViInitError, align_visual_inertial};
 use crate::window::visual::{FeatureObservation, VisualConfig};
-use crate::window::{InitialPrior, SlidingWindow, WindowConfig};
+use crate::window::{GnssGeometry, GnssMeasurement, InitialPrior, SlidingWindow, WindowConfig};
 
 /// VIO settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -80,6 +88,8 @@ pub struct VioConfig {
     pub huber_px: f64,
     /// Motion-only inlier threshold, px (4).
     pub inlier_px: f64,
+    /// GNSS: alignment and (optionally) tight coupling, used by the driver's `Vio` mode.
+    pub gnss: gnss_fusion::VioGnssConfig,
 }
 
 impl Default for VioConfig {
@@ -101,6 +111,7 @@ impl Default for VioConfig {
             init_bias_sigmas: [0.1, 0.1, 0.1, 0.005, 0.005, 0.005],
             huber_px: 2.0,
             inlier_px: 4.0,
+            gnss: gnss_fusion::VioGnssConfig::default(),
         }
     }
 }
@@ -110,6 +121,7 @@ impl VioConfig {
     pub fn validate(&self) -> Result<(), String> {
         self.window.validate()?;
         self.visual.validate()?;
+        self.gnss.validate()?;
         if self.init_keyframes < 3 || self.min_tracked < 4 {
             return Err(format!(
                 "init_keyframes ({}) must be >= 3 and min_tracked ({}) >= 4",
@@ -153,6 +165,18 @@ pub struct VioCounters {
     pub init_restarts: u64,
     /// Window solves that failed.
     pub solve_failures: u64,
+    /// GNSS epochs attached to a keyframe of the window (tight coupling).
+    pub gnss_epochs_attached: u64,
+    /// GNSS epochs not attached (no keyframe near enough in time, or one already with an epoch).
+    pub gnss_epochs_unattached: u64,
+}
+
+/// The GNSS side of a tightly coupled window: the anchor and ψ to start a window with.
+#[derive(Debug, Clone, Copy)]
+struct GnssCoupling {
+    geometry: GnssGeometry,
+    yaw_rad: f64,
+    yaw_sigma_rad: f64,
 }
 
 struct InitKeyframe {
@@ -191,6 +215,12 @@ pub struct Vio {
     counters: VioCounters,
     last_alignment: Option<ViAlignment>,
     tracked: usize,
+    /// Tight coupling, once [`Vio::couple_gnss`] was called.
+    coupling: Option<GnssCoupling>,
+    /// GNSS epochs (time, measurements) after the newest keyframe, waiting for the next one.
+    pending_gnss: Vec<(f64, Vec<GnssMeasurement>)>,
+    /// GNSS measurements attached with the newest keyframe's step.
+    gnss_used: usize,
 }
 
 impl std::fmt::Debug for Vio {
@@ -285,6 +315,9 @@ impl Vio {
             counters: VioCounters::default(),
             last_alignment: None,
             tracked: 0,
+            coupling: None,
+            pending_gnss: Vec::new(),
+            gnss_used: 0,
         })
     }
 
@@ -332,6 +365,115 @@ impl Vio {
     /// The front end (image input).
     pub fn front_end(&self) -> Option<&FrontEnd> {
         self.front.as_ref()
+    }
+
+    /// The time of the newest IMU reading.
+    pub fn last_imu_s(&self) -> Option<f64> {
+        self.last_imu_s
+    }
+
+    /// Tight coupling: from now on the window has GNSS factors. `geometry.anchor` is the world
+    /// point of the odometry origin (`p_ecef = anchor ⊕ Rz(ψ)·p_odom`), `yaw_rad` and
+    /// `yaw_sigma_rad` the GNSS–VI alignment's ψ and its σ: they replace the window's free ψ
+    /// prior ([`SlidingWindow::reset_yaw`]); later windows (after a reinitialization) start
+    /// from the same anchor and the ψ the window had. Fails when already coupled or on a bad
+    /// value; the VIO is then unchanged.
+    pub fn couple_gnss(&mut self, geometry: GnssGeometry, yaw_rad: f64, yaw_sigma_rad: f64) -> Result<(), String> {
+        if self.coupling.is_some() {
+            return Err("the window is already coupled to GNSS".into());
+        }
+        let c = GnssCoupling { geometry, yaw_rad, yaw_sigma_rad };
+        if let Phase::Running { window, .. } = &mut self.phase {
+            Self::apply_coupling(window, &c).map_err(|e| e.to_string())?;
+        } else if !(yaw_rad.is_finite() && yaw_sigma_rad.is_finite() && yaw_sigma_rad > 0.0) {
+            return Err(format!("bad yaw {yaw_rad} rad or sigma {yaw_sigma_rad} rad"));
+        }
+        self.coupling = Some(c);
+        Ok(())
+    }
+
+    fn apply_coupling(window: &mut SlidingWindow, c: &GnssCoupling) -> Result<(), crate::window::WindowError> {
+        window.reset_yaw(c.yaw_rad, c.yaw_sigma_rad)?;
+        window.set_geometry(c.geometry);
+        Ok(())
+    }
+
+    /// The GNSS anchor and the current ψ (the window's while running), once coupled.
+    pub fn gnss_coupling(&self) -> Option<(GnssGeometry, f64)> {
+        let c = self.coupling?;
+        let psi = match &self.phase {
+            Phase::Running { window, .. } if window.geometry().is_some() => window.yaw(),
+            _ => c.yaw_rad,
+        };
+        Some((c.geometry, psi))
+    }
+
+    /// Tight coupling: one GNSS epoch's measurements at `time_s` (VIO time scale, modelled
+    /// about an approximate position: [`crate::window::gnss_input::measurements_from_epoch`]).
+    /// They go onto the keyframe nearest in time (now, when the newest keyframe is at or after
+    /// `time_s`; otherwise with the next keyframe) and are solved with the next keyframe.
+    /// Returns `false` when not coupled or while not running (the epoch is dropped).
+    pub fn push_gnss(&mut self, time_s: f64, measurements: Vec<GnssMeasurement>) -> bool {
+        if self.coupling.is_none() || !time_s.is_finite() {
+            return false;
+        }
+        let Phase::Running { window, .. } = &mut self.phase else { return false };
+        let newest = window.latest().map_or(f64::NEG_INFINITY, |x| x.0);
+        if time_s <= newest {
+            let n = Self::attach_gnss(window, time_s, &measurements, self.cfg.gnss.max_keyframe_gap_s);
+            self.count_attach(n);
+        } else {
+            self.pending_gnss.push((time_s, measurements));
+            // Epochs never reached by a keyframe (the camera stopped) do not pile up.
+            while self.pending_gnss.len() > 8 {
+                self.pending_gnss.remove(0);
+                self.counters.gnss_epochs_unattached += 1;
+            }
+        }
+        true
+    }
+
+    fn count_attach(&mut self, n: Option<usize>) {
+        match n {
+            Some(n) => {
+                self.counters.gnss_epochs_attached += 1;
+                self.gnss_used += n;
+            }
+            None => self.counters.gnss_epochs_unattached += 1,
+        }
+    }
+
+    /// Attaches an epoch to the keyframe nearest `t` (within `max_gap_s`, and one without an
+    /// epoch yet: its clocks are that epoch's). The pseudoranges are moved from `t` to the
+    /// keyframe's time along each line of sight with the keyframe's velocity
+    /// (`ρ(t_k) ≈ ρ(t) + u·v·(t − t_k)`); the range rates are kept. `None`: not attached.
+    fn attach_gnss(window: &mut SlidingWindow, t: f64, ms: &[GnssMeasurement], max_gap_s: f64) -> Option<usize> {
+        let geometry = *window.geometry()?;
+        let (index, kf) = window
+            .keyframes()
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (a.1.stamp_s - t).abs().total_cmp(&(b.1.stamp_s - t).abs()))?;
+        if (kf.stamp_s - t).abs() > max_gap_s || !kf.clocks.is_empty() {
+            return None;
+        }
+        let dt = t - kf.stamp_s;
+        let (nav, _) = window.nav(index)?;
+        let psi = window.yaw();
+        let r = geometry.antenna_ecef(&nav, psi);
+        let v_ecef = geometry.anchor.enu_from_ecef().transpose() * (rz(psi) * nav.velocity);
+        let moved: Vec<GnssMeasurement> = ms
+            .iter()
+            .map(|m| {
+                let mut m = *m;
+                let u = (m.satellite.position - r).try_normalize(1e-9).unwrap_or_else(Vector3::zeros);
+                if let Some((pr, s)) = m.pseudorange_m {
+                    m.pseudorange_m = Some((pr + u.dot(&v_ecef) * dt, s));
+                }
+                m
+            })
+            .collect();
+        window.add_gnss(index, &moved).ok()
     }
 
     /// One IMU reading (specific force m/s², angular rate rad/s, body axes); the reading holds
@@ -640,6 +782,9 @@ impl Vio {
             let i = window.add_keyframe(pair[1].t, pim, Some(navs[k + 1])).map_err(|e| e.to_string())?;
             window.add_features(i, &pair[1].obs).map_err(|e| e.to_string())?;
         }
+        if let Some(c) = &self.coupling {
+            Self::apply_coupling(&mut window, c).map_err(|e| e.to_string())?;
+        }
         window.solve().map_err(|e| e.to_string())?;
         while window.marginalize_if_full().map_err(|e| e.to_string())?.is_some() {}
         let last_t = kfs.last().map_or(0.0, |k| k.t);
@@ -657,6 +802,18 @@ impl Vio {
             let Phase::Running { window, .. } = &mut self.phase else { return Err("not running".into()) };
             let i = window.add_keyframe(t, pim, None).map_err(|e| e.to_string())?;
             window.add_features(i, obs).map_err(|e| e.to_string())?;
+            // GNSS epochs up to this keyframe, each on its nearest keyframe.
+            let due: Vec<(f64, Vec<GnssMeasurement>)> = {
+                let (due, later) = std::mem::take(&mut self.pending_gnss).into_iter().partition(|(te, _)| *te <= t);
+                self.pending_gnss = later;
+                due
+            };
+            for (te, ms) in due {
+                let Phase::Running { window, .. } = &mut self.phase else { return Err("not running".into()) };
+                let n = Self::attach_gnss(window, te, &ms, self.cfg.gnss.max_keyframe_gap_s);
+                self.count_attach(n);
+            }
+            let Phase::Running { window, .. } = &mut self.phase else { return Err("not running".into()) };
             window.solve().map_err(|e| e.to_string())?;
             let tracked = window.visual_status().map_or(0, |s| s.newest_keyframe_tracked);
             self.tracked = tracked;
@@ -693,6 +850,13 @@ impl Vio {
             (Some(false), Phase::Running { last_tracked_s, .. }) => t - *last_tracked_s > self.cfg.max_imu_only_s,
             _ => false,
         };
+        if reinit
+            && let (Some(c), Phase::Running { window, .. }) = (&mut self.coupling, &self.phase)
+            && window.geometry().is_some()
+        {
+            // The next window starts from the ψ this one had.
+            c.yaw_rad = window.yaw();
+        }
         let est = if tracked.is_some() { self.running_estimate() } else { None };
         let est = est.unwrap_or_else(|| self.fallback_estimate(t));
         if reinit {
@@ -720,6 +884,7 @@ impl Vio {
         {
             self.status = Status::Degraded(format!("marginalization failed: {e}"));
         }
+        self.gnss_used = 0;
         est
     }
 
@@ -763,7 +928,7 @@ impl Vio {
             position_covariance_m2: block(6),
             orientation_covariance_rad2: block(0),
             geodetic: None,
-            gnss_measurements: 0,
+            gnss_measurements: self.gnss_used,
             status: self.status.clone(),
         })
     }

@@ -390,156 +390,177 @@ fn driver_vio_mode() {
     assert!(matches!(d.push_frame(Stamp::from_nanos(20_000_000_000), &view, None), Err(InputError::NoCamera)));
 }
 
-/// (time, world position, true position, world orientation).
-type WorldRow = (f64, Vector3<f64>, Vector3<f64>, UnitQuaternion<f64>);
+/// What a driver run on the outdoor-to-indoor flight measured (world frame, no alignment).
+#[derive(Debug, Clone, Copy)]
+struct DoorRun {
+    /// Keyframes in the world frame, outdoors and indoors.
+    outdoor: usize,
+    indoor: usize,
+    /// Circular-mean heading error of the world orientations outdoors, rad.
+    heading_err_rad: f64,
+    /// ψ: the alignment's fit (loose) or the window's (tight), rad.
+    psi_rad: f64,
+    /// ATE RMSE without alignment, m.
+    ate_out_m: f64,
+    ate_in_m: f64,
+    /// Largest keyframe-step error within ±3 s of the door, m.
+    door_step_m: f64,
+    /// Indoor error growth over the indoor distance.
+    drift_m: f64,
+    path_in_m: f64,
+    /// First keyframe in the world frame, s of flight.
+    first_world_s: f64,
+}
 
-/// The outdoor-to-indoor flight: VIO throughout (synthetic landmarks, IMU and 1 px noise), SPP
-/// (with Doppler velocity) on the simulated epochs while enough satellites are tracked, the
-/// GNSS–VI alignment (ψ, ENU anchor) fitted online from them: the world trajectory is
-/// GNSS-anchored outdoors and carried by VIO indoors, without a jump at the door.
-#[test]
-fn outdoor_to_indoor_gnss_vi_alignment_anchors_vio_without_a_jump_at_the_door() {
-    use super::gnss_align::{GnssAlignConfig, GnssViAligner};
-    use crate::gnss::{EphemerisStore, SppConfig, solve_epoch};
-    const MAX_PDOP: f64 = 6.0;
-    const SPP_SIGMA_M: f64 = 0.5;
+/// The outdoor-to-indoor flight through [`crate::driver::Driver`] in `Vio` mode: IMU, features
+/// and the simulated GNSS epochs (push_epoch + poll) on the sim's stamp scale.
+fn door_run(
+    tight: bool,
+    tum: Option<&std::path::Path>,
+) -> (DoorRun, crate::vio::gnss_fusion::VioGnssCounters, VioCounters) {
+    use crate::driver::{Driver, DriverConfig, DriverMode};
+    use crate::gnss::EphemerisStore;
     let (t0, t1) = (0.5, 34.0);
     let flight = Flight::new(Scenario::OutdoorToIndoor, t1 + 1.0, 5, 20);
     let sim = &flight.sim;
     let inside = |t: f64| sim.scene().is_inside(&sim.trajectory().state(t).position);
     let t_door = (0..=((t1 * 10.0) as usize)).map(|k| k as f64 * 0.1).find(|t| inside(*t)).expect("goes indoors");
-    // SPP on the simulated epochs (the sim's own broadcast ephemerides).
     let mut store = EphemerisStore::new();
     let nav = chiro_sim::gnss::builtin_nav().unwrap();
     store.klobuchar = nav.ionosphere;
     for e in nav.ephemerides {
         store.insert(e);
     }
-    let spp_cfg = SppConfig::default();
-    let mut fixes = Vec::new();
-    let mut prev = None;
-    for s in sim.samples() {
-        let chiro_sim::SimSample::Gnss(g) = s else { continue };
-        let t = (g.stamp.as_nanos() - sim.start_stamp().as_nanos()) as f64 * 1e-9;
-        if t > t1 {
-            break;
-        }
-        // A fix with a poor geometry (the door shades most of the sky) is left out.
-        if let Ok(sol) = solve_epoch(&g.observations, &store, &spp_cfg, prev)
-            && sol.pdop <= MAX_PDOP
-        {
-            prev = Some(sol.position_ecef);
-            let r = *sim.enu().enu_from_ecef();
-            fixes.push((t, sim.enu().to_enu(&sol.position_ecef), sol.velocity_ecef.map(|v| r * v), sol.pdop));
-        }
-    }
-    let last_fix = fixes.last().map_or(0.0, |f| f.0);
-    let spp_err: Vec<f64> = fixes.iter().map(|(t, p, _, _)| (p - sim.trajectory().state(*t).position).norm()).collect();
-    eprintln!(
-        "door at {t_door:.1} s; {} SPP fixes up to {last_fix:.0} s, 3-D error median {:.2} m",
-        fixes.len(),
-        median(&spp_err)
-    );
-    // VIO over the whole flight.
-    let mut vio = Vio::new(flight.config(), flight.fx).unwrap();
-    let run = run(&mut vio, &flight, (t0, t1), false, Vector3::zeros(), 1.0, &[], (200.0, 5));
-    assert!(run.len() > 60, "{} keyframes", run.len());
-    // Online: each fix paired with the VIO position interpolated at its time, aligner refitted;
-    // each keyframe put into the world with the fit current at its time.
-    let mut aligner = GnssViAligner::new(GnssAlignConfig::default()).unwrap();
-    let mut fix_iter = fixes.iter().peekable();
-    let mut world: Vec<WorldRow> = Vec::new();
-    for k in 0..run.len() {
-        let (e, truth) = &run[k];
-        while let Some((t, p, v, pdop)) = fix_iter.peek().copied().copied() {
-            if t > e.time_s {
-                break;
+    let epochs: Vec<(f64, chiro_types::gnss::ObservationEpoch)> = sim
+        .samples()
+        .filter_map(|s| match s {
+            chiro_sim::SimSample::Gnss(g) => {
+                Some(((g.stamp.as_nanos() - sim.start_stamp().as_nanos()) as f64 * 1e-9, g.observations))
             }
-            fix_iter.next();
-            let Some(j) = (1..=k).rev().find(|j| run[j - 1].0.time_s <= t && run[*j].0.time_s >= t) else { continue };
-            let (a, b) = (&run[j - 1].0, &run[j].0);
-            let u = (t - a.time_s) / (b.time_s - a.time_s);
-            let po = a.position_m + (b.position_m - a.position_m) * u;
-            let vo = a.velocity_mps + (b.velocity_mps - a.velocity_mps) * u;
-            let sigma = SPP_SIGMA_M * pdop;
-            aligner.push_with_velocity(po, p, sigma, v.map(|v| (vo, v, 0.2))).unwrap();
+            _ => None,
+        })
+        .take_while(|(t, _)| *t <= t1)
+        .collect();
+    let mut cfg = flight.config();
+    cfg.gnss.tightly_coupled = tight;
+    let vio = Vio::new(cfg, flight.fx).unwrap();
+    let dcfg = DriverConfig { mode: DriverMode::Vio, origin: Some(*sim.enu().origin()), ..DriverConfig::default() };
+    let mut d = Driver::with_vio(dcfg, vio).unwrap();
+    // The camera stamp scale: UTC seconds since the Unix epoch.
+    let base_s = sim.start_stamp().as_secs_f64();
+    let imu_rate_hz = 200.0;
+    let mut imu = ImuSimulator::new(sim.config().imu, imu_rate_hz, false, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(5 + 7);
+    let steps = (FRAME_DT_S * imu_rate_hz).round() as usize;
+    let frames = ((t1 - t0) / FRAME_DT_S).round() as usize;
+    let mut next_epoch = 0;
+    // (flight time, estimate, truth)
+    let mut rows: Vec<(f64, Estimate, chiro_sim::BodyState)> = Vec::new();
+    for f in 0..=frames {
+        let tf = t0 + f as f64 * FRAME_DT_S;
+        for s in (if f == 0 { steps } else { 1 })..=steps {
+            let t = tf - FRAME_DT_S + s as f64 / imu_rate_hz;
+            let state = sim.trajectory().state(t);
+            let (sample, _) = imu.sample(Stamp::from_nanos((t * 1e9).round() as i64), &state);
+            d.push_imu(base_s + t, sample.accel.0, sample.gyro.0).unwrap();
         }
-        if let Some(f) = aligner.alignment() {
-            let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), f.yaw_rad) * e.orientation;
-            world.push((e.time_s, f.to_world(&e.position_m), truth.position, q));
+        while let Some((te, e)) = epochs.get(next_epoch)
+            && *te <= tf
+        {
+            next_epoch += 1;
+            d.push_epoch(e).unwrap();
+            assert!(d.poll(&store).unwrap().is_empty(), "VIO estimates come from the keyframes");
+        }
+        if let Some(e) = d.push_features(base_s + tf, &flight.observe(tf, 1.0, &mut rng)).unwrap() {
+            // Before the first fit: the odometry frame, and the driver says so.
+            assert_eq!(e.geodetic.is_some(), d.world().is_some(), "at {tf} s");
+            assert!((e.time_s - base_s - tf).abs() < 1e-6, "on the camera stamp scale");
+            if e.geodetic.is_some() {
+                rows.push((tf, e, sim.trajectory().state(tf)));
+            }
         }
     }
-    let fit = *aligner.alignment().expect("aligned outdoors");
-    // ψ against the best 4-DOF fit of the VIO trajectory to the truth outdoors.
-    let outdoor: Vec<_> = run.iter().filter(|(e, _)| e.time_s < t_door).collect();
-    let (r_true, _) = umeyama(
-        &outdoor.iter().map(|(e, _)| e.position_m).collect::<Vec<_>>(),
-        &outdoor.iter().map(|(_, s)| s.position).collect::<Vec<_>>(),
-    );
-    let yaw_true = r_true[(1, 0)].atan2(r_true[(0, 0)]);
-    let dyaw = (fit.yaw_rad - yaw_true + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-    let rms = |rows: &[&WorldRow]| {
-        (rows.iter().map(|r| (r.1 - r.2).norm_squared()).sum::<f64>() / rows.len().max(1) as f64).sqrt()
+    let gc = d.vio_gnss_counters().unwrap();
+    let vc = d.vio().unwrap().counters();
+    let psi = if tight {
+        d.vio().unwrap().gnss_coupling().expect("coupled outdoors").1
+    } else {
+        d.gnss_alignment().expect("aligned outdoors").yaw_rad
     };
-    let out_rows: Vec<_> = world.iter().filter(|r| r.0 < t_door).collect();
-    let in_rows: Vec<_> = world.iter().filter(|r| r.0 >= t_door).collect();
-    // The largest keyframe-to-keyframe step error within ±3 s of the door.
+    let out: Vec<_> = rows.iter().filter(|r| r.0 < t_door).collect();
+    let inn: Vec<_> = rows.iter().filter(|r| r.0 >= t_door).collect();
+    let rms = |v: &[&(f64, Estimate, chiro_sim::BodyState)]| {
+        (v.iter().map(|r| (r.1.position_m - r.2.position).norm_squared()).sum::<f64>() / v.len().max(1) as f64).sqrt()
+    };
+    let (mut sx, mut cx) = (0.0, 0.0);
+    for r in &out {
+        let dq = r.1.orientation * r.2.world_from_body.inverse();
+        let m = dq.to_rotation_matrix();
+        let yaw = m[(1, 0)].atan2(m[(0, 0)]);
+        sx += yaw.sin();
+        cx += yaw.cos();
+    }
     let mut door_step: f64 = 0.0;
-    for w in world.windows(2) {
+    for w in rows.windows(2) {
         if (w[1].0 - t_door).abs() <= 3.0 {
-            door_step = door_step.max(((w[1].1 - w[0].1) - (w[1].2 - w[0].2)).norm());
+            door_step =
+                door_step.max(((w[1].1.position_m - w[0].1.position_m) - (w[1].2.position - w[0].2.position)).norm());
         }
     }
-    // Drift indoors: error growth from the door to the end over the distance flown.
-    let path_in: f64 = in_rows.windows(2).map(|w| (w[1].2 - w[0].2).norm()).sum();
-    let err_at = |r: &WorldRow| r.1 - r.2;
-    let drift = match (in_rows.first(), in_rows.last()) {
-        (Some(a), Some(b)) => (err_at(b) - err_at(a)).norm(),
+    let path_in: f64 = inn.windows(2).map(|w| (w[1].2.position - w[0].2.position).norm()).sum();
+    let err = |r: &(f64, Estimate, chiro_sim::BodyState)| r.1.position_m - r.2.position;
+    let drift = match (inn.first(), inn.last()) {
+        (Some(a), Some(b)) => (err(b) - err(a)).norm(),
         _ => f64::NAN,
     };
+    if let Some(dir) = tum {
+        let name = if tight { "tight" } else { "loose" };
+        write_tum(
+            &dir.join(format!("door_{name}_est.tum")),
+            &rows.iter().map(|r| (r.1.time_s, r.1.position_m, r.1.orientation)).collect::<Vec<_>>(),
+        );
+        write_tum(
+            &dir.join(format!("door_{name}_gt.tum")),
+            &rows.iter().map(|r| (r.1.time_s, r.2.position, r.2.world_from_body)).collect::<Vec<_>>(),
+        );
+    }
+    let run = DoorRun {
+        outdoor: out.len(),
+        indoor: inn.len(),
+        heading_err_rad: sx.atan2(cx),
+        psi_rad: psi,
+        ate_out_m: rms(&out),
+        ate_in_m: rms(&inn),
+        door_step_m: door_step,
+        drift_m: drift,
+        path_in_m: path_in,
+        first_world_s: rows.first().map_or(f64::NAN, |r| r.0),
+    };
     eprintln!(
-        "GNSS-VI alignment: psi {:.4} rad (vs truth fit {:.2e} rad, sigma {:.2e}), t {:?}, fit rms {:.2} m, {} fixes \
-         ({} velocities, {} gated); world ATE (no alignment) outdoors {:.3} m over {} keyframes, indoors {:.3} m over {}; \
-         door step error max {:.4} m; indoor drift {:.3} m over {:.1} m = {:.2} %",
-        fit.yaw_rad,
-        dyaw,
-        fit.yaw_sigma_rad,
-        fit.translation_m,
-        fit.rms_m,
-        fit.positions,
-        fit.velocities,
-        aligner.rejected(),
-        rms(&out_rows),
-        out_rows.len(),
-        rms(&in_rows),
-        in_rows.len(),
-        door_step,
-        drift,
-        path_in,
+        "{} (door at {t_door:.1} s): {run:?}; indoor drift {:.2} %; GNSS {gc:?}; VIO {vc:?}",
+        if tight { "tight" } else { "loose" },
         100.0 * drift / path_in
     );
-    if let Some(dir) = std::env::var_os("VIO_TUM_DIR") {
-        let dir = std::path::PathBuf::from(dir);
-        write_tum(&dir.join("gnss_vio_world.tum"), &world.iter().map(|r| (r.0, r.1, r.3)).collect::<Vec<_>>());
-        let truth: Vec<_> = run
-            .iter()
-            .filter(|(e, _)| world.iter().any(|r| r.0 == e.time_s))
-            .map(|(e, s)| (e.time_s, s.position, s.world_from_body))
-            .collect();
-        write_tum(&dir.join("gnss_vio_truth.tum"), &truth);
-    }
-    assert!(t_door > 5.0 && in_rows.len() > 20, "door {t_door}, {} indoor keyframes", in_rows.len());
-    // Measured (seed 5): ψ 0.0195 rad off (σ 0.05), ATE 0.25 m outdoors and 0.36 m indoors
-    // (the anchor's share of the SPP error), door step 5.7 mm, indoor drift 1.4 %.
-    assert!(dyaw.abs() < 0.06, "psi error {dyaw} rad");
-    assert!(rms(&out_rows) < 0.6, "outdoor ATE {}", rms(&out_rows));
-    assert!(rms(&in_rows) < 0.8, "indoor ATE {}", rms(&in_rows));
-    assert!(door_step < 0.03, "door step {door_step}");
-    assert!(drift / path_in < 0.03, "indoor drift {drift} over {path_in}");
+    (run, gc, vc)
 }
 
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+/// Loose (alignment only) against tight (GNSS factors in the visual window) on the simulated
+/// outdoor-to-indoor flight, both through the driver: the world trajectory is GNSS-anchored
+/// outdoors, carried by VIO indoors, without a jump at the door.
+#[test]
+fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
+    let dir = std::env::var_os("VIO_TUM_DIR").map(std::path::PathBuf::from);
+    let (loose, lg, _) = door_run(false, dir.as_deref());
+    let (tight, tg, tv) = door_run(true, dir.as_deref());
+    for (name, r, g) in [("loose", &loose, &lg), ("tight", &tight, &tg)] {
+        assert!(r.outdoor > 20 && r.indoor > 20, "{name}: {r:?}");
+        assert!(g.aligned >= 5 && g.pdop_rejected + g.no_fix > 0, "{name}: {g:?}");
+        assert!(r.heading_err_rad.abs() < 0.06, "{name}: heading error {} rad", r.heading_err_rad);
+        assert!(r.ate_out_m < 0.6 && r.ate_in_m < 0.8, "{name}: ATE {} / {} m", r.ate_out_m, r.ate_in_m);
+        assert!(r.door_step_m < 0.03, "{name}: door step {} m", r.door_step_m);
+        assert!(r.drift_m / r.path_in_m < 0.03, "{name}: drift {} over {} m", r.drift_m, r.path_in_m);
+        assert!(r.first_world_s < 20.0 && r.psi_rad.is_finite(), "{name}: aligned late: {r:?}");
+    }
+    assert_eq!(lg.tight_epochs, 0);
+    assert!(tg.tight_epochs >= 5 && tv.gnss_epochs_attached >= 5, "{tg:?} {tv:?}");
 }

@@ -280,6 +280,35 @@ impl SlidingWindow {
     pub fn set_geometry(&mut self, geometry: GnssGeometry) {
         self.geometry = Some(geometry);
     }
+    /// Replaces ψ's value and its prior (mean `yaw_rad`, σ `yaw_sigma_rad`) while ψ is tied to
+    /// nothing else: no GNSS factor has been added yet, so neither the window nor its marginal
+    /// prior holds any information on ψ besides that prior, and swapping it is exact. This is
+    /// how a VIO window, whose ψ is a free gauge, takes the GNSS–VI alignment's ψ before its
+    /// first GNSS factors. Fails once ψ has other factors, or on a non-finite value or σ ≤ 0.
+    pub fn reset_yaw(&mut self, yaw_rad: f64, yaw_sigma_rad: f64) -> Result<(), WindowError> {
+        if !(yaw_rad.is_finite() && yaw_sigma_rad.is_finite() && yaw_sigma_rad > 0.0) {
+            return Err(WindowError::BadCovariance { factor: "yaw prior" });
+        }
+        let attached = self.graph.factors_of(self.yaw);
+        let mut priors = Vec::new();
+        for id in attached {
+            match self.graph.factor(id).map(|f| f.kind()) {
+                Some(FactorKind::Prior) => priors.push(id),
+                Some(_) => {
+                    return Err(WindowError::InvalidConfig {
+                        what: "reset_yaw: yaw is already tied to GNSS (or marginal) factors".into(),
+                    });
+                }
+                None => {}
+            }
+        }
+        for id in priors {
+            self.graph.remove(id);
+        }
+        self.graph.values.set(self.yaw, Variable::Yaw(yaw_rad));
+        self.graph.add(Box::new(PriorFactor::new(self.yaw, Variable::Yaw(yaw_rad), &[yaw_sigma_rad])?));
+        Ok(())
+    }
     /// The earth anchor.
     pub fn geometry(&self) -> Option<&GnssGeometry> {
         self.geometry.as_ref()
