@@ -375,8 +375,10 @@ impl Vio {
     /// Tight coupling: from now on the window has GNSS factors. `geometry.anchor` is the world
     /// point of the odometry origin (`p_ecef = anchor ⊕ Rz(ψ)·p_odom`), `yaw_rad` and
     /// `yaw_sigma_rad` the GNSS–VI alignment's ψ and its σ: they replace the window's free ψ
-    /// prior ([`SlidingWindow::reset_yaw`]); later windows (after a reinitialization) start
-    /// from the same anchor and the ψ the window had. Fails when already coupled or on a bad
+    /// prior ([`SlidingWindow::reset_yaw`]), and the marginal prior forgets the absolute
+    /// position by [`gnss_fusion::VioGnssConfig::anchor_sigma_m`]
+    /// ([`SlidingWindow::release_position_gauge`]). Later windows (after a reinitialization)
+    /// start from the same anchor, the ψ the window had and their own first-keyframe prior. Fails when already coupled or on a bad
     /// value; the VIO is then unchanged.
     pub fn couple_gnss(&mut self, geometry: GnssGeometry, yaw_rad: f64, yaw_sigma_rad: f64) -> Result<(), String> {
         if self.coupling.is_some() {
@@ -385,6 +387,7 @@ impl Vio {
         let c = GnssCoupling { geometry, yaw_rad, yaw_sigma_rad };
         if let Phase::Running { window, .. } = &mut self.phase {
             Self::apply_coupling(window, &c).map_err(|e| e.to_string())?;
+            window.release_position_gauge(self.cfg.gnss.anchor_sigma_m).map_err(|e| e.to_string())?;
         } else if !(yaw_rad.is_finite() && yaw_sigma_rad.is_finite() && yaw_sigma_rad > 0.0) {
             return Err(format!("bad yaw {yaw_rad} rad or sigma {yaw_sigma_rad} rad"));
         }

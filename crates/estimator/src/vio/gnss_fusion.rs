@@ -44,6 +44,11 @@ pub struct VioGnssConfig {
     /// Tight coupling: an epoch farther than this from every keyframe of the window is not
     /// attached, s (0.5).
     pub max_keyframe_gap_s: f64,
+    /// Tight coupling: σ per axis of the alignment's anchor, m (1). At coupling the window's
+    /// marginal prior forgets its absolute position (a VIO gauge) by this much
+    /// ([`crate::window::SlidingWindow::release_position_gauge`]), so the pseudoranges, not
+    /// the alignment's first fit, place the trajectory.
+    pub anchor_sigma_m: f64,
 }
 
 impl Default for VioGnssConfig {
@@ -55,6 +60,7 @@ impl Default for VioGnssConfig {
             fix_sigma_m: 0.5,
             velocity_sigma_mps: 0.2,
             max_keyframe_gap_s: 0.5,
+            anchor_sigma_m: 1.0,
         }
     }
 }
@@ -68,6 +74,7 @@ impl VioGnssConfig {
             ("fix_sigma_m", self.fix_sigma_m),
             ("velocity_sigma_mps", self.velocity_sigma_mps),
             ("max_keyframe_gap_s", self.max_keyframe_gap_s),
+            ("anchor_sigma_m", self.anchor_sigma_m),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("gnss.{name} {v} must be positive"));

@@ -550,8 +550,12 @@ fn door_run(
 #[test]
 fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
     let dir = std::env::var_os("VIO_TUM_DIR").map(std::path::PathBuf::from);
-    let (loose, lg, _) = door_run(false, dir.as_deref());
-    let (tight, tg, tv) = door_run(true, dir.as_deref());
+    // The two runs side by side (each its own flight, VIO and driver).
+    let ((loose, lg, _), (tight, tg, tv)) = std::thread::scope(|scope| {
+        let l = scope.spawn(|| door_run(false, dir.as_deref()));
+        let t = door_run(true, dir.as_deref());
+        (l.join().unwrap(), t)
+    });
     for (name, r, g) in [("loose", &loose, &lg), ("tight", &tight, &tg)] {
         assert!(r.outdoor > 20 && r.indoor > 20, "{name}: {r:?}");
         assert!(g.aligned >= 5 && g.pdop_rejected + g.no_fix > 0, "{name}: {g:?}");
@@ -561,6 +565,8 @@ fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
         assert!(r.drift_m / r.path_in_m < 0.03, "{name}: drift {} over {} m", r.drift_m, r.path_in_m);
         assert!(r.first_world_s < 20.0 && r.psi_rad.is_finite(), "{name}: aligned late: {r:?}");
     }
+    // GNSS inside the solve places the trajectory better than the alignment's anchor alone.
+    assert!(tight.ate_out_m < loose.ate_out_m && tight.ate_in_m < loose.ate_in_m, "{tight:?} vs {loose:?}");
     assert_eq!(lg.tight_epochs, 0);
     assert!(tg.tight_epochs >= 5 && tv.gnss_epochs_attached >= 5, "{tg:?} {tv:?}");
 }

@@ -96,6 +96,10 @@ pub trait Factor: std::fmt::Debug + Send + Sync {
     fn kernel(&self) -> RobustKernel {
         RobustKernel::None
     }
+    /// The factor as a marginal prior (`None` for every other kind).
+    fn as_marginal(&self) -> Option<&MarginalFactor> {
+        None
+    }
     /// The squared whitened residual norm ‖r‖² at `values` without the Jacobians (what a
     /// Levenberg–Marquardt trial step needs). The default linearizes; cheap factors override it.
     fn residual_norm_squared(&self, values: &Values) -> Result<f64, WindowError> {
@@ -908,6 +912,35 @@ impl MarginalFactor {
     pub fn linearization_point(&self) -> &[Variable] {
         &self.linearization_point
     }
+
+    /// The same prior with `σ²·G·Gᵀ` added to its covariance, `G` (one column per direction,
+    /// rows in the order of the keys' tangent spaces) spanning directions along which the prior
+    /// should know less (a gauge it fixed arbitrarily). In information form (Woodbury):
+    /// `Λ' = Jᵀ·W·J` with `W = I − A·(AᵀA + I/σ²)⁻¹·Aᵀ`, `A = J·G`; the new factor is
+    /// `W^½·(r₀ + J·δ)`, so its mean is unchanged. The linearization point stays.
+    pub fn with_covariance_along(&self, directions: &DMatrix<f64>, sigma: f64) -> Result<Self, WindowError> {
+        let n = self.jacobian.ncols();
+        if directions.nrows() != n || !(sigma.is_finite() && sigma > 0.0) {
+            return Err(WindowError::BadCovariance { factor: "marginal (inflated)" });
+        }
+        let d = directions.ncols();
+        let a = &self.jacobian * directions;
+        let inner = a.transpose() * &a + DMatrix::<f64>::identity(d, d) / (sigma * sigma);
+        let inv = inner.cholesky().ok_or(WindowError::BadCovariance { factor: "marginal (inflated)" })?.inverse();
+        let rows = self.jacobian.nrows();
+        let w = DMatrix::<f64>::identity(rows, rows) - &a * inv * a.transpose();
+        let w = (&w + w.transpose()) * 0.5;
+        let eig = w.symmetric_eigen();
+        let sqrt_l = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
+        // W^½ = V·diag(√l)·Vᵀ (symmetric square root).
+        let half = &eig.eigenvectors * DMatrix::from_diagonal(&sqrt_l) * eig.eigenvectors.transpose();
+        MarginalFactor::new(
+            self.keys.clone(),
+            self.linearization_point.clone(),
+            &half * &self.jacobian,
+            &half * &self.residual0,
+        )
+    }
 }
 
 impl Factor for MarginalFactor {
@@ -919,6 +952,9 @@ impl Factor for MarginalFactor {
     }
     fn kind(&self) -> FactorKind {
         FactorKind::Marginal
+    }
+    fn as_marginal(&self) -> Option<&MarginalFactor> {
+        Some(self)
     }
     fn linearize(&self, values: &Values) -> Result<Linearization, WindowError> {
         let n = self.jacobian.ncols();

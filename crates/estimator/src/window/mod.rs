@@ -309,6 +309,44 @@ impl SlidingWindow {
         self.graph.add(Box::new(PriorFactor::new(self.yaw, Variable::Yaw(yaw_rad), &[yaw_sigma_rad])?));
         Ok(())
     }
+    /// Makes the marginal prior forget the window's absolute position by `sigma_m` (per axis):
+    /// `σ²` is added to its covariance along a common translation of every navigation state it
+    /// holds ([`MarginalFactor::with_covariance_along`]). In a VIO window that position is a
+    /// gauge (the first keyframe's prior); before the first GNSS factors it is released so the
+    /// pseudoranges can move the trajectory to where the satellites put it, with the GNSS
+    /// anchor's own uncertainty. Priors on one variable (a first keyframe not yet
+    /// marginalized) are left as they are. Returns the number of marginal priors changed.
+    pub fn release_position_gauge(&mut self, sigma_m: f64) -> Result<usize, WindowError> {
+        let ids: Vec<FactorId> =
+            self.graph.factors().filter(|(_, f)| f.kind() == FactorKind::Marginal).map(|(id, _)| id).collect();
+        let mut changed = 0;
+        for id in ids {
+            let Some(m) = self.graph.factor(id).and_then(|f| f.as_marginal()) else { continue };
+            let lin = m.linearization_point();
+            let n: usize = lin.iter().map(|v| v.dim()).sum();
+            let mut g = nalgebra::DMatrix::<f64>::zeros(n, 3);
+            let mut off = 0;
+            let mut any = false;
+            for v in lin {
+                if matches!(v, Variable::Nav(_)) {
+                    // δp (world axes) is at 6..9 of a navigation state's tangent.
+                    for k in 0..3 {
+                        g[(off + 6 + k, k)] = 1.0;
+                    }
+                    any = true;
+                }
+                off += v.dim();
+            }
+            if !any {
+                continue;
+            }
+            let inflated = m.with_covariance_along(&g, sigma_m)?;
+            self.graph.remove(id);
+            self.graph.add(Box::new(inflated));
+            changed += 1;
+        }
+        Ok(changed)
+    }
     /// The earth anchor.
     pub fn geometry(&self) -> Option<&GnssGeometry> {
         self.geometry.as_ref()

@@ -525,3 +525,85 @@ fn noisy_estimate_is_consistent_nees() {
     eprintln!("mean NEES of the newest position over {runs} runs: {mean:.2} (3 expected)");
     let _ = Rotation3::<f64>::identity();
 }
+
+/// `with_covariance_along` adds exactly σ²·G·Gᵀ to the prior's covariance and keeps its mean;
+/// `release_position_gauge` does that along the common translation; `reset_yaw` swaps ψ's prior
+/// while ψ is free and refuses once GNSS ties it.
+#[test]
+fn marginal_prior_inflation_and_yaw_reset() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let lin = vec![Variable::Nav(random_nav(&mut rng, 1.0)), Variable::Bias(ImuBias::default())];
+    let n = 15;
+    let mut j = DMatrix::<f64>::from_fn(n, n, |_, _| rng.random_range(-1.0..1.0));
+    j += DMatrix::<f64>::identity(n, n) * 3.0;
+    let r0 = DVector::<f64>::from_fn(n, |_, _| rng.random_range(-1.0..1.0));
+    let m = MarginalFactor::new(vec![VarId(0), VarId(1)], lin.clone(), j.clone(), r0.clone()).unwrap();
+    let mut g = DMatrix::<f64>::zeros(n, 3);
+    for k in 0..3 {
+        g[(6 + k, k)] = 1.0;
+    }
+    let sigma = 0.7;
+    let inflated = m.with_covariance_along(&g, sigma).unwrap();
+    let mut values = Values::new();
+    for v in &lin {
+        values.insert(*v);
+    }
+    let a = m.linearize(&values).unwrap();
+    let b = inflated.linearize(&values).unwrap();
+    let jac = |l: &Linearization| {
+        let mut out = DMatrix::<f64>::zeros(n, n);
+        out.columns_mut(0, 9).copy_from(&l.jacobians[0]);
+        out.columns_mut(9, 6).copy_from(&l.jacobians[1]);
+        out
+    };
+    let (ja, jb) = (jac(&a), jac(&b));
+    let cov_a = (ja.transpose() * &ja).try_inverse().unwrap();
+    let cov_b = (jb.transpose() * &jb).try_inverse().unwrap();
+    let expected = &cov_a + &g * g.transpose() * (sigma * sigma);
+    assert!((&cov_b - &expected).amax() < 1e-9 * expected.amax(), "{}", (&cov_b - &expected).amax());
+    // Same mean: −Λ⁻¹Jᵀr₀.
+    let mean_a = -&cov_a * ja.transpose() * &a.residual;
+    let mean_b = -&cov_b * jb.transpose() * &b.residual;
+    assert!((mean_a - mean_b).amax() < 1e-9);
+    assert!(m.with_covariance_along(&g, f64::NAN).is_err());
+    assert!(m.with_covariance_along(&DMatrix::zeros(3, 1), 1.0).is_err());
+
+    // A window with a marginal prior: the gauge released; ψ reset, then refused once tied.
+    let prior = InitialPrior {
+        stamp_s: 0.0,
+        nav: NavState { rotation: Rotation3::identity(), velocity: Vector3::zeros(), position: Vector3::zeros() },
+        nav_sigmas: [0.01; 9],
+        bias: ImuBias::default(),
+        bias_sigmas: [0.1, 0.1, 0.1, 0.01, 0.01, 0.01],
+        yaw_rad: 0.0,
+        yaw_sigma: 1.0,
+    };
+    let mut w = SlidingWindow::new(WindowConfig { max_keyframes: 2, ..WindowConfig::default() }, &prior).unwrap();
+    for k in 1..=3 {
+        w.add_keyframe(k as f64 * 0.1, imu_preintegration(k), None).unwrap();
+        w.solve().unwrap();
+        w.marginalize_if_full().unwrap();
+    }
+    let kf = w.keyframes()[0].nav;
+    let before = w.marginal_covariance(kf).unwrap();
+    assert_eq!(w.release_position_gauge(2.0).unwrap(), 1);
+    let after = w.marginal_covariance(kf).unwrap();
+    let dp = after.fixed_view::<3, 3>(6, 6) - before.fixed_view::<3, 3>(6, 6);
+    assert!((dp - Matrix3::identity() * 4.0).amax() < 1e-6, "{dp}");
+    assert!((after.fixed_view::<3, 3>(0, 0) - before.fixed_view::<3, 3>(0, 0)).amax() < 1e-9);
+    w.reset_yaw(0.4, 0.05).unwrap();
+    assert!((w.yaw() - 0.4).abs() < 1e-15);
+    assert!(w.reset_yaw(f64::NAN, 0.05).is_err());
+    w.set_geometry(geometry());
+    let geo = geometry();
+    let ms: Vec<GnssMeasurement> = (0..6)
+        .map(|k| GnssMeasurement {
+            system: chiro_types::gnss::System::Gps,
+            satellite: satellite(&geo, k as f64, 0.6 + 0.1 * k as f64, k as f64),
+            pseudorange_m: Some((2.2e7, 1.0)),
+            range_rate_mps: None,
+        })
+        .collect();
+    w.add_gnss(1, &ms).unwrap();
+    assert!(w.reset_yaw(0.1, 0.05).is_err(), "psi is tied to GNSS now");
+}
