@@ -1,10 +1,13 @@
 //! chiro-estimator's visual front end per 640×480 frame (150 features: Shi–Tomasi on a grid,
 //! 4-level pyramidal KLT 21×21 with the forward–backward check, fundamental-matrix RANSAC,
 //! depth lookup, keyframe decision) on real 7-Scenes RGB-D frames, on a rayon pool of one
-//! thread and of all threads; the baseline arm is the same front end without the pyramid
-//! (one level: what the coarse-to-fine scheme saves or costs). The OpenCV peer figure
-//! (`goodFeaturesToTrack` + `calcOpticalFlowPyrLK` forward and backward + `findFundamentalMat`)
-//! on the same frames comes from `benches/vision_frontend_cv2.py`, see BENCHMARKS.md.
+//! thread and of all threads; the baseline arms are the same front end without the pyramid
+//! (one level: what the coarse-to-fine scheme saves or costs) and with the forward–backward
+//! check's backward track over all 4 levels (as before `fb_levels`, now the finest 2). Each
+//! 1-thread arm also prints the pool thread's CPU time and the wall time of `process` alone.
+//! The OpenCV peer figure (`goodFeaturesToTrack` + `calcOpticalFlowPyrLK` forward and backward +
+//! `findFundamentalMat`) on the same frames comes from `benches/vision_frontend_cv2.py`, see
+//! BENCHMARKS.md.
 //! Without the shared data the frames are an analytic texture drifting 1.3 px per frame.
 // A bench is a test harness: a failed setup should stop it loudly.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
@@ -82,36 +85,42 @@ fn bench(c: &mut Criterion) {
     let order: Vec<usize> = (0..frames.len()).chain((1..frames.len() - 1).rev()).collect();
     let cam = PinholeCamera::new(W, H, 585.0, 585.0, 320.0, 240.0).unwrap();
     let mut group = c.benchmark_group(format!("vision_frontend_{source}_640x480_150"));
-    let arms: [(&str, usize, Option<usize>); 3] = [
-        ("pyramid4_1thread", 4, Some(1)),
-        ("pyramid4_all_threads", 4, None),
-        ("baseline_no_pyramid_1thread", 1, Some(1)),
+    // (name, pyramid levels, levels of the forward–backward check's backward track, threads).
+    let arms: [(&str, usize, usize, Option<usize>); 4] = [
+        ("pyramid4_1thread", 4, 2, Some(1)),
+        ("pyramid4_1thread_backward_track_4_levels", 4, 4, Some(1)),
+        ("pyramid4_all_threads", 4, 2, None),
+        ("baseline_no_pyramid_1thread", 1, 1, Some(1)),
     ];
-    for (name, levels, threads) in arms {
+    for (name, levels, fb_levels, threads) in arms {
         let pool = match threads {
             Some(n) => rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap(),
             None => rayon::ThreadPoolBuilder::new().build().unwrap(),
         };
-        let config = FrontEndConfig { pyramid_levels: levels, ..FrontEndConfig::default() };
+        let config = FrontEndConfig { pyramid_levels: levels, fb_levels, ..FrontEndConfig::default() };
         let mut fe = FrontEnd::new(config, cam).unwrap();
         let mut k = 0usize;
         let mut tracked = 0usize;
         let mut processed = 0usize;
         let mut cpu_ns = 0u64;
+        let mut inner_ns = 0u128;
         // The criterion group is not `Send`: each frame is handed to the pool (a few µs).
         group.bench_function(name, |b| {
             b.iter(|| {
                 let (rgb, depth) = &frames[order[k % order.len()]];
                 let stamp = Stamp::from_nanos(k as i64 * 33_000_000 + 1);
-                let (t, n, cpu) = pool.install(|| {
+                let (t, n, cpu, inner) = pool.install(|| {
                     let view = ImageView::tight(W, H, rgb).unwrap();
                     let dv = DepthInput::Mm(ImageView::tight(W, H, depth).unwrap());
                     let t0 = thread_cpu_ns();
+                    let w0 = std::time::Instant::now();
                     let out = fe.process(stamp, &view, Some(dv)).unwrap();
+                    let inner = w0.elapsed().as_nanos();
                     let cpu = t0.zip(thread_cpu_ns()).map_or(0, |(a, b)| b.saturating_sub(a));
-                    (out.stats.tracked, out.features.len(), cpu)
+                    (out.stats.tracked, out.features.len(), cpu, inner)
                 });
                 cpu_ns += cpu;
+                inner_ns += inner;
                 tracked += t;
                 processed += 1;
                 k += 1;
@@ -124,6 +133,9 @@ fn bench(c: &mut Criterion) {
         } else {
             String::new()
         };
+        // The wall time of `process` alone, in the pool (criterion's figure adds the hand-over
+        // to the pool and back).
+        let cpu = format!("{cpu}, wall of process() {:.3} ms per frame", inner_ns as f64 * 1e-6 / per_frame);
         eprintln!("{name}: mean tracked per frame {:.1} over {processed} frames{cpu}", tracked as f64 / per_frame);
     }
     group.finish();

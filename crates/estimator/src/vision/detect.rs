@@ -158,12 +158,7 @@ impl Detector {
             let (sxy, syy) = rest.split_at_mut(pw);
             let syy = &mut syy[..pw];
             for (sum, src) in [(&mut *sxx, &self.ixx), (&mut *sxy, &self.ixy), (&mut *syy, &self.iyy)] {
-                sum.copy_from_slice(&src[r * pw..(r + 1) * pw]);
-                for k in 1..=2 * BOX_HALF {
-                    for (s, v) in sum.iter_mut().zip(&src[(r + k) * pw..(r + k + 1) * pw]) {
-                        *s += v;
-                    }
-                }
+                vsum5(&src[r * pw..(r + 2 * BOX_HALF + 1) * pw], pw, sum);
             }
             // Horizontal box sums and the smaller eigenvalue.
             let m = x1 - x0;
@@ -179,7 +174,7 @@ impl Detector {
                 let disc = (0.25 * (a - c) * (a - c) + b * b).sqrt();
                 *o = (tr - disc) * norm;
             }
-            best = out.iter().copied().fold(best, f32::max);
+            best = best.max(lane_max(out));
         }
         best
     }
@@ -251,6 +246,12 @@ impl Detector {
                 let mut top: Option<Corner> = None;
                 for y in y0..y1 {
                     let row = &self.score[y * w..(y + 1) * w];
+                    // A row whose best score does not beat the bar has no candidate: skip it
+                    // (the same corner as scanning it; most rows of a cell are skipped).
+                    let bar = top.map_or(threshold, |t| t.score.max(threshold));
+                    if row.get(x0..x1).is_none_or(|r| lane_max(r) <= bar) {
+                        continue;
+                    }
                     for (x, &s) in row.iter().enumerate().take(x1).skip(x0) {
                         // A local maximum in its 3×3 neighbourhood (non-maximum suppression).
                         if s > threshold && top.is_none_or(|t| s > t.score) && is_local_max(&self.score, w, x, y) {
@@ -278,6 +279,29 @@ impl Detector {
     }
 }
 
+/// The largest value of `v` (NaN ignored; `f32::MIN` for an empty or all-NaN slice), in 8
+/// independent lanes so that it compiles to packed max instructions.
+#[inline]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut m = [f32::MIN; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (mk, &x) in m.iter_mut().zip(c) {
+            if x > *mk {
+                *mk = x;
+            }
+        }
+    }
+    let mut best = tail.iter().fold(f32::MIN, |a, &x| if x > a { x } else { a });
+    for x in m {
+        if x > best {
+            best = x;
+        }
+    }
+    best
+}
+
 fn is_local_max(score: &[f32], w: usize, x: usize, y: usize) -> bool {
     let s = score[y * w + x];
     for dy in [-1isize, 0, 1] {
@@ -292,6 +316,27 @@ fn is_local_max(score: &[f32], w: usize, x: usize, y: usize) -> bool {
         }
     }
     true
+}
+
+/// `dst[c] = rows[0][c] + … + rows[2·BOX_HALF][c]` over the `2·BOX_HALF + 1` rows of `rows`
+/// (row stride `pw`), summed in that order (the same floats as adding the rows one by one), in
+/// one pass over the columns.
+#[inline]
+fn vsum5(rows: &[f32], pw: usize, dst: &mut [f32]) {
+    const _: () = assert!(BOX_HALF == 2, "vsum5 is written for a 5-tap box");
+    let (Some(r0), Some(r1), Some(r2), Some(r3), Some(r4)) = (
+        rows.get(..pw),
+        rows.get(pw..2 * pw),
+        rows.get(2 * pw..3 * pw),
+        rows.get(3 * pw..4 * pw),
+        rows.get(4 * pw..5 * pw),
+    ) else {
+        return;
+    };
+    let taps = r0.iter().zip(r1).zip(r2).zip(r3).zip(r4);
+    for (o, ((((a, b), c), d), e)) in dst.iter_mut().zip(taps) {
+        *o = (((a + b) + c) + d) + e;
+    }
 }
 
 /// `dst[c] = src[c] + … + src[c + 2·BOX_HALF]` (a 5-tap box along the row), for every `c` of

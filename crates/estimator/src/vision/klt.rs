@@ -274,13 +274,29 @@ pub fn track_point_with(
     guess: [f32; 2],
     params: &KltParams,
 ) -> Result<[f32; 2], KltFailure> {
+    track_point_levels_with(scratch, from, to, p0, guess, params, usize::MAX)
+}
+
+/// [`track_point_with`] over the finest `max_levels` levels of the pyramids only (at least one):
+/// for a `guess` that is already close, such as the backward track of the forward–backward
+/// check, which starts at the point the forward track came from (VINS-Fusion's reverse check
+/// uses two levels, `maxLevel` 1, with the initial flow). `usize::MAX` uses every level.
+pub fn track_point_levels_with(
+    scratch: &mut KltScratch,
+    from: &Pyramid,
+    to: &Pyramid,
+    p0: [f32; 2],
+    guess: [f32; 2],
+    params: &KltParams,
+    max_levels: usize,
+) -> Result<[f32; 2], KltFailure> {
     let half = params.half_window.clamp(1, MAX_HALF_WINDOW);
     let side = 2 * half + 1;
     let n = side * side;
     let gside = side + 2;
     let KltScratch { rim, tpl, gx, gy, cur } = scratch;
     let (tpl, gx, gy, cur) = (&mut tpl[..n], &mut gx[..n], &mut gy[..n], &mut cur[..n]);
-    let levels = from.len().min(to.len());
+    let levels = from.len().min(to.len()).min(max_levels.max(1));
     let mut g = [0.0f32; 2]; // guess offset carried down the pyramid, at the current level
     let top_scale = (1u32 << (levels.saturating_sub(1))) as f32;
     // The initial guess as a displacement from p0, at the coarsest level.

@@ -1,6 +1,6 @@
 //! The visual front end (paper section 3, the camera half of LDMF): Shi–Tomasi corners spread
-//! over a grid, pyramidal Lucas–Kanade tracking frame to frame with a forward–backward check,
-//! then a full-resolution refinement against each feature's template from the frame it was
+//! over a grid, pyramidal Lucas–Kanade tracking frame to frame with a forward–backward check
+//! (the backward track on the finest two levels, as VINS-Fusion's), then a full-resolution refinement against each feature's template from the frame it was
 //! detected in (so per-frame errors do not add up along a track: on noise-free chiro-sim
 //! renders the median error 10–19 frames after detection drops from 1.6 px to 0.5 px),
 //! corners whose window straddles a depth edge refused where a depth image is given,
@@ -62,7 +62,7 @@ mod tests;
 pub use detect::{Corner, Detector};
 pub use klt::{
     KltFailure, KltParams, KltScratch, MAX_HALF_WINDOW, refine_with_template, refine_with_template_with,
-    store_template, template_len, track_point, track_point_with,
+    store_template, template_len, track_point, track_point_levels_with, track_point_with,
 };
 pub use pyramid::{GrayImage, LEVEL_PAD_PX, PaddedImage, Pyramid};
 pub use ransac::{RansacResult, ransac_fundamental, sampson_sq};
@@ -112,6 +112,11 @@ pub struct FrontEndConfig {
     /// Forward–backward check: a track whose backward track lands farther than this from its
     /// start is lost, px (default 0.5).
     pub fb_max_error_px: f64,
+    /// Pyramid levels of the backward track of that check, the finest ones (default 2, as
+    /// VINS-Fusion's reverse check, `maxLevel` 1): it starts at the point the forward track
+    /// came from, so the coarse levels have nothing left to find. At most `pyramid_levels`
+    /// are used; a larger value (4) tracks back over the whole pyramid.
+    pub fb_levels: usize,
     /// Refine every tracked position at full resolution against the feature's template from
     /// the frame it was detected in (the frame-to-frame estimate as the start), so the
     /// per-frame tracking errors do not add up along the track (default true).
@@ -167,6 +172,7 @@ impl Default for FrontEndConfig {
             klt_epsilon_px: 0.01,
             klt_min_eigen: 1e-2,
             fb_max_error_px: 0.5,
+            fb_levels: 2,
             template_refine: true,
             template_max_shift_px: 1.0,
             detect_max_depth_curvature: 0.1,
@@ -226,6 +232,9 @@ impl FrontEndConfig {
         }
         if !(self.fb_max_error_px > 0.0 && self.fb_max_error_px.is_finite()) {
             return bad("fb_max_error_px", self.fb_max_error_px, "finite, > 0");
+        }
+        if !(1..=16).contains(&self.fb_levels) {
+            return bad("fb_levels", count(self.fb_levels), "in 1..=16");
         }
         if !(self.template_max_shift_px > 0.0 && self.template_max_shift_px.is_finite()) {
             return bad("template_max_shift_px", self.template_max_shift_px, "finite, > 0");
@@ -648,6 +657,7 @@ impl FrontEnd {
     fn track_all(&mut self) {
         let (prev, cur, klt) = (&self.prev, &self.cur, &self.klt);
         let fb_sq = (self.config.fb_max_error_px * self.config.fb_max_error_px) as f32;
+        let fb_levels = self.config.fb_levels;
         let shift_sq = (self.config.template_max_shift_px * self.config.template_max_shift_px) as f32;
         let (templates, tlen, refine) = (&self.templates, self.template_len, self.config.template_refine);
         let base = cur.level(0);
@@ -656,7 +666,7 @@ impl FrontEnd {
                 Err(_) => return TrackResult { px: t.px, outcome: Outcome::Klt },
                 Ok(q) => q,
             };
-            match track_point_with(s, cur, prev, q, t.px, klt) {
+            match track_point_levels_with(s, cur, prev, q, t.px, klt, fb_levels) {
                 Err(_) => return TrackResult { px: q, outcome: Outcome::ForwardBackward },
                 Ok(back) => {
                     let e = (back[0] - t.px[0]).powi(2) + (back[1] - t.px[1]).powi(2);

@@ -138,6 +138,36 @@ fn klt_recovers_a_known_subpixel_translation() {
     }
 }
 
+/// The backward track of the forward–backward check over the finest two levels, started at the
+/// point the forward track came from: it returns to that point as the 4-level track does, so an
+/// honest track passes the 0.5 px check either way.
+#[test]
+fn two_level_backward_track_returns_to_the_start_like_the_full_pyramid() {
+    let tex = Texture::new(11);
+    let (w, h) = (640, 480);
+    let a = tex.gray(w, h, [0.0, 0.0]);
+    let b = tex.gray(w, h, [5.4, -3.2]);
+    let (pa, pb) = (pyramid_of(&a, 4), pyramid_of(&b, 4));
+    let mut s = KltScratch::default();
+    let mut worst = (0.0f32, 0.0f32);
+    for gy in 0..6 {
+        for gx in 0..8 {
+            let p = [176.0 + 40.0 * gx as f32, 136.0 + 40.0 * gy as f32];
+            let q = track_point(&pa, &pb, p, p, &klt_default()).unwrap();
+            let back2 = track_point_levels_with(&mut s, &pb, &pa, q, p, &klt_default(), 2).unwrap();
+            let back4 = track_point_levels_with(&mut s, &pb, &pa, q, p, &klt_default(), usize::MAX).unwrap();
+            assert_eq!(back4, track_point(&pb, &pa, q, p, &klt_default()).unwrap());
+            let e = |r: [f32; 2]| ((r[0] - p[0]).powi(2) + (r[1] - p[1]).powi(2)).sqrt();
+            worst = (worst.0.max(e(back2)), worst.1.max(e(back4)));
+        }
+    }
+    assert!(worst.0 < 0.05 && worst.1 < 0.05, "worst return error (2 levels, 4 levels): {worst:?} px");
+    // Zero levels means one: the finest.
+    let p = [320.0, 240.0];
+    let one = track_point_levels_with(&mut s, &pa, &pa, p, p, &klt_default(), 0).unwrap();
+    assert!((one[0] - p[0]).abs() < 1e-3 && (one[1] - p[1]).abs() < 1e-3);
+}
+
 #[test]
 fn klt_refuses_a_flat_window() {
     let flat = GrayImage::from_vec(64, 64, vec![100.0; 64 * 64]).unwrap();
@@ -221,6 +251,8 @@ fn config_default_validates_and_ranges_fail() {
     assert!(matches!(big.validate(), Err(VisionError::Config { field: "klt_half_window", .. })));
     let depth = FrontEndConfig { min_depth_m: 5.0, max_depth_m: 1.0, ..FrontEndConfig::default() };
     assert!(depth.validate().is_err());
+    let fb = FrontEndConfig { fb_levels: 0, ..FrontEndConfig::default() };
+    assert!(matches!(fb.validate(), Err(VisionError::Config { field: "fb_levels", .. })));
 }
 
 #[test]
