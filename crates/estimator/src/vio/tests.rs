@@ -414,10 +414,7 @@ struct DoorRun {
 
 /// The outdoor-to-indoor flight through [`crate::driver::Driver`] in `Vio` mode: IMU, features
 /// and the simulated GNSS epochs (push_epoch + poll) on the sim's stamp scale.
-fn door_run(
-    tight: bool,
-    tum: Option<&std::path::Path>,
-) -> (DoorRun, crate::vio::gnss_fusion::VioGnssCounters, VioCounters) {
+fn door_run(tight: bool, dir: &std::path::Path) -> (DoorRun, crate::vio::gnss_fusion::VioGnssCounters, VioCounters) {
     use crate::driver::{Driver, DriverConfig, DriverMode};
     use crate::gnss::EphemerisStore;
     let (t0, t1) = (0.5, 34.0);
@@ -513,17 +510,15 @@ fn door_run(
         (Some(a), Some(b)) => (err(b) - err(a)).norm(),
         _ => f64::NAN,
     };
-    if let Some(dir) = tum {
-        let name = if tight { "tight" } else { "loose" };
-        write_tum(
-            &dir.join(format!("door_{name}_est.tum")),
-            &rows.iter().map(|r| (r.1.time_s, r.1.position_m, r.1.orientation)).collect::<Vec<_>>(),
-        );
-        write_tum(
-            &dir.join(format!("door_{name}_gt.tum")),
-            &rows.iter().map(|r| (r.1.time_s, r.2.position, r.2.world_from_body)).collect::<Vec<_>>(),
-        );
-    }
+    let name = if tight { "tight" } else { "loose" };
+    write_tum(
+        &dir.join(format!("door_{name}_est.tum")),
+        &rows.iter().map(|r| (r.1.time_s, r.1.position_m, r.1.orientation)).collect::<Vec<_>>(),
+    );
+    write_tum(
+        &dir.join(format!("door_{name}_gt.tum")),
+        &rows.iter().map(|r| (r.1.time_s, r.2.position, r.2.world_from_body)).collect::<Vec<_>>(),
+    );
     let run = DoorRun {
         outdoor: out.len(),
         indoor: inn.len(),
@@ -549,11 +544,14 @@ fn door_run(
 /// outdoors, carried by VIO indoors, without a jump at the door.
 #[test]
 fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
-    let dir = std::env::var_os("VIO_TUM_DIR").map(std::path::PathBuf::from);
+    // TUM files of both world trajectories (and the truth) for evo_ape, no alignment.
+    let keep = std::env::var_os("VIO_TUM_DIR").map(std::path::PathBuf::from);
+    let dir = keep.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("chiro-door-{}", std::process::id())));
+    std::fs::create_dir_all(&dir).unwrap();
     // The two runs side by side (each its own flight, VIO and driver).
     let ((loose, lg, _), (tight, tg, tv)) = std::thread::scope(|scope| {
-        let l = scope.spawn(|| door_run(false, dir.as_deref()));
-        let t = door_run(true, dir.as_deref());
+        let l = scope.spawn(|| door_run(false, &dir));
+        let t = door_run(true, &dir);
         (l.join().unwrap(), t)
     });
     for (name, r, g) in [("loose", &loose, &lg), ("tight", &tight, &tg)] {
@@ -568,5 +566,30 @@ fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
     // GNSS inside the solve places the trajectory better than the alignment's anchor alone.
     assert!(tight.ate_out_m < loose.ate_out_m && tight.ate_in_m < loose.ate_in_m, "{tight:?} vs {loose:?}");
     assert_eq!(lg.tight_epochs, 0);
+    // Cross-check of the ATE with evo (when the project venv has it): no alignment.
+    let evo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/evo_ape");
+    for (name, r) in [("loose", &loose), ("tight", &tight)] {
+        let n = (r.outdoor + r.indoor) as f64;
+        let ours = ((r.outdoor as f64 * r.ate_out_m.powi(2) + r.indoor as f64 * r.ate_in_m.powi(2)) / n).sqrt();
+        if !evo.exists() {
+            eprintln!("SKIP evo_ape check: {} not found", evo.display());
+            break;
+        }
+        let out = std::process::Command::new(&evo)
+            .args(["tum", &format!("door_{name}_gt.tum"), &format!("door_{name}_est.tum"), "--no_warnings"])
+            .current_dir(&dir)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        let rmse: f64 = text
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("rmse").map(|v| v.trim().parse().unwrap()))
+            .unwrap_or_else(|| panic!("no rmse in evo_ape output: {text}"));
+        eprintln!("{name}: evo_ape (no alignment) rmse {rmse:.4} m, ours {ours:.4} m");
+        assert!((rmse - ours).abs() < 1e-3, "{name}: evo_ape {rmse} vs {ours}");
+    }
+    if keep.is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     assert!(tg.tight_epochs >= 5 && tv.gnss_epochs_attached >= 5, "{tg:?} {tv:?}");
 }
