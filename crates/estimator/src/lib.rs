@@ -27,21 +27,23 @@
 //! - [`driver`]: the online driver of the window (IMU readings and GNSS epochs in, one
 //!   estimate per keyframe out; initialization retried until it succeeds), which `chiro run`'s
 //!   estimator stage runs.
-//! - [`vio`]: RGB-D visual–inertial odometry (no GNSS): VINS-Mono-style initialization with
+//! - [`vio`]: RGB-D visual–inertial odometry: VINS-Mono-style initialization with
 //!   depth-metric translations ([`window::init::align_visual_inertial`]: gyro bias, gravity,
 //!   velocities), then the window with IMU and inverse-depth visual factors; degraded status,
 //!   bounded IMU propagation and reinitialization when tracking is lost. The driver runs it as
 //!   [`driver::DriverMode::Vio`] ([`driver::Driver::with_vio`]). [`vio::gnss_align`] fixes ψ
 //!   and the ENU anchor of a VIO trajectory from SPP positions and Doppler velocities (closed
-//!   form, refitted while satellites are there, kept indoors).
+//!   form, refitted while satellites are there, kept indoors); [`vio::gnss_fusion`] runs it in
+//!   the driver (`push_epoch` + `poll`: world ENU estimates once aligned) and, tightly coupled
+//!   (`VioConfig::gnss.tightly_coupled`), puts each epoch's pseudoranges and Dopplers into the
+//!   visual window (clocks, ψ as a variable, the VIO position gauge released).
 //! - [`kitti`]: GTSAM's `IMUKittiExampleGPS` on the window (example `kitti_imu_gps`).
 //! - [`vision`]: the visual front end (Shi–Tomasi corners on a grid, pyramidal KLT with a
 //!   forward–backward check, fundamental-matrix RANSAC, parallax keyframes, depth from an
 //!   RGB-D depth image): per frame a [`vision::VisionFrame`] of [`vision::FeatureObservation`]s.
 //!
 //! Not built yet: BeiDou/GLONASS broadcast decoding and GLONASS orbit integration, carrier
-//! phase, the tightly coupled GNSS + visual + IMU window (pseudorange/Doppler factors in the VIO
-//! window after the GNSS–VI alignment: the alignment is loosely coupled).
+//! phase.
 //!
 //! ```
 //! use chiro_estimator::so3;
