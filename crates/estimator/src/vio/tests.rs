@@ -593,3 +593,53 @@ fn driver_vio_gnss_loose_vs_tight_on_the_outdoor_to_indoor_flight() {
     }
     assert!(tg.tight_epochs >= 5 && tv.gnss_epochs_attached >= 5, "{tg:?} {tv:?}");
 }
+
+/// GNSS in the driver's `vio` mode on bad input: an epoch without a time or not after the
+/// previous one is refused (the driver unchanged), epochs with NaN/inf measurements or without
+/// ephemerides give no fix and no panic, an epoch ahead of the IMU waits for it.
+#[test]
+fn driver_vio_gnss_bad_epochs_are_refused_or_counted() {
+    use crate::driver::{Driver, DriverConfig, DriverMode};
+    use crate::gnss::EphemerisStore;
+    use chiro_types::gnss::{ObservationEpoch, SatObservation, Signal};
+    use chiro_types::time::GpsTime;
+    let vio = Vio::new(VioConfig::default(), 500.0).unwrap();
+    let mut d = Driver::with_vio(DriverConfig { mode: DriverMode::Vio, ..DriverConfig::default() }, vio).unwrap();
+    let t0 = 1.4e9;
+    let base_s = GpsTime::from_secs_since_epoch(t0).unwrap().to_stamp().as_secs_f64();
+    for k in 0..300 {
+        d.push_imu(base_s + k as f64 * 0.01, Vector3::new(0.0, 0.0, 9.81), Vector3::zeros()).unwrap();
+    }
+    let nav = chiro_sim::gnss::builtin_nav().unwrap();
+    let mut store = EphemerisStore::new();
+    store.klobuchar = nav.ionosphere;
+    let sats: Vec<_> = nav.ephemerides.iter().map(|e| e.sat).collect();
+    for e in nav.ephemerides {
+        store.insert(e);
+    }
+    let epoch = |s: f64, pr: f64, dop: f64| ObservationEpoch {
+        time: GpsTime::from_secs_since_epoch(t0 + s),
+        observations: sats
+            .iter()
+            .take(8)
+            .map(|sat| SatObservation {
+                pseudorange_m: Some(pr),
+                doppler_hz: Some(dop),
+                cn0_dbhz: Some(45.0),
+                ..SatObservation::new(*sat, Signal::L1C)
+            })
+            .collect(),
+    };
+    d.push_epoch(&epoch(0.5, f64::NAN, f64::INFINITY)).unwrap();
+    assert!(matches!(d.push_epoch(&epoch(0.5, 2.2e7, 0.0)), Err(InputError::NotIncreasing { .. })));
+    assert!(matches!(d.push_epoch(&ObservationEpoch { time: None, observations: vec![] }), Err(InputError::NoTime)));
+    d.push_epoch(&epoch(1.0, 2.2e7, 0.0)).unwrap();
+    d.push_epoch(&epoch(2.0, 1e300, f64::NAN)).unwrap();
+    d.push_epoch(&epoch(9.0, 2.2e7, 0.0)).unwrap();
+    assert!(d.poll(&store).unwrap().is_empty());
+    assert!(d.poll(&EphemerisStore::new()).unwrap().is_empty());
+    let c = d.vio_gnss_counters().unwrap();
+    assert_eq!(c.epochs, 3, "the epoch at 9 s waits for the IMU: {c:?}");
+    assert_eq!(c.aligned, 0, "{c:?}");
+    assert!(d.world().is_none() && d.gnss_alignment().is_none());
+}
