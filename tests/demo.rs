@@ -28,7 +28,8 @@ fn onnx_runtime_available() -> bool {
 }
 
 /// The default demo at its default 160×120: BatNet-tiny-sim labels the frames (when ONNX
-/// Runtime is available), the map is fused at the estimator's poses.
+/// Runtime is available), the map is fused at the simulator's poses (`--map-poses truth`, the
+/// default); the VIO runs beside it.
 #[test]
 fn demo_runs_and_reports_measured_figures() {
     let dir = tempfile::tempdir().unwrap();
@@ -48,6 +49,7 @@ fn demo_runs_and_reports_measured_figures() {
         "truth_mesh.ply",
         "spp.tum",
         "ldmf.tum",
+        "vio.tum",
         "truth.tum",
         "scene_graph.json",
         "scene_truth.json",
@@ -61,6 +63,8 @@ fn demo_runs_and_reports_measured_figures() {
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     // 5 s at 10 Hz, both ends included.
     assert_eq!(figure(&report, "frames_fused"), 51.0);
+    assert_eq!(figure(&report, "frames_at_true_pose"), 51.0);
+    assert_eq!(figure(&report, "frames_skipped_no_estimate"), 0.0);
     assert!(figure(&report, "mesh_triangles") > 1000.0, "{report}");
     // The mesh lies on the true surfaces: the median vertex is within a voxel (5 cm) of a face.
     assert!(figure(&report, "mesh_error_median_m") < 0.05, "{report}");
@@ -197,4 +201,44 @@ fn demo_ldmf_window_outdoors_and_indoors() {
     assert_eq!(rows.len() as f64, epochs);
     assert!(rows.iter().all(|r| r.len() == 8));
     assert!(rows.windows(2).all(|w| w[1][0] > w[0][0]));
+}
+
+/// `--map-poses estimate` at 320×240 (the VIO's front end needs the resolution: at 160×120 too
+/// few corners have depth to start it): the map is fused at the VIO's poses in the world frame
+/// once the GNSS–VI alignment has a fit (17 s into this take-off, when the flight has moved
+/// 3 m horizontally), every other frame is skipped and counted. Measured: 30 frames fused,
+/// VIO 0.036 m after an SE(3) alignment before GNSS, 1.09 m world ATE after it (the SPP
+/// anchor's error), mesh median 0.10 m at 0.2 m voxels (0.005 m at the true poses).
+#[test]
+fn demo_maps_at_estimated_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
+        .args(["demo", "--duration", "20", "--resolution", "320x240", "--voxel-size", "0.2", "--true-labels"])
+        .args(["--map-poses", "estimate", "-o"])
+        .arg(&out)
+        .status()
+        .expect("running chiro demo");
+    assert!(status.success(), "chiro demo failed: {status}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let (at_estimate, skipped) =
+        (figure(&report, "frames_at_estimated_pose"), figure(&report, "frames_skipped_no_estimate"));
+    assert_eq!(figure(&report, "frames_at_true_pose"), 0.0, "{report}");
+    assert_eq!(at_estimate + skipped, 201.0, "{report}");
+    assert_eq!(figure(&report, "frames_fused"), at_estimate, "{report}");
+    assert!(at_estimate >= 10.0, "{at_estimate} frames at estimated poses\n{report}");
+    // The VIO itself (odometry frame, before the alignment): centimetres after SE(3) alignment.
+    let se3 = figure(&report, "vio_ate_se3_m");
+    assert!(se3 < 0.15, "VIO ATE (SE(3)-aligned) {se3} m\n{report}");
+    // In the world frame, without any alignment to the truth: the SPP anchor's metre.
+    let world = figure(&report, "vio_ate_world_m");
+    assert!(world < 2.5, "VIO world ATE {world} m\n{report}");
+    let cam = figure(&report, "camera_position_error_rms_m");
+    assert!(cam < 2.5, "camera position error {cam} m\n{report}");
+    let median = figure(&report, "mesh_error_median_m");
+    assert!(median < 0.5, "mesh median {median} m at estimated poses\n{report}");
+    // vio.tum: the world-frame keyframes, 8 columns.
+    let tum = std::fs::read_to_string(out.join("vio.tum")).unwrap();
+    let rows: Vec<&str> = tum.lines().filter(|l| !l.starts_with('#')).collect();
+    assert!(rows.len() >= 5 && rows.iter().all(|r| r.split_whitespace().count() == 8), "{tum}");
 }

@@ -1,7 +1,8 @@
 //! Golden regression test of the `chiro demo` pipeline: a short simulated flight (6 s at 32×24,
 //! 0.2 m voxels, the simulator's labels so that no ONNX Runtime is needed) played back in
-//! lock-step through the estimator driver, the TSDF at the estimated poses, the mesher and the
-//! scene-graph builder; its outputs are compared with the committed files in
+//! lock-step through the estimator driver, the TSDF at the simulator's poses (`--map-poses
+//! truth`: at 32×24 the VIO has too few features to start), the mesher and the scene-graph
+//! builder; its outputs are compared with the committed files in
 //! `tests/golden/demo_6s/`:
 //!
 //! - `ldmf.tum`: the estimator's trajectory, every row within 1 mm (position) and 1e-5
@@ -118,7 +119,19 @@ fn demo_matches_golden_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .args(["demo", "--duration", "6", "--resolution", "32x24", "--voxel-size", "0.2", "--true-labels", "-o"])
+        .args([
+            "demo",
+            "--duration",
+            "6",
+            "--resolution",
+            "32x24",
+            "--voxel-size",
+            "0.2",
+            "--true-labels",
+            "--map-poses",
+            "truth",
+            "-o",
+        ])
         .arg(&out)
         .status()
         .expect("running chiro demo");

@@ -8,14 +8,21 @@
 //!    what the map fuses, and its labels are scored (mIoU) against the simulator's. Without
 //!    ONNX Runtime the demo stops with chiro-segnet's instructions (no silent fallback);
 //!    `--true-labels` fuses the simulator's labels instead.
-//! 3. chiro-estimator: `chiro_estimator::driver` (the code of `chiro run`'s estimator stage)
-//!    takes the IMU (200 Hz) and raw GNSS epochs as they come: `window::init` is retried until
-//!    it accepts ψ, then a keyframe per epoch (pseudorange + Doppler, IMU only indoors). Each
-//!    frame is fused (chiro-tsdf) at the driver's predicted camera pose; before the driver
-//!    initializes (or with `--true-poses`) at the simulator's pose. A reference map at the
-//!    true poses is scored beside it. If the driver never initializes, the demo's own window
-//!    loop runs afterwards from a stated prior (the simulator's initial orientation and
-//!    velocity, ψ = 0) and the report says so. SPP fixes are solved and scored too.
+//! 3. chiro-estimator, in lock-step with the log:
+//!    - the visual–inertial odometry (`chiro_estimator::driver::Driver::with_vio`, the code of
+//!      `chiro run`'s `vio` mode) on every rendered frame (colour + measured depth) and the IMU,
+//!      with the raw GNSS epochs (`push_epoch` + `poll`) feeding its GNSS–VI alignment: from the
+//!      alignment's first fit on its poses are in the world ENU frame. With `--map-poses
+//!      estimate` each frame is fused (chiro-tsdf) at the VIO's camera pose at the exposure
+//!      (`Driver::predict` × `body_from_camera`); frames without one (VIO initializing, not yet
+//!      aligned) are skipped and counted. With `--map-poses truth` (the default) every frame is
+//!      fused at the simulator's pose. A reference map at the true poses is scored beside an
+//!      estimated-pose map.
+//!    - the IMU + GNSS LDMF window (`chiro_estimator::driver` in GnssImu mode): `window::init`
+//!      retried until it accepts ψ, then a keyframe per epoch. If it never initializes, the
+//!      demo's own window loop runs afterwards from a stated prior (the simulator's initial
+//!      orientation and velocity, ψ = 0) and the report says so. SPP fixes are solved and
+//!      scored too.
 //! 4. chiro-hsg builds the scene graph from the fused map (its `TsdfVolume` adapter over the
 //!    map and an ESDF) and compares stories, rooms and objects with the simulator's truth.
 //! 5. A report (`report.md`) with the figures, and the files beside it.
@@ -69,12 +76,26 @@ pub struct DemoArgs {
     /// `make setup`); without it the demo stops with the instructions.
     #[arg(long, default_value = "models/batnet-tiny-sim.onnx")]
     pub model: PathBuf,
-    /// Fuse every frame at the simulator's true camera pose instead of the estimator's (for comparison).
-    #[arg(long)]
-    pub true_poses: bool,
+    /// The camera poses the map (TSDF, mesh, scene graph) is fused at: `estimate` = the
+    /// visual–inertial odometry's (chiro-estimator `vio`, camera + IMU) taken into the world ENU
+    /// frame by the GNSS–VI alignment (ψ and anchor from the SPP fixes), frames without such a
+    /// pose skipped and counted (the VIO needs `--resolution 320x240` or more); `truth` (the
+    /// default) = the simulator's true `world_from_camera`. The estimators run either way and
+    /// are scored in metres (world ENU) against the truth.
+    #[arg(long = "map-poses", value_enum, default_value_t = MapPoses::Truth)]
+    pub map_poses: MapPoses,
     /// Fuse the simulator's true labels instead of BatNet's (for comparison; no ONNX Runtime needed).
     #[arg(long)]
     pub true_labels: bool,
+}
+
+/// Which camera poses the map is fused at (`--map-poses`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MapPoses {
+    /// The simulator's true camera pose.
+    Truth,
+    /// The VIO pose in the world frame (GNSS–VI aligned); frames without one are skipped.
+    Estimate,
 }
 
 /// Probability given to the true class of a pixel (the rest is spread over the other classes).
@@ -96,6 +117,18 @@ const PLAN_PANEL_PX: u32 = 900;
 const TRAJECTORY_PX: u32 = 900;
 /// SPP refuses a solution whose post-fit residual RMS exceeds this, m.
 const SPP_MAX_RESIDUAL_RMS_M: f64 = 15.0;
+/// The front end's feature grid at 320 px image width (scaled with the width, at least 8 px):
+/// half chiro-estimator's default 32 px. With the default grid and corner threshold the
+/// simulator's apron and façades give too few corners with depth, and the initialization
+/// keeps restarting (measured at 320×240 on the 40 s flight: 306 of 401 frames initializing).
+const VIO_GRID_CELL_PX_AT_320: f64 = 16.0;
+/// The front end's absolute corner threshold (smaller structure-tensor eigenvalue, grey
+/// levels² per px²; chiro-estimator's default 2): the simulator's flat-shaded surfaces are
+/// weakly textured.
+const VIO_MIN_CORNER_SCORE: f64 = 0.5;
+/// Whether the GNSS epochs go into the visual window (chiro-estimator's
+/// `VioGnssConfig::tightly_coupled`) or only into the GNSS–VI alignment.
+const VIO_GNSS_TIGHTLY_COUPLED: bool = false;
 
 /// Wall-clock time per stage.
 #[derive(Debug, Default)]
@@ -108,6 +141,8 @@ struct Timings {
     accuracy: Duration,
     spp: Duration,
     ldmf: Duration,
+    vio: Duration,
+    align: Duration,
     esdf: Duration,
     hsg: Duration,
     write: Duration,
@@ -413,6 +448,87 @@ fn driver_config(spp: &SppConfig, origin: chiro_types::geo::Geodetic) -> chiro_e
     }
 }
 
+/// The VIO's settings for the simulated camera and IMU: the simulator's IMU densities, its
+/// `body_from_camera`, the front end's grid, corner spacing and border scaled to the image
+/// width (chiro-estimator's defaults are for 320 px and up).
+fn vio_config(sim: &Simulation) -> chiro_estimator::vio::VioConfig {
+    use chiro_estimator::preintegration::ImuNoise;
+    use chiro_estimator::vio::VioConfig;
+    use chiro_estimator::vision::FrontEndConfig;
+    use chiro_estimator::window::WindowConfig;
+    let n = sim.config().imu;
+    let scale = (f64::from(sim.camera().width) / 320.0).min(1.0);
+    let d = FrontEndConfig::default();
+    let front_end = FrontEndConfig {
+        grid_cell_px: (VIO_GRID_CELL_PX_AT_320 * scale).round().max(8.0) as usize,
+        min_distance_px: (d.min_distance_px * scale).max(4.0),
+        border_px: ((d.border_px as f64 * scale).round() as usize).max(4),
+        pyramid_levels: if scale < 1.0 { d.pyramid_levels.min(3) } else { d.pyramid_levels },
+        min_corner_score: VIO_MIN_CORNER_SCORE,
+        ..d
+    };
+    VioConfig {
+        window: WindowConfig {
+            max_keyframes: 10,
+            imu_noise: ImuNoise {
+                accel_sigma: n.accel_noise_density,
+                gyro_sigma: n.gyro_noise_density,
+                integration_sigma: 0.0,
+                accel_bias_sigma: n.accel_bias_random_walk,
+                gyro_bias_sigma: n.gyro_bias_random_walk,
+            },
+            gravity_mps2: -chiro_sim::imu::gravity_world().z,
+            max_iterations: 10,
+            relative_tolerance: 1e-9,
+            ..WindowConfig::default()
+        },
+        front_end,
+        body_from_camera: chiro_sim::body_from_camera(),
+        gnss: chiro_estimator::vio::gnss_fusion::VioGnssConfig {
+            tightly_coupled: VIO_GNSS_TIGHTLY_COUPLED,
+            ..Default::default()
+        },
+        ..VioConfig::default()
+    }
+}
+
+/// `truth ≈ R·est + t` (Umeyama, no scale): the RMS of the residuals after that SE(3) alignment.
+fn ate_se3_m(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<f64> {
+    if pairs.len() < 3 {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let me = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
+    let mt = pairs.iter().map(|p| p.1).sum::<Vector3<f64>>() / n;
+    let mut h = nalgebra::Matrix3::zeros();
+    for (e, g) in pairs {
+        h += (g - mt) * (e - me).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let d = (u * vt).determinant().signum();
+    let r = u * nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
+    let t = mt - r * me;
+    rms(pairs.iter().map(|(e, g)| (r * e + t - g).norm()))
+}
+
+/// One VIO keyframe of the run.
+#[derive(Debug, Clone)]
+struct VioRow {
+    /// Its stamp.
+    stamp: Stamp,
+    /// Body position in the VIO's odometry frame, m (before the first GNSS–VI alignment).
+    odom_m: Option<Vector3<f64>>,
+    /// Body position and `world_from_body` in the world ENU frame with the GNSS–VI alignment
+    /// current at its time (from the first alignment on).
+    world: Option<(Vector3<f64>, UnitQuaternion<f64>)>,
+    /// The true body position, m, and whether it is indoors.
+    truth_m: Vector3<f64>,
+    indoors: bool,
+    /// The VIO status name at this keyframe.
+    status: &'static str,
+}
+
 /// The simulator's flight limits for a flight `k` times faster along the same path (speed and
 /// heading rate times `k`, acceleration times `k²`: every knot interval divided by `k`).
 fn flight_limits(k: f64) -> anyhow::Result<chiro_sim::FlightLimits> {
@@ -510,6 +626,24 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut camera_errors_m: Vec<f64> = Vec::new();
     let mut camera_rot_errors_rad: Vec<f64> = Vec::new();
     let body_from_camera = chiro_sim::body_from_camera();
+    // The map's estimator: visual–inertial odometry (camera frames as rendered, colour + measured
+    // depth, and the IMU, on the stamp time scale) in `chiro_estimator::driver`'s Vio mode, as
+    // `chiro run`'s `vio` mode; the GNSS–VI alignment takes it into the world ENU frame.
+    let vio = chiro_estimator::vio::Vio::with_camera(vio_config(&sim), camera)
+        .map_err(|e| anyhow::anyhow!("VIO config: {e}"))?;
+    let mut vio_driver = chiro_estimator::driver::Driver::with_vio(
+        chiro_estimator::driver::DriverConfig {
+            mode: chiro_estimator::driver::DriverMode::Vio,
+            ..driver_config(&spp_cfg, *sim.enu().origin())
+        },
+        vio,
+    )
+    .map_err(|e| anyhow::anyhow!("VIO driver config: {e}"))?;
+    let mut first_alignment_stamp: Option<Stamp> = None;
+    let mut vio_rows: Vec<VioRow> = Vec::new();
+    let mut vio_refused = 0usize;
+    let mut frames_without_estimate: BTreeMap<&'static str, usize> = BTreeMap::new();
+    let mut frames_by_vio_status: BTreeMap<&'static str, usize> = BTreeMap::new();
 
     // ---- 2. the TSDF ----
     let tsdf_cfg =
@@ -518,7 +652,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut map = VolumetricMap::with_semantics(tsdf_cfg.clone(), label_map.clone()).context("creating the map")?;
     let mut integrator = MergedIntegrator::new(tsdf_cfg.clone());
     // The reference map at the true poses (geometry only), scored beside the estimated-pose map.
-    let mut ref_map = if args.true_poses {
+    let mut ref_map = if args.map_poses == MapPoses::Truth {
         None
     } else {
         Some(VolumetricMap::new(tsdf_cfg.clone()).context("creating the true-pose reference map")?)
@@ -584,6 +718,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 }
             }
             SimSample::Imu(i) => {
+                let t_vio = Instant::now();
+                if vio_driver.push_imu(i.stamp.as_secs_f64(), i.accel.0, i.gyro.0).is_err() {
+                    vio_refused += 1;
+                }
+                times.vio += t_vio.elapsed();
+                // The GNSS epochs the IMU has reached: SPP fixes into the GNSS–VI alignment.
+                let t_align = Instant::now();
+                if vio_driver.poll(&store).is_err() {
+                    vio_refused += 1;
+                }
+                if first_alignment_stamp.is_none() && vio_driver.world().is_some() {
+                    first_alignment_stamp = Some(i.stamp);
+                }
+                times.align += t_align.elapsed();
                 if let Some(s) = gps_s(i.stamp) {
                     imu.push((s, i.accel.0, i.gyro.0));
                     let t_est = Instant::now();
@@ -606,6 +754,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             SimSample::Gnss(g) => {
                 let truth_enu = sim.enu().to_enu(&g.receiver_ecef);
                 let indoors = sim.scene().is_inside(&truth_enu);
+                if vio_driver.push_epoch(&g.observations).is_err() {
+                    vio_refused += 1;
+                }
                 if driver.push_epoch(&g.observations).is_err() {
                     driver_refused += 1;
                 }
@@ -613,6 +764,63 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             }
             SimSample::Camera(frame) => {
                 bar.inc(1);
+                // The VIO first (this frame may become a keyframe), then the frame's pose from it.
+                let t_vio = Instant::now();
+                let frame_s = frame.stamp.as_secs_f64();
+                let depth_bytes = frame.depth_mm_bytes();
+                let pushed = match (frame.rgb_view(), frame.depth_view(&depth_bytes)) {
+                    (Ok(rgb), Ok(depth)) => vio_driver
+                        .push_frame(frame.stamp, &rgb, Some(chiro_estimator::vision::DepthInput::Mm(depth)))
+                        .map_err(|e| e.to_string()),
+                    (Err(e), _) | (_, Err(e)) => Err(e.to_string()),
+                };
+                match pushed {
+                    Ok(Some(e)) => {
+                        let truth = sim.trajectory().state(frame_s - sim.start_stamp().as_secs_f64()).position;
+                        // In the world frame once the alignment has a fit, else the VIO's own.
+                        let in_world = vio_driver.world().is_some();
+                        vio_rows.push(VioRow {
+                            stamp: frame.stamp,
+                            odom_m: (!in_world).then_some(e.position_m),
+                            world: in_world.then_some((e.position_m, e.orientation)),
+                            truth_m: truth,
+                            indoors: sim.scene().is_inside(&truth),
+                            status: e.status.name(),
+                        });
+                    }
+                    Ok(None) => {}
+                    Err(_) => vio_refused += 1,
+                }
+                let vio_status = vio_driver.status().name();
+                let estimated: Result<nalgebra::Isometry3<f64>, &'static str> =
+                    match (vio_driver.predict(frame_s), vio_driver.world().is_some()) {
+                        (None, _) => Err("VIO not running (initializing or reinitializing)"),
+                        (Some(_), false) => Err("VIO running, not yet GNSS-aligned"),
+                        (Some((p, q)), true) => {
+                            Ok(nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), q) * body_from_camera)
+                        }
+                    };
+                times.vio += t_vio.elapsed();
+                if let Ok(e) = &estimated {
+                    camera_errors_m.push((e.translation.vector - frame.world_from_camera.translation.vector).norm());
+                    camera_rot_errors_rad.push(e.rotation.angle_to(&frame.world_from_camera.rotation));
+                }
+                let world_from_camera = match (args.map_poses, estimated) {
+                    (MapPoses::Truth, _) => {
+                        frames_at_truth += 1;
+                        Some(frame.world_from_camera)
+                    }
+                    (MapPoses::Estimate, Ok(e)) => {
+                        frames_at_estimate += 1;
+                        *frames_by_vio_status.entry(vio_status).or_default() += 1;
+                        Some(e)
+                    }
+                    (MapPoses::Estimate, Err(why)) => {
+                        // Not fused (still in the true-pose reference map and the label scores).
+                        *frames_without_estimate.entry(why).or_default() += 1;
+                        None
+                    }
+                };
                 for &i in &frame.instances {
                     if i != 0 {
                         *instance_pixels.entry(i).or_default() += 1;
@@ -650,43 +858,20 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                         }
                     }
                 }
-                // The camera pose: the estimator's prediction at the exposure once it runs, else the truth.
-                let estimated = if args.true_poses {
-                    None
-                } else {
-                    gps_s(frame.stamp).and_then(|t| driver.predict(t)).map(|(p, q)| {
-                        nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), q) * body_from_camera
-                    })
-                };
-                let world_from_camera = match estimated {
-                    Some(e) => {
-                        frames_at_estimate += 1;
-                        camera_errors_m
-                            .push((e.translation.vector - frame.world_from_camera.translation.vector).norm());
-                        camera_rot_errors_rad.push(e.rotation.angle_to(&frame.world_from_camera.rotation));
-                        e
-                    }
-                    None => {
-                        frames_at_truth += 1;
-                        frame.world_from_camera
-                    }
-                };
                 let t_int = Instant::now();
-                if let Some(rm) = ref_map.as_mut() {
-                    let depth_bytes = frame.depth_mm_bytes();
-                    if let Ok(depth) = frame.depth_view(&depth_bytes) {
-                        let df = DepthFrame {
-                            depth: Depth::Mm(depth),
-                            color: None,
-                            camera,
-                            world_from_camera: Transform::new(frame.world_from_camera),
-                            stamp: frame.stamp,
-                        };
-                        let _ = integrator.integrate(rm, &df, None);
-                    }
+                if let Some(rm) = ref_map.as_mut()
+                    && let Ok(depth) = frame.depth_view(&depth_bytes)
+                {
+                    let df = DepthFrame {
+                        depth: Depth::Mm(depth),
+                        color: None,
+                        camera,
+                        world_from_camera: Transform::new(frame.world_from_camera),
+                        stamp: frame.stamp,
+                    };
+                    let _ = integrator.integrate(rm, &df, None);
                 }
-                let outcome = (|| -> anyhow::Result<usize> {
-                    let depth_bytes = frame.depth_mm_bytes();
+                let outcome = world_from_camera.map(|world_from_camera| -> anyhow::Result<usize> {
                     let df = DepthFrame {
                         depth: Depth::Mm(frame.depth_view(&depth_bytes)?),
                         color: Some(frame.rgb_view()?),
@@ -697,14 +882,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     let pv = ProbabilityView::new(classes, frame.width, frame.height, &probs)?;
                     let stats = integrator.integrate(&mut map, &df, Some(&pv))?;
                     Ok(stats.pixels_integrated)
-                })();
+                });
                 times.integrate += t_int.elapsed();
                 match outcome {
-                    Ok(n) => {
+                    None => {}
+                    Some(Ok(n)) => {
                         frames_ok += 1;
                         pixels_integrated += n;
                     }
-                    Err(e) => {
+                    Some(Err(e)) => {
                         frames_skipped += 1;
                         bar.println(format!("skipped frame {}: {e:#}", frame.index));
                     }
@@ -715,7 +901,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     if frames_ok == 0 {
-        bail!("none of the {n_frames} simulated frames could be fused");
+        let without: Vec<String> = frames_without_estimate.iter().map(|(k, n)| format!("{k}: {n}")).collect();
+        bail!(
+            "none of the {n_frames} simulated frames could be fused ({}); `--map-poses truth` fuses them at the \
+             simulator's poses",
+            if without.is_empty() { "integration failed".to_owned() } else { without.join(", ") }
+        );
     }
 
     // ---- mesh ----
@@ -893,6 +1084,32 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let ldmf_same_out = rms(same_ldmf.iter().copied());
     let spp_same_out = rms(same_spp.iter().copied());
 
+    // ---- 3c. the VIO's trajectory against the truth ----
+    // World ATE, no alignment: the keyframes made once the GNSS–VI alignment existed, each put
+    // into the world with the fit current at its time (as the map used them).
+    let vio_world_err = |indoors: Option<bool>| {
+        rms(vio_rows
+            .iter()
+            .filter(|r| indoors.is_none_or(|want| r.indoors == want))
+            .filter_map(|r| r.world.map(|(p, _)| (p - r.truth_m).norm())))
+    };
+    let vio_world_rows = vio_rows.iter().filter(|r| r.world.is_some()).count();
+    let vio_ate_world = vio_world_err(None);
+    let vio_ate_world_out = vio_world_err(Some(false));
+    let vio_ate_world_in = vio_world_err(Some(true));
+    // Before the first alignment the keyframes are in the VIO's odometry frame (yaw and origin
+    // arbitrary): their ATE after an SE(3) alignment to the truth.
+    let vio_odom_pairs: Vec<(Vector3<f64>, Vector3<f64>)> =
+        vio_rows.iter().filter_map(|r| r.odom_m.map(|p| (p, r.truth_m))).collect();
+    let vio_ate_se3 = ate_se3_m(&vio_odom_pairs);
+    let mut vio_status_counts: BTreeMap<&'static str, usize> = BTreeMap::new();
+    for r in &vio_rows {
+        *vio_status_counts.entry(r.status).or_default() += 1;
+    }
+    let vio_counters = vio_driver.vio().map(|v| v.counters()).unwrap_or_default();
+    let alignment = vio_driver.gnss_alignment().copied();
+    let gnss_counters = vio_driver.vio_gnss_counters().unwrap_or_default();
+
     // ---- 4. the scene graph ----
     let t_esdf = Instant::now();
     let blocks = map.tsdf().sorted_indices();
@@ -1008,6 +1225,31 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         }
         w.flush().with_context(|| format!("writing {}", ldmf_path.display()))?;
     }
+    let vio_path = out.join("vio.tum");
+    {
+        let mut w = create(&vio_path)?;
+        writeln!(
+            w,
+            "# chiro demo: VIO keyframes (camera + IMU) in the world ENU frame by the GNSS-VI alignment current at \
+             each one's time, world_from_body; keyframes before the first alignment are not in it"
+        )?;
+        for r in &vio_rows {
+            let Some((p, q)) = r.world else { continue };
+            writeln!(
+                w,
+                "{} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
+                tum_time(r.stamp),
+                p.x,
+                p.y,
+                p.z,
+                q.i,
+                q.j,
+                q.k,
+                q.w
+            )?;
+        }
+        w.flush().with_context(|| format!("writing {}", vio_path.display()))?;
+    }
     let truth_path = out.join("truth.tum");
     {
         let mut w = create(&truth_path)?;
@@ -1060,6 +1302,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 .filter_map(|(k, p, _)| epochs.get(*k).map(|e| (e.1.secs_since(start), *p)))
                 .collect(),
         },
+        crate::render::Series {
+            name: "VIO + GNSS alignment".into(),
+            color: [0, 160, 60],
+            style: crate::render::Style::Line,
+            points: vio_rows.iter().filter_map(|r| r.world.map(|(p, _)| (r.stamp.secs_since(start), p))).collect(),
+        },
     ];
     crate::render::trajectory_view(&series, TRAJECTORY_PX)
         .save(&traj_path)
@@ -1098,13 +1346,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
              class of each pixel, the rest spread over the others; no network ran."
         ),
     };
-    let pose_line = if args.true_poses {
-        "the simulator's **true** `world_from_camera` (`--true-poses`)".to_owned()
-    } else {
-        format!(
-            "the **estimated** camera pose (step 4, in lock-step: {frames_at_estimate} frames; the {frames_at_truth} \
-             before the estimator initialized at the true pose)"
-        )
+    let skipped_no_estimate: usize = frames_without_estimate.values().sum();
+    let pose_line = match args.map_poses {
+        MapPoses::Truth => "the simulator's **true** `world_from_camera` (`--map-poses truth`)".to_owned(),
+        MapPoses::Estimate => format!(
+            "the **estimated** camera pose (`--map-poses estimate`: the VIO of step 4 in the world frame, in \
+             lock-step: {frames_at_estimate} frames; {skipped_no_estimate} frames without such a pose not fused)"
+        ),
     };
     let _ = writeln!(r, "## What ran\n");
     let _ = writeln!(
@@ -1116,7 +1364,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
          probabilities of step 2, then marching cubes.\n\
          4. **chiro-estimator** single-point positioning (pseudorange least squares, Klobuchar + troposphere models) \
          on every simulated epoch, with an ephemeris store built from the same broadcast ephemerides; then the \
-         tightly coupled LDMF sliding window (IMU + pseudorange + Doppler) over the whole flight.\n\
+         tightly coupled LDMF sliding window (IMU + pseudorange + Doppler) over the whole flight; and the \
+         visual–inertial odometry (`chiro_estimator::driver` in Vio mode: the front end on the rendered colour + \
+         measured depth, the LDMF window with IMU and inverse-depth visual factors), taken into the world ENU frame by \
+         the GNSS–VI alignment (ψ and anchor fitted online from the SPP fixes and Doppler velocities).\n\
          5. **chiro-hsg** `Builder` over `TsdfVolume` (the map's surface voxels with the label map's roles + an ESDF \
          over the whole map), one update at the end of the flight.\n"
     );
@@ -1182,22 +1433,30 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(
         r,
         "- Camera poses the map was fused at: `frames_at_estimated_pose`: {frames_at_estimate}, \
-         `frames_at_true_pose`: {frames_at_truth} ({})",
-        if args.true_poses {
-            "`--true-poses`: every frame at the simulator's pose"
-        } else {
-            "the estimator's prediction at each exposure (`Driver::predict` from the latest keyframe and the IMU, \
-             times the simulator's `body_from_camera`); frames before the estimator initialized, or with no \
-             prediction, at the simulator's true pose"
+         `frames_at_true_pose`: {frames_at_truth}, `frames_skipped_no_estimate`: {skipped_no_estimate} ({})",
+        match args.map_poses {
+            MapPoses::Truth => "`--map-poses truth`: every frame at the simulator's pose",
+            MapPoses::Estimate =>
+                "`--map-poses estimate`: the VIO's pose at each exposure (`Vio::predict`, the newest keyframe \
+                 propagated with the IMU) in the world frame by the GNSS–VI alignment current then, times the \
+                 simulator's `body_from_camera`; a frame without one is not fused",
         }
     );
+    for (why, n) in &frames_without_estimate {
+        let _ = writeln!(r, "  - not fused, {why}: {n}");
+    }
+    for (status, n) in &frames_by_vio_status {
+        let _ = writeln!(r, "  - fused at an estimated pose while the VIO was `{status}`: {n}");
+    }
     camera_errors_m.sort_by(f64::total_cmp);
     let _ = writeln!(
         r,
-        "  - `camera_position_error_rms_m`: {} (median {}, max {}) over the frames at estimated poses",
+        "  - `camera_position_error_rms_m`: {} (median {}, max {}) over the {} frames with an estimated world pose \
+         (fused or not)",
         fmt_opt(rms(camera_errors_m.iter().copied()), 3),
         fmt_opt(percentile(&camera_errors_m, 0.5), 3),
-        fmt_opt(camera_errors_m.last().copied(), 3)
+        fmt_opt(camera_errors_m.last().copied(), 3),
+        camera_errors_m.len()
     );
     let _ = writeln!(
         r,
@@ -1294,6 +1553,91 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(r, "- `ldmf_rms_3d_indoors_m`: {} (SPP: {})", fmt_opt(ldmf_in_3d, 2), fmt_opt(spp_in_3d, 2));
     let _ = writeln!(r, "- `ldmf_max_3d_indoors_m`: {}", fmt_opt(ldmf_max_in, 2));
     let _ = writeln!(r, "- `ldmf_s`: {:.3}", times.ldmf.as_secs_f64());
+    let _ = writeln!(r, "\n### VIO (camera + IMU) with the GNSS–VI alignment (chiro-estimator)\n");
+    let gc = vio_driver.vio().map(|v| v.config().gnss.clone()).unwrap_or_default();
+    let _ = writeln!(
+        r,
+        "`chiro_estimator::driver::Driver::with_vio` on every rendered frame (colour + measured depth) and the 200 Hz \
+         IMU, a keyframe every {} s of camera time, and the raw GNSS epochs (`push_epoch` + `poll`): SPP fixes with \
+         PDOP ≤ {} (σ {} m × PDOP, Doppler velocity σ {} m/s) refit the GNSS–VI alignment (ψ and anchor, \
+         `vio::gnss_fusion`, {}) while the VIO runs; indoors the last fit is kept. From the first fit on the \
+         estimates are in the world ENU frame.\n",
+        vio_driver.vio().map_or(f64::NAN, |v| v.config().keyframe_period_s),
+        gc.max_pdop,
+        gc.fix_sigma_m,
+        gc.velocity_sigma_mps,
+        if gc.tightly_coupled {
+            "tightly coupled: pseudoranges and Dopplers in the visual window after the first fit"
+        } else {
+            "loosely coupled: the VIO window has no GNSS factors"
+        }
+    );
+    let _ = writeln!(r, "- `vio_keyframes`: {}", vio_rows.len());
+    let statuses: Vec<String> = vio_status_counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    let _ = writeln!(r, "- VIO status at its keyframes: {}", statuses.join(", "));
+    let _ = writeln!(
+        r,
+        "- VIO counters: `vio_initializations`: {}, `vio_untracked_keyframes`: {}, `vio_alignment_failures`: {}, \
+         `vio_init_restarts`: {}, `vio_solve_failures`: {}; inputs refused: {vio_refused}",
+        vio_counters.initializations,
+        vio_counters.untracked_keyframes,
+        vio_counters.alignment_failures,
+        vio_counters.init_restarts,
+        vio_counters.solve_failures
+    );
+    let _ = writeln!(
+        r,
+        "- GNSS side: {} epochs, {} without an SPP fix, {} refused for PDOP, {} before the VIO ran, `vio_gnss_fixes_aligned`: \
+         {}, gated {}",
+        gnss_counters.epochs,
+        gnss_counters.no_fix,
+        gnss_counters.pdop_rejected,
+        gnss_counters.unpaired,
+        gnss_counters.aligned,
+        gnss_counters.gated
+    );
+    match &alignment {
+        Some(f) => {
+            let _ = writeln!(
+                r,
+                "- GNSS–VI alignment: first fit at {:.1} s of the flight; final ψ {:.4} rad (σ {:.4}), fit RMS {:.2} m \
+                 over {} positions and {} velocities",
+                first_alignment_stamp.map_or(f64::NAN, |s| s.secs_since(sim.start_stamp())),
+                f.yaw_rad,
+                f.yaw_sigma_rad,
+                f.rms_m,
+                f.positions,
+                f.velocities
+            );
+        }
+        None => {
+            let _ = writeln!(r, "- GNSS–VI alignment: **never fitted**, so no estimate reached the world frame");
+        }
+    }
+    let _ = writeln!(
+        r,
+        "- `vio_ate_world_m`: {} over the {vio_world_rows} keyframes after the first alignment (world ENU, **no \
+         alignment to the truth**: the GNSS-anchored estimate as the map used it); outdoors \
+         `vio_ate_world_outdoors_m`: {}, indoors `vio_ate_world_indoors_m`: {}",
+        fmt_opt(vio_ate_world, 3),
+        fmt_opt(vio_ate_world_out, 3),
+        fmt_opt(vio_ate_world_in, 3)
+    );
+    let _ = writeln!(
+        r,
+        "- `vio_ate_se3_m`: {} over the {} keyframes before the first alignment (the VIO's odometry frame, yaw and \
+         origin arbitrary), **after an SE(3) (Umeyama) alignment** to the truth",
+        fmt_opt(vio_ate_se3, 3),
+        vio_odom_pairs.len()
+    );
+    let _ = writeln!(
+        r,
+        "- `vio_s`: {:.3} (front end + window), `gnss_alignment_s`: {:.3} (online SPP + fits); `vio_ms_per_frame`: \
+         {:.1}",
+        times.vio.as_secs_f64(),
+        times.align.as_secs_f64(),
+        times.vio.as_secs_f64() * 1e3 / n_frames.max(1) as f64
+    );
     let _ = writeln!(r, "\n### Scene graph (chiro-hsg) vs the simulator's truth\n");
     let _ = writeln!(r, "- `esdf_blocks`: {esdf_blocks}");
     let _ = writeln!(
@@ -1343,7 +1687,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         r,
         "![plan](plan.png)\n\n`plan.png`: {} story panel(s), {} mesh triangles, {} rooms, {} door connections, {} objects \
          drawn (ceilings cut away; walls as outlines).\n\n![trajectory](trajectory.png)\n\n`trajectory.png`: truth \
-         (black), GPS SPP fixes (orange), LDMF keyframes (blue), from above and height over time.",
+         (black), GPS SPP fixes (orange), LDMF (IMU + GNSS) keyframes (blue), VIO keyframes in the world frame by the \
+         GNSS–VI alignment (green), from above and height over time.",
         plan_stats.panels,
         plan_stats.triangles_drawn,
         plan_stats.rooms_drawn,
@@ -1361,6 +1706,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         ("mesh accuracy", times.accuracy),
         ("SPP", times.spp),
         ("LDMF window (IMU + GNSS)", times.ldmf),
+        ("VIO (front end + visual-inertial window)", times.vio),
+        ("GNSS-VI alignment (online SPP + fits)", times.align),
         ("ESDF", times.esdf),
         ("scene graph", times.hsg),
         ("writing files", times.write),
@@ -1374,8 +1721,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(r, "\n## Not built yet (so not in this demo)\n");
     let _ = writeln!(
         r,
-        "- **LDMF visual factors**: the window runs on IMU + GNSS only; indoors the camera pose drifts on the IMU \
-         alone, and the map fused at it with it.\n\
+        "- **One tightly coupled GNSS + visual + IMU window**: the VIO window has no GNSS factors; the GNSS–VI \
+         alignment is loosely coupled (ψ and anchor fitted to the SPP fixes), and the IMU + GNSS LDMF window runs \
+         beside it for its own figures.\n\
          - **The live runtime pipeline** (`chiro run`, iceoryx2 stages): not used; the demo runs the crates in \
          its own loop and writes `demo.mcap` itself.\n\
          - The scene graph is built once at the end, not incrementally during the flight.\n\
@@ -1388,11 +1736,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&truth_mesh_path, "the simulator's true surface mesh"),
         (&spp_path, "SPP trajectory (TUM, world ENU)"),
         (&ldmf_path, "LDMF window keyframes (TUM, world ENU)"),
+        (&vio_path, "VIO keyframes in the world frame after the GNSS-VI alignment (TUM, world ENU)"),
         (&truth_path, "true trajectory (TUM, world ENU)"),
         (&hsg_path, "scene graph (chiro HSG JSON)"),
         (&scene_path, "simulator scene truth (JSON)"),
         (&plan_path, "top-down plan per story: semantic mesh with the room graph over it (PNG)"),
-        (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF (PNG)"),
+        (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF, VIO (PNG)"),
         (
             &mcap_path,
             "output MCAP: the simulated inputs plus /chiro/pose, /tf, /chiro/labels, /chiro/mesh (Foxglove \
@@ -1408,17 +1757,25 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     println!(
         "chiro demo: {frames_ok} frames fused at {fps:.1} FPS, mesh {} triangles (median error {} m), \
-         SPP {}/{} epochs (3-D RMS {} m), scene graph {} stories / {} rooms / {} objects, {total_s:.1} s",
+         SPP {}/{} epochs (3-D RMS {} m), VIO {} keyframes (world ATE {} m, no alignment), map at {} poses \
+         ({frames_at_estimate} estimated, {skipped_no_estimate} skipped), scene graph {} stories / {} rooms / {} \
+         objects, {total_s:.1} s",
         mesh.triangles.len(),
         fmt_opt(mesh_median_m, 3),
         solved.len(),
         spp_rows.len(),
         fmt_opt(spp_3d_rms, 2),
+        vio_rows.len(),
+        fmt_opt(vio_ate_world, 3),
+        match args.map_poses {
+            MapPoses::Truth => "true",
+            MapPoses::Estimate => "estimated",
+        },
         hsg_stats.stories,
         hsg_stats.rooms,
         hsg_stats.entities,
     );
-    for (p, what) in &files {
+    for (p, what) in files.iter().filter(|(p, _)| **p != mcap_path) {
         println!("  {:<40} {what}", p.display());
     }
     println!(
