@@ -1,6 +1,7 @@
 //! `chiro run` in `rgbd-odometry` mode (configs/rgbd-odometry.toml: camera only) on the first
 //! 60 frames of the real 7-Scenes track against its ground truth, SE(3)-aligned (Umeyama
-//! here, cross-checked with `evo_ape -a` when `.venv` has it); and broken camera input.
+//! here, cross-checked with `evo_ape -a` when `.venv` has it) with no frame losing tracking; and
+//! broken camera input.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
 use std::collections::BTreeMap;
@@ -80,11 +81,23 @@ fn seven_scenes_first_60_frames_ate() {
     let gt = poses(&log, "/ground_truth/pose");
     let est = poses(&out, "/chiro/pose");
     assert_eq!(est.len(), 60, "a pose per frame");
+    // No frame loses tracking. The counters ride on every state message; the last has them
+    // all. Before commit 6981cc1 (the KLT's coarse levels polished to 0.01 px) 23 of these 60
+    // frames were lost from frame 31 on, where the camera speeds up (183 of all 300).
+    let last_state: serde_json::Value = read_messages(&out)
+        .unwrap()
+        .iter()
+        .rfind(|m| m.topic == "/chiro/estimator/state")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .expect("state messages");
+    assert_eq!(last_state["rgbd"]["frames"], 60, "{last_state}");
+    assert_eq!(last_state["rgbd"]["lost"], 0, "tracking lost: {last_state}");
+    assert_eq!(last_state["rgbd"]["restarts"], 0, "{last_state}");
     let (e, g): (Vec<_>, Vec<_>) = est.iter().filter_map(|(t, p)| gt.get(t).map(|g| (*p, *g))).unzip();
     assert_eq!(e.len(), 60, "every estimate has the ground truth of its stamp");
     let ate = ate_rmse_m(&e, &g);
     eprintln!("7-Scenes 60 frames: ATE RMSE {ate:.4} m (SE(3)-aligned)");
-    // Measured 0.083 m (see BENCHMARKS.md); the bound leaves margin.
+    // Measured 0.083 m before 6981cc1, 0.0103 m since (see BENCHMARKS.md); the bound leaves margin.
     assert!(ate < 0.15, "ATE RMSE {ate} m");
     let evo = repo().join(".venv/bin/evo_ape");
     if !evo.is_file() {

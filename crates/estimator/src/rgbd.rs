@@ -405,3 +405,89 @@ impl RgbdOdometry {
         Ok(pose)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix4, Rotation3};
+    use std::path::PathBuf;
+
+    fn scenes() -> Option<PathBuf> {
+        let base = std::env::var_os("CHIRO_DATA_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+        let d = base.join("rgbd-7scenes");
+        d.join("camera-intrinsics.txt").is_file().then_some(d)
+    }
+
+    /// RGB bytes, u16-mm depth bytes and the ground-truth `world_from_camera` of 7-Scenes
+    /// frame `2k` (the importer's stamps: frame N at N/30 s).
+    fn frame(dir: &std::path::Path, k: usize) -> (Vec<u8>, Vec<u8>, Isometry3<f64>) {
+        let stem = dir.join(format!("frame-{:06}", 2 * k));
+        let rgb = image::open(stem.with_extension("color.jpg")).unwrap().to_rgb8().into_raw();
+        let d = image::open(stem.with_extension("depth.png")).unwrap().to_luma16();
+        let depth = d.as_raw().iter().flat_map(|v| v.to_le_bytes()).collect();
+        let v: Vec<f64> = std::fs::read_to_string(stem.with_extension("pose.txt"))
+            .unwrap()
+            .split_whitespace()
+            .map(|s| s.parse().unwrap())
+            .collect();
+        let m = Matrix4::from_row_slice(&v[..16]);
+        let r = Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+        let pose = Isometry3::from_parts(
+            Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+            UnitQuaternion::from_rotation_matrix(&r),
+        );
+        (rgb, depth, pose)
+    }
+
+    /// The 7-Scenes track's first 60 frames (the camera speeds up to 2–4 cm per frame from
+    /// frame 30 on): no frame loses tracking. With the KLT's coarse levels polished to
+    /// 0.01 px, as before commit 6981cc1, 23 of these 60 frames were lost (183 of 300) in a
+    /// cascade of restarts. A dark frame costs that frame and the next one only (the front end
+    /// re-detects on the next), and the trajectory goes on. Errors against the ground truth in
+    /// the first camera's frame (the odometry's world), no alignment.
+    #[test]
+    fn seven_scenes_keeps_tracking_and_recovers_from_a_dark_frame() {
+        let Some(dir) = scenes() else {
+            println!(
+                "SKIP seven_scenes_keeps_tracking_and_recovers_from_a_dark_frame: no rgbd-7scenes (CHIRO_DATA_DIR)"
+            );
+            return;
+        };
+        let cam = PinholeCamera::new(640, 480, 585.0, 585.0, 320.0, 240.0).unwrap();
+        let frames: Vec<_> = (0..60).map(|k| frame(&dir, k)).collect();
+        let first_inv = frames[0].2.inverse();
+        for dark in [None, Some(40)] {
+            let mut odo = RgbdOdometry::new(RgbdConfig::default(), cam).unwrap();
+            let mut lost_at = Vec::new();
+            let mut sq = 0.0;
+            for (k, (rgb, depth, truth)) in frames.iter().enumerate() {
+                let black = vec![0u8; rgb.len()];
+                let rgb = if dark == Some(k) { &black } else { rgb };
+                let dv = DepthInput::Mm(ImageView::tight(640, 480, depth).unwrap());
+                let stamp = Stamp::from_secs_f64((2 * k) as f64 / 30.0);
+                let e = odo.process(stamp, &ImageView::tight(640, 480, rgb).unwrap(), Some(dv)).unwrap();
+                if e.degraded.is_some() {
+                    lost_at.push(k);
+                }
+                let t = (first_inv * truth).translation.vector;
+                sq += (e.world_from_camera.translation.vector - t).norm_squared();
+            }
+            let rmse = (sq / frames.len() as f64).sqrt();
+            println!(
+                "7-Scenes 60 frames, dark frame {dark:?}: lost at {lost_at:?}, position RMSE {rmse:.4} m, {:?}",
+                odo.counters()
+            );
+            match dark {
+                None => assert!(lost_at.is_empty(), "lost at {lost_at:?}"),
+                Some(d) => {
+                    assert!(lost_at.iter().all(|k| *k == d || *k == d + 1), "dark frame {d}: lost at {lost_at:?}")
+                }
+            }
+            assert_eq!(odo.counters().lost as usize, lost_at.len());
+            // The pipeline test's bound on these frames (SE(3)-aligned there; none here).
+            assert!(rmse < 0.15, "position RMSE {rmse} m");
+        }
+    }
+}
