@@ -95,6 +95,15 @@ def main(argv=None) -> None:
     curve = ", ".join(f"{r['epoch']}: {100 * r['val_miou']:.1f}" for r in evals)
     curve = (f"Val mIoU by epoch (PyTorch, this run): {curve}." if evals
              else "No val evaluation during training yet (every few epochs; see the run's history).")
+    ema_evals = [r for r in history if "ema_val_miou" in r]
+    if ema_evals:
+        curve += (" With the moving average of the weights (`train --ema "
+                  f"{run_args.get('ema')}`): "
+                  + ", ".join(f"{r['epoch']}: {100 * r['ema_val_miou']:.1f}" for r in ema_evals) + ".")
+    which = args.which_weights
+    if best.get("ema") is not None:
+        which += (f"; the exponential moving average of the weights, decay {best['ema']} per iteration, "
+                  "BatchNorm buffers included")
     goal = ("Goal (issue 6): at least 60 % val mIoU from scratch. The paper reports 77.9 % on CamVid test\n"
             "with its own training at 960×720 (train+val, GPU); DDRNet-23-slim 74.4 % with ImageNet\n"
             "pretraining." if tiny else
@@ -115,7 +124,7 @@ CamVid. {args.status}
 | input | `image` float32 [batch, 3, {h}, {w}], RGB in [0, 1] (normalization inside); output `probs` [batch, 11, {h}, {w}] softmax |
 | data | `../shared/data/camvid` train (367 images, 480×360 as shipped there) for training, val (101) for the figures below; the paper's test split is not available here |
 | recipe | AdamW lr {run_args.get('lr')} weight decay {run_args.get('weight_decay')}, poly power {run_args.get('poly_power')}, batch {run_args.get('batch')}, random scale {{0.5, 0.75, 1, 1.25, 1.5}} of 360×480, crop {run_args.get('crop')}, color jitter 0.4, horizontal flip; cross-entropy ignoring void (11) + 0.4 × auxiliary head |
-| weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule ({args.which_weights}) |
+| weights shipped | epoch {best['epoch']} of a {run_args.get('epochs')}-epoch schedule ({which}) |
 | training so far | {last['epoch']} epoch{'' if last['epoch'] == 1 else 's'}, {last['train_seconds'] / 60:.0f} min of training wall time |
 | hardware | CPU only: {cpu_name()}, {hardware} |
 | val mIoU ({torch_how}, the shipped epoch) | {100 * torch_miou:.2f} % |
