@@ -5,7 +5,9 @@
 //! renders the median error 10–19 frames after detection drops from 1.6 px to 0.5 px),
 //! corners whose window straddles a depth edge refused where a depth image is given,
 //! fundamental-matrix RANSAC on undistorted coordinates, VINS-Mono style keyframe selection by
-//! parallax and track count, and depth for every feature from an aligned depth image.
+//! parallax and track count, and depth for every feature from an aligned depth image or, where
+//! a rectified stereo pair is given instead ([`FrontEnd::process_stereo`]), from ZNCC matching
+//! along the epipolar line with a left–right check and subpixel refinement ([`stereo`]).
 //!
 //! One call per camera frame, [`FrontEnd::process`], returns a [`VisionFrame`]: the
 //! features seen in this frame ([`FeatureObservation`]: a stable track id, the measured pixel,
@@ -22,8 +24,7 @@
 //! blocks); each feature is tracked independently, so the output is identical for any thread
 //! count. RANSAC draws from a ChaCha8 generator with a fixed seed: the output is reproducible.
 //!
-//! Not built: stereo matching along the epipolar line (depth comes from a depth image only),
-//! gyro-aided rotation compensation of the parallax and of the tracking guess.
+//! Not built: gyro-aided rotation compensation of the parallax and of the tracking guess.
 //!
 //! ```
 //! use chiro_estimator::vision::{FrontEnd, FrontEndConfig};
@@ -56,6 +57,7 @@ mod detect;
 mod klt;
 mod pyramid;
 mod ransac;
+pub mod stereo;
 #[cfg(test)]
 mod tests;
 
@@ -66,6 +68,7 @@ pub use klt::{
 };
 pub use pyramid::{GrayImage, LEVEL_PAD_PX, PaddedImage, Pyramid};
 pub use ransac::{RansacResult, ransac_fundamental, sampson_sq};
+pub use stereo::{StereoConfig, StereoError, StereoMatch, StereoMatcher, StereoReject};
 
 use chiro_types::camera::CameraError;
 use chiro_types::{DepthM, DepthMm, ImageView, PinholeCamera, Rgb8, Stamp};
@@ -307,6 +310,14 @@ pub enum VisionError {
         /// The previous accepted frame's stamp, s.
         previous_s: f64,
     },
+    /// The stereo configuration or pair is unusable (see [`FrontEnd::process_stereo`]).
+    #[error("frame {index}: {source}")]
+    Stereo {
+        /// The frame number (frames offered so far, from 0).
+        index: u64,
+        /// What is wrong.
+        source: StereoError,
+    },
 }
 
 /// One feature seen in a frame: what the visual factors and the pipeline consume.
@@ -491,6 +502,8 @@ pub struct FrontEnd {
     last_stamp: Option<Stamp>,
     counters: FrontEndCounters,
     out: VisionFrame,
+    /// The stereo matcher of [`FrontEnd::process_stereo`], made on first use.
+    stereo: Option<StereoMatcher>,
 }
 
 impl FrontEnd {
@@ -534,6 +547,7 @@ impl FrontEnd {
             last_stamp: None,
             counters: FrontEndCounters::default(),
             out: VisionFrame { features: Vec::with_capacity(n), ..VisionFrame::default() },
+            stereo: None,
             config,
             camera,
         })
@@ -575,6 +589,72 @@ impl FrontEnd {
             + self.templates.capacity()
             + self.slot_used.capacity()
             + self.out.features.capacity()
+            + self.stereo.as_ref().map_or(0, StereoMatcher::capacity)
+    }
+
+    /// Sets the stereo matching of [`FrontEnd::process_stereo`] (allocates its buffers; without
+    /// this call the first stereo frame makes one with [`StereoConfig::default`]).
+    pub fn set_stereo(&mut self, config: StereoConfig) -> Result<(), VisionError> {
+        let m = StereoMatcher::new(config, &self.camera)
+            .map_err(|source| VisionError::Stereo { index: self.offered, source })?;
+        self.stereo = Some(m);
+        Ok(())
+    }
+
+    /// [`FrontEnd::process`] for a rectified stereo pair instead of a colour + depth pair:
+    /// `left` is the frame (the camera's intrinsics), `right` the image of the same intrinsics
+    /// from `baseline_m` metres along the left camera's +x axis. Every feature's depth comes
+    /// from matching it along its row of `right` ([`StereoMatcher`]); depths outside
+    /// [`FrontEndConfig::min_depth_m`]..[`FrontEndConfig::max_depth_m`] are dropped. A right
+    /// image of the wrong size (counted in [`FrontEndCounters::refused_depth_size`]) or a
+    /// baseline that is not finite and positive refuses the frame before anything changes but
+    /// the counters.
+    pub fn process_stereo(
+        &mut self,
+        stamp: Stamp,
+        left: &ImageView<'_, Rgb8>,
+        right: &ImageView<'_, Rgb8>,
+        baseline_m: f64,
+    ) -> Result<&VisionFrame, VisionError> {
+        let index = self.offered;
+        let (cw, ch) = (self.camera.width, self.camera.height);
+        if left.width() == cw && left.height() == ch && (right.width(), right.height()) != (cw, ch) {
+            self.offered += 1;
+            self.counters.refused_depth_size += 1;
+            return Err(VisionError::ImageSize {
+                what: "right",
+                index,
+                width: right.width(),
+                height: right.height(),
+                expected_width: cw,
+                expected_height: ch,
+            });
+        }
+        if !(baseline_m.is_finite() && baseline_m > 0.0) {
+            self.offered += 1;
+            return Err(VisionError::Stereo { index, source: StereoError::Baseline { baseline_m } });
+        }
+        if self.stereo.is_none() {
+            self.set_stereo(StereoConfig::default())?;
+        }
+        self.process(stamp, left, None)?;
+        let (lo, hi) = (self.config.min_depth_m, self.config.max_depth_m);
+        let (Some(matcher), out) = (self.stereo.as_mut(), &mut self.out) else {
+            return Ok(&self.out);
+        };
+        matcher.load(left, right, baseline_m).map_err(|source| VisionError::Stereo { index, source })?;
+        for f in &mut out.features {
+            f.depth_m = match matcher.match_point(f.px) {
+                Ok(Ok(m)) if m.depth_m >= lo && m.depth_m <= hi => Some(m.depth_m),
+                _ => None,
+            };
+            if f.depth_m.is_some() {
+                out.stats.with_depth += 1;
+            } else {
+                out.stats.depth_invalid += 1;
+            }
+        }
+        Ok(&self.out)
     }
 
     /// Processes one colour frame (with an aligned depth image where there is one): tracks
