@@ -608,7 +608,9 @@ impl FrontEnd {
     /// [`FrontEndConfig::min_depth_m`]..[`FrontEndConfig::max_depth_m`] are dropped. A right
     /// image of the wrong size (counted in [`FrontEndCounters::refused_depth_size`]) or a
     /// baseline that is not finite and positive refuses the frame before anything changes but
-    /// the counters.
+    /// the counters. The pair must be rectified (no lens distortion left, rows aligned); the
+    /// depth-edge check on new corners ([`FrontEndConfig::detect_max_depth_curvature`]) needs a
+    /// depth image and is not applied here.
     pub fn process_stereo(
         &mut self,
         stamp: Stamp,
