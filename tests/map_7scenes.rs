@@ -7,6 +7,10 @@
 //! covered by the mesh (completeness).
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
+mod common;
+
+use common::{ok, repo, s, scenes};
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -20,31 +24,6 @@ const STRIDE_PX: u32 = 4;
 /// The depth range the map takes (`configs/rgbd-7scenes-map.toml`: `min_ray_length_m`,
 /// `max_ray_length_m`).
 const DEPTH_RANGE_M: (f64, f64) = (0.1, 4.0);
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn scenes() -> Option<PathBuf> {
-    let d = std::env::var_os("CHIRO_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared/data"));
-    let d = d.join("rgbd-7scenes");
-    d.join("camera-intrinsics.txt").is_file().then_some(d)
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .current_dir(repo())
-        .args(args)
-        .output()
-        .expect("the chiro binary runs");
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "chiro {args:?} failed:\n{text}");
-    text
-}
 
 /// Whitespace-separated numbers of a text file.
 fn numbers(path: &Path) -> Vec<f64> {

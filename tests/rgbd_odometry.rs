@@ -4,34 +4,17 @@
 //! broken camera input.
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
+mod common;
+
+use common::{ok, repo, s, scenes};
+
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use chiro_runtime::log::{LogMessage, LogWriter, read_messages};
 use chiro_runtime::wire::{self, PoseStampedMsg};
 use nalgebra::{Matrix3, Vector3};
-
-fn ok(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_chiro")).args(args).output().expect("the chiro binary runs");
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "chiro {args:?} failed:\n{text}");
-    text
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn scenes() -> Option<PathBuf> {
-    let d = std::env::var_os("CHIRO_DATA_DIR").map(PathBuf::from).unwrap_or_else(|| repo().join("../shared/data"));
-    let d = d.join("rgbd-7scenes");
-    d.join("camera-intrinsics.txt").is_file().then_some(d)
-}
 
 fn config() -> String {
     s(&repo().join("configs/rgbd-odometry.toml")).to_owned()
