@@ -269,7 +269,7 @@ fn bad_input_is_skipped_counted_and_degrades() {
 
 /// `truth ≈ R·est + t` (Umeyama, no scale) over matched pairs; the RMS of the residuals.
 fn ate_se3_m(est: &[[f64; 8]], truth: &BTreeMap<i64, [f64; 3]>) -> (f64, usize) {
-    use nalgebra::{Matrix3, Vector3};
+    use nalgebra::Vector3;
     let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = est
         .iter()
         .filter_map(|r| {
@@ -278,20 +278,8 @@ fn ate_se3_m(est: &[[f64; 8]], truth: &BTreeMap<i64, [f64; 3]>) -> (f64, usize) 
             Some((Vector3::new(r[1], r[2], r[3]), Vector3::new(p[0], p[1], p[2])))
         })
         .collect();
-    let n = pairs.len() as f64;
-    let me = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
-    let mt = pairs.iter().map(|p| p.1).sum::<Vector3<f64>>() / n;
-    let mut h = Matrix3::zeros();
-    for (e, g) in &pairs {
-        h += (g - mt) * (e - me).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let d = (u * vt).determinant().signum();
-    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    let t = mt - r * me;
-    let sum: f64 = pairs.iter().map(|(e, g)| (r * e + t - g).norm_squared()).sum();
-    ((sum / n.max(1.0)).sqrt(), pairs.len())
+    let (est, truth): (Vec<_>, Vec<_>) = pairs.into_iter().unzip();
+    (chiro_estimator::align::ate_rmse_se3_m(&est, &truth).unwrap_or(f64::NAN), est.len())
 }
 
 /// `mode = "vio"` (configs/vio.toml) through `chiro run` on a simulated indoor flight with

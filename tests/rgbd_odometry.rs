@@ -14,7 +14,7 @@ use std::process::Command;
 
 use chiro_runtime::log::{LogMessage, LogWriter, read_messages};
 use chiro_runtime::wire::{self, PoseStampedMsg};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 
 fn config() -> String {
     s(&repo().join("configs/rgbd-odometry.toml")).to_owned()
@@ -32,22 +32,6 @@ fn poses(log: &Path, topic: &str) -> BTreeMap<i64, Vector3<f64>> {
             (t, Vector3::new(p.position.x, p.position.y, p.position.z))
         })
         .collect()
-}
-
-/// RMSE of `est` against `gt` after the best rigid (SE(3), no scale) alignment (Umeyama).
-fn ate_rmse_m(est: &[Vector3<f64>], gt: &[Vector3<f64>]) -> f64 {
-    let n = est.len() as f64;
-    let (me, mg) = (est.iter().sum::<Vector3<f64>>() / n, gt.iter().sum::<Vector3<f64>>() / n);
-    let cov: Matrix3<f64> = est.iter().zip(gt).map(|(e, g)| (g - mg) * (e - me).transpose()).sum::<Matrix3<f64>>() / n;
-    let svd = cov.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let mut d = Matrix3::identity();
-    if (u * vt).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
-    }
-    let r = u * d * vt;
-    let t = mg - r * me;
-    (est.iter().zip(gt).map(|(e, g)| (r * e + t - g).norm_squared()).sum::<f64>() / n).sqrt()
 }
 
 #[test]
@@ -78,7 +62,7 @@ fn seven_scenes_first_60_frames_ate() {
     assert_eq!(last_state["rgbd"]["restarts"], 0, "{last_state}");
     let (e, g): (Vec<_>, Vec<_>) = est.iter().filter_map(|(t, p)| gt.get(t).map(|g| (*p, *g))).unzip();
     assert_eq!(e.len(), 60, "every estimate has the ground truth of its stamp");
-    let ate = ate_rmse_m(&e, &g);
+    let ate = chiro_estimator::align::ate_rmse_se3_m(&e, &g).expect("enough matched poses");
     eprintln!("7-Scenes 60 frames: ATE RMSE {ate:.4} m (SE(3)-aligned)");
     // Measured 0.083 m before 6981cc1, 0.0103 m since (see BENCHMARKS.md); the bound leaves margin.
     assert!(ate < 0.15, "ATE RMSE {ate} m");

@@ -494,22 +494,8 @@ fn vio_config(sim: &Simulation) -> chiro_estimator::vio::VioConfig {
 
 /// `truth ≈ R·est + t` (Umeyama, no scale): the RMS of the residuals after that SE(3) alignment.
 fn ate_se3_m(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<f64> {
-    if pairs.len() < 3 {
-        return None;
-    }
-    let n = pairs.len() as f64;
-    let me = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
-    let mt = pairs.iter().map(|p| p.1).sum::<Vector3<f64>>() / n;
-    let mut h = nalgebra::Matrix3::zeros();
-    for (e, g) in pairs {
-        h += (g - mt) * (e - me).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let d = (u * vt).determinant().signum();
-    let r = u * nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    let t = mt - r * me;
-    rms(pairs.iter().map(|(e, g)| (r * e + t - g).norm()))
+    let (est, truth): (Vec<_>, Vec<_>) = pairs.iter().copied().unzip();
+    chiro_estimator::align::ate_rmse_se3_m(&est, &truth)
 }
 
 /// One VIO keyframe of the run.

@@ -12,7 +12,7 @@
 use chiro_estimator::rgbd::{RgbdConfig, RgbdOdometry};
 use chiro_estimator::vision::DepthInput;
 use chiro_types::{ImageView, PinholeCamera, Stamp};
-use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -71,26 +71,10 @@ fn main() {
         gt.push(truth.translation.vector);
     }
     let c = odo.counters();
-    let ate = ate_rmse_m(&est, &gt);
+    let ate = chiro_estimator::align::ate_rmse_se3_m(&est, &gt).unwrap_or(f64::NAN);
     let length: f64 = gt.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
     println!(
         "{} frames: lost {} (restarts {}, window solve failures {}), keyframes {}, ATE RMSE (SE(3)) {ate:.4} m over a {length:.2} m path",
         c.frames, c.lost, c.restarts, c.solve_failures, c.keyframes
     );
-}
-
-/// RMSE of `est` against `gt` after the best rigid alignment (Umeyama, no scale).
-fn ate_rmse_m(est: &[Vector3<f64>], gt: &[Vector3<f64>]) -> f64 {
-    let n = est.len() as f64;
-    let (me, mg) = (est.iter().sum::<Vector3<f64>>() / n, gt.iter().sum::<Vector3<f64>>() / n);
-    let cov: Matrix3<f64> = est.iter().zip(gt).map(|(e, g)| (g - mg) * (e - me).transpose()).sum::<Matrix3<f64>>() / n;
-    let svd = cov.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let mut d = Matrix3::identity();
-    if (u * vt).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
-    }
-    let r = u * d * vt;
-    let t = mg - r * me;
-    (est.iter().zip(gt).map(|(e, g)| (r * e + t - g).norm_squared()).sum::<f64>() / n).sqrt()
 }

@@ -87,6 +87,7 @@
 #![warn(missing_docs)]
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod align;
 pub mod driver;
 pub mod gnss;
 pub mod kitti;

@@ -209,18 +209,7 @@ fn alignment_refuses_bad_input() {
 
 /// `truth ≈ R·est + t` (Umeyama, no scale); returns (R, t).
 pub(super) fn umeyama(est: &[Vector3<f64>], truth: &[Vector3<f64>]) -> (Matrix3<f64>, Vector3<f64>) {
-    let n = est.len() as f64;
-    let me = est.iter().sum::<Vector3<f64>>() / n;
-    let mt = truth.iter().sum::<Vector3<f64>>() / n;
-    let mut h = Matrix3::zeros();
-    for (e, t) in est.iter().zip(truth) {
-        h += (t - mt) * (e - me).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let d = (u * vt).determinant().signum();
-    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    (r, mt - r * me)
+    crate::align::umeyama_se3(est, truth).unwrap()
 }
 
 fn write_tum(path: &std::path::Path, rows: &[(f64, Vector3<f64>, UnitQuaternion<f64>)]) {
