@@ -996,7 +996,29 @@ mod tests {
         format!("chiro-test/{}/{name}/{n}", std::process::id())
     }
 
-    /// A 640×480 RGB frame from one thread to another: header and every byte arrive.
+    /// Waits (at most 30 s) until the service of the last of `services` under `prefix` has a
+    /// subscriber: `record` creates its subscribers in order, so then all of them are connected
+    /// and nothing the source publishes is missed, however slow the machine.
+    fn wait_for_recorder(prefix: &str, services: &[ServiceTopic]) {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        let last = services.last().expect("services");
+        let name = ServiceName::new(&service_name(prefix, &last.topic)).unwrap();
+        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            let opened = node.service_builder(&name).publish_subscribe::<[u8]>().user_header::<FrameHeader>().open();
+            if opened.is_ok_and(|s| s.dynamic_config().number_of_subscribers() > 0) {
+                return;
+            }
+            assert!(std::time::Instant::now() < deadline, "the recorder never subscribed to {name}");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// A 640×480 RGB frame from one thread to another: header and every byte arrive. The
+    /// publisher waits for each frame to be read before sending the next: the subscriber
+    /// buffers 2 samples and overwrites the oldest (safe overflow), so three frames sent back
+    /// to back may legitimately lose one when the reader thread is slow.
     #[test]
     fn vga_frame_between_threads() {
         let name = unique("vga");
@@ -1004,6 +1026,7 @@ mod tests {
         let mut publisher = node.publisher(&name, ServiceSizing::VGA_RGB).unwrap();
         let sub_name = name.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let (read_tx, read_rx) = std::sync::mpsc::channel();
         let receiver = std::thread::spawn(move || {
             let node = ChiroNode::new("chiro-test-sub").unwrap();
             let sub = node.subscriber(&sub_name, ServiceSizing::VGA_RGB).unwrap();
@@ -1014,6 +1037,7 @@ mod tests {
                     let h = *f.header();
                     let ok = f.bytes().iter().enumerate().all(|(i, b)| *b == (i as u64 + h.sequence) as u8);
                     got.push((h, f.bytes().len(), ok));
+                    let _ = read_tx.send(());
                 }
                 if got.len() == 3 {
                     break;
@@ -1040,6 +1064,8 @@ mod tests {
                     }
                 })
                 .unwrap();
+            // The reader gives up after about 5 s; so does this wait.
+            read_rx.recv_timeout(Duration::from_secs(10)).expect("frame read by the subscriber");
         }
         let got = receiver.join().unwrap();
         assert_eq!(got.len(), 3, "frames received");
@@ -1089,8 +1115,8 @@ mod tests {
         let services = service_topics(&Default::default());
         let (sent, written) = std::thread::scope(|s| {
             let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &services, &stop).unwrap());
-            // Let the recorder's subscribers connect before the source publishes.
-            std::thread::sleep(Duration::from_millis(300));
+            // The recorder's subscribers connect before the source publishes.
+            wait_for_recorder(&prefix, &services);
             let runtime = crate::pipeline::RuntimeConfig::default();
             let opts = ReplayOptions { realtime: false, seek_s: 0.0, looping: false, runtime: &runtime };
             let sent = replay(&input, &prefix, &opts, &std::sync::atomic::AtomicBool::new(false)).unwrap();
@@ -1130,7 +1156,7 @@ mod tests {
         let never = std::sync::atomic::AtomicBool::new(false);
         let (sent, written) = std::thread::scope(|s| {
             let rec = s.spawn(|| record(&out, &prefix, crate::log::DEFAULT_CHUNK_BYTES, &services, &stop).unwrap());
-            std::thread::sleep(Duration::from_millis(300));
+            wait_for_recorder(&prefix, &services);
             let opts = ReplayOptions { realtime: false, seek_s: 0.0, looping: false, runtime: &runtime };
             let sent = replay(&input, &prefix, &opts, &never).unwrap();
             std::thread::sleep(Duration::from_millis(300));
