@@ -12,6 +12,16 @@
 //!    factors between the keyframes (re-integrated at the gyro bias) and the inverse-depth
 //!    visual factors with depth ([`SlidingWindow::enable_vision`], [`SlidingWindow::add_features`]).
 //!
+//! **IMU start** ([`VioConfig::imu_start`], off by default): for a camera whose features lack
+//! depth at the start (outdoors, beyond the depth range) or that sees few of them (low
+//! resolution), the window starts at the first keyframe from the IMU instead (OpenVINS'
+//! `StaticInitializer`): roll and pitch from the mean accelerometer, velocity 0, and at rest the
+//! gyro bias from the mean gyro ([`ImuStartConfig`]); the window's IMU and visual factors
+//! (features without depth triangulated once they have parallax) then estimate the rest. A
+//! reinitialization starts the next window at once from the IMU-propagated state. On the
+//! simulator's outdoor-to-indoor flight (`chiro demo`'s; example `vio_door`) it runs from the
+//! first frame at 160×120 and 320×240, where the alignment start ran from 16 s and 2 s.
+//!
 //! The world frame is gravity-aligned (z up, `|g|` = [`WindowConfig::gravity_mps2`]); its yaw
 //! and origin are the first keyframe's body yaw and position, or, after a reinitialization, the
 //! IMU-propagated pose at the new first keyframe (so the trajectory does not jump).
@@ -88,6 +98,9 @@ pub struct VioConfig {
     pub huber_px: f64,
     /// Motion-only inlier threshold, px (4).
     pub inlier_px: f64,
+    /// Start the window from the IMU at the first keyframe instead of after the
+    /// visual–inertial alignment (default false). See [`ImuStartConfig`].
+    pub imu_start: Option<ImuStartConfig>,
     /// GNSS: alignment and (optionally) tight coupling, used by the driver's `Vio` mode.
     pub gnss: gnss_fusion::VioGnssConfig,
 }
@@ -111,8 +124,69 @@ impl Default for VioConfig {
             init_bias_sigmas: [0.1, 0.1, 0.1, 0.005, 0.005, 0.005],
             huber_px: 2.0,
             inlier_px: 4.0,
+            imu_start: None,
             gnss: gnss_fusion::VioGnssConfig::default(),
         }
+    }
+}
+
+/// The IMU start ([`VioConfig::imu_start`]), for an RGB-D camera whose features lack depth at
+/// the start (outdoors, far scenes) or a low-resolution one: instead of tracking
+/// [`VioConfig::init_keyframes`] keyframes by the depth points and aligning them with the IMU
+/// (VINS-Mono), the window starts at the first keyframe with features, as OpenVINS'
+/// `StaticInitializer` does:
+/// - roll and pitch from the mean accelerometer over the last [`ImuStartConfig::window_s`]
+///   (the specific force at rest is `−g`), yaw 0, position 0;
+/// - velocity 0 and the gyro bias the mean gyro reading when the IMU shows the vehicle at
+///   rest over that window (accelerometer spread and gyro rate under the thresholds), else
+///   velocity 0 with [`ImuStartConfig::moving_velocity_sigma_mps`] and gyro bias 0;
+/// - then the window (IMU factors, the features with depth as depth priors, those without
+///   triangulated once they have parallax) estimates velocity, gravity direction and biases
+///   as it runs.
+///
+/// A reinitialization (tracking lost for [`VioConfig::max_imu_only_s`], a failed solve)
+/// starts a new window at once from the IMU-propagated state, with
+/// [`ImuStartConfig::restart_nav_sigmas`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuStartConfig {
+    /// IMU readings over this long before the first keyframe give gravity and the rest test, s
+    /// (0.5; fewer at the start of the log: those there are).
+    pub window_s: f64,
+    /// At rest: every accelerometer reading within this of their mean, m/s² (0.3).
+    pub rest_max_accel_dev_mps2: f64,
+    /// At rest: every gyro reading within this of their mean, rad/s (0.02).
+    pub rest_max_gyro_dev_radps: f64,
+    /// Prior σ of the first keyframe at rest (δφ rad, δv m/s, δp m).
+    pub rest_nav_sigmas: [f64; 9],
+    /// The velocity σ when not at rest, m/s (1).
+    pub moving_velocity_sigma_mps: f64,
+    /// Prior σ of a restarted window's first keyframe about the IMU-propagated state.
+    pub restart_nav_sigmas: [f64; 9],
+}
+
+impl Default for ImuStartConfig {
+    fn default() -> Self {
+        ImuStartConfig {
+            window_s: 0.5,
+            rest_max_accel_dev_mps2: 0.3,
+            rest_max_gyro_dev_radps: 0.02,
+            rest_nav_sigmas: [0.02, 0.02, 0.01, 0.05, 0.05, 0.05, 0.01, 0.01, 0.01],
+            moving_velocity_sigma_mps: 1.0,
+            restart_nav_sigmas: [0.03, 0.03, 0.01, 0.2, 0.2, 0.2, 0.01, 0.01, 0.01],
+        }
+    }
+}
+
+impl ImuStartConfig {
+    /// Checks ranges (NaN fails).
+    pub fn validate(&self) -> Result<(), String> {
+        let all =
+            [self.window_s, self.rest_max_accel_dev_mps2, self.rest_max_gyro_dev_radps, self.moving_velocity_sigma_mps];
+        if all.iter().chain(&self.rest_nav_sigmas).chain(&self.restart_nav_sigmas).any(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return Err(format!("imu_start: every value must be positive: {self:?}"));
+        }
+        Ok(())
     }
 }
 
@@ -122,6 +196,9 @@ impl VioConfig {
         self.window.validate()?;
         self.visual.validate()?;
         self.gnss.validate()?;
+        if let Some(s) = &self.imu_start {
+            s.validate()?;
+        }
         if self.init_keyframes < 3 || self.min_tracked < 4 {
             return Err(format!(
                 "init_keyframes ({}) must be >= 3 and min_tracked ({}) >= 4",
@@ -598,6 +675,9 @@ impl Vio {
     }
 
     fn init_keyframe(&mut self, t: f64, obs: Vec<FeatureObservation>) -> Option<Estimate> {
+        if let Some(start) = self.cfg.imu_start {
+            return self.imu_start_keyframe(t, &obs, &start);
+        }
         let with_depth = obs.iter().filter(|o| o.depth_m.is_some_and(|d| d.is_finite() && d > 0.0)).count();
         let Phase::Init { kfs, .. } = &self.phase else { return None };
         if kfs.is_empty()
@@ -727,6 +807,101 @@ impl Vio {
             geodetic: None,
             gnss_measurements: 0,
             status,
+        }
+    }
+
+    /// The IMU at `t` for a first start: roll and pitch from the mean accelerometer, and
+    /// whether the vehicle was at rest (then the gyro bias is the mean gyro). `None` without
+    /// readings.
+    fn imu_gravity_start(&self, t: f64, start: &ImuStartConfig) -> Option<(NavState, ImuBias, bool)> {
+        let readings: Vec<&(f64, Vector3<f64>, Vector3<f64>)> =
+            self.imu.iter().filter(|(ti, ..)| *ti <= t + 1e-9 && *ti >= t - start.window_s).collect();
+        if readings.is_empty() {
+            return None;
+        }
+        let n = readings.len() as f64;
+        let mean_a = readings.iter().map(|r| r.1).sum::<Vector3<f64>>() / n;
+        let mean_g = readings.iter().map(|r| r.2).sum::<Vector3<f64>>() / n;
+        let at_rest = readings.iter().all(|r| {
+            (r.1 - mean_a).norm() <= start.rest_max_accel_dev_mps2
+                && (r.2 - mean_g).norm() <= start.rest_max_gyro_dev_radps
+        }) && (mean_a.norm() - self.cfg.window.gravity_mps2).abs() <= self.cfg.max_gravity_error_mps2;
+        // world_from_body takes the specific force at rest (up, in the body frame) to +z.
+        let up = mean_a.try_normalize(1e-6)?;
+        let rotation = Rotation3::rotation_between(&up, &Vector3::z())
+            .unwrap_or_else(|| Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+        // Yaw 0 (the gauge): remove the yaw the shortest rotation carries.
+        let rotation = rz(-yaw_of(rotation.matrix())) * rotation;
+        let bias = ImuBias { accel: Vector3::zeros(), gyro: if at_rest { mean_g } else { Vector3::zeros() } };
+        Some((NavState { rotation, velocity: Vector3::zeros(), position: Vector3::zeros() }, bias, at_rest))
+    }
+
+    /// [`VioConfig::imu_start`]: the window starts at this keyframe, from the IMU (first start)
+    /// or from the IMU-propagated anchor (reinitialization).
+    fn imu_start_keyframe(&mut self, t: f64, obs: &[FeatureObservation], start: &ImuStartConfig) -> Option<Estimate> {
+        let first = self.anchor.is_none();
+        let (nav, bias, sigmas, why) = match self.anchor {
+            Some(a) => {
+                let a = self.propagate_anchor(a, t);
+                (a.nav, a.bias, start.restart_nav_sigmas, "restarted from the IMU-propagated state".to_string())
+            }
+            None => {
+                let Some((nav, bias, at_rest)) = self.imu_gravity_start(t, start) else {
+                    self.status = Status::Initializing("no IMU reading up to the first keyframe".into());
+                    return None;
+                };
+                let mut sigmas = start.rest_nav_sigmas;
+                if !at_rest {
+                    sigmas[3..6].fill(start.moving_velocity_sigma_mps);
+                }
+                let why = if at_rest { "started from the IMU at rest" } else { "started from the IMU (not at rest)" };
+                (nav, bias, sigmas, why.to_string())
+            }
+        };
+        let prior = InitialPrior {
+            stamp_s: t,
+            nav,
+            nav_sigmas: sigmas,
+            bias,
+            bias_sigmas: self.cfg.init_bias_sigmas,
+            yaw_rad: 0.0,
+            yaw_sigma: 1.0,
+        };
+        let started = (|| -> Result<SlidingWindow, String> {
+            let mut window = SlidingWindow::new(self.cfg.window, &prior).map_err(|e| e.to_string())?;
+            window.enable_vision(self.cfg.visual, &self.cfg.body_from_camera).map_err(|e| e.to_string())?;
+            window.add_features(0, obs).map_err(|e| e.to_string())?;
+            if let Some(c) = &self.coupling {
+                Self::apply_coupling(&mut window, c).map_err(|e| e.to_string())?;
+            }
+            Ok(window)
+        })();
+        match started {
+            Ok(window) => {
+                self.counters.initializations += 1;
+                self.anchor = None;
+                self.tracked = 0;
+                self.phase = Phase::Running { window: Box::new(window), last_tracked_s: t };
+                self.status = if first {
+                    Status::Initializing(format!("{why}; waiting for tracked landmarks"))
+                } else {
+                    Status::Degraded(format!("{why}; waiting for tracked landmarks"))
+                };
+                let est = self.running_estimate();
+                if first {
+                    est
+                } else {
+                    est.map(|mut e| {
+                        e.status = self.status.clone();
+                        e
+                    })
+                }
+            }
+            Err(e) => {
+                self.counters.solve_failures += 1;
+                self.status = Status::Degraded(format!("IMU start failed: {e}"));
+                if first { None } else { self.imu_only_init(t, "IMU start failed") }
+            }
         }
     }
 

@@ -632,3 +632,176 @@ fn driver_vio_gnss_bad_epochs_are_refused_or_counted() {
     assert_eq!(c.aligned, 0, "{c:?}");
     assert!(d.world().is_none() && d.gnss_alignment().is_none());
 }
+
+/// `chiro demo`'s VIO on its flight: the outdoor-to-indoor scenario (seed 0, 40 s) rendered at
+/// 160×120, colour + measured depth (u16 mm) through the front end, the 200 Hz IMU and the GNSS
+/// epochs through [`crate::driver::Driver`] in `Vio` mode, in the demo's order, with the demo's
+/// settings and [`VioConfig::imu_start`]. Outdoors at this resolution only 3–12 features a
+/// frame have depth (the façade is beyond the 8 m range), so the alignment start, which tracks
+/// 8 keyframes by their depth points, restarted 39 times and ran from 16.2 s (66 of 401 frames
+/// with a pose). Started from the IMU at rest, the window runs from the first frame.
+#[test]
+fn imu_start_on_the_rendered_outdoor_to_indoor_flight_at_160x120() {
+    use crate::driver::{Driver, DriverConfig, DriverMode};
+    use crate::gnss::{EphemerisStore, SppConfig};
+    use chiro_sim::SimSample;
+    let config = SimConfig {
+        scenario: Scenario::OutdoorToIndoor,
+        seed: 0,
+        duration_s: 40.0,
+        width: 160,
+        height: 120,
+        ..SimConfig::default()
+    };
+    let sim = Simulation::new(config).unwrap();
+    let n = sim.config().imu;
+    // The demo's `vio_config()` at 160 px (front end scaled from 320 px) and what this test
+    // recommends on top: the IMU start, a looser forward-backward check and template shift,
+    // a 13×13 KLT window, a frame with 6 features still used, 8 tracked landmarks for "ok".
+    let d = FrontEndConfig::default();
+    let front_end = FrontEndConfig {
+        grid_cell_px: 8,
+        min_distance_px: (d.min_distance_px * 0.5).max(4.0),
+        border_px: ((d.border_px as f64 * 0.5).round() as usize).max(4),
+        pyramid_levels: 3,
+        min_corner_score: 0.5,
+        fb_max_error_px: 1.0,
+        template_max_shift_px: 2.0,
+        klt_half_window: 6,
+        min_features_ok: 6,
+        ..d
+    };
+    let cfg = VioConfig {
+        window: WindowConfig {
+            max_keyframes: 10,
+            imu_noise: ImuNoise {
+                accel_sigma: n.accel_noise_density,
+                gyro_sigma: n.gyro_noise_density,
+                integration_sigma: 0.0,
+                accel_bias_sigma: n.accel_bias_random_walk,
+                gyro_bias_sigma: n.gyro_bias_random_walk,
+            },
+            gravity_mps2: -chiro_sim::imu::gravity_world().z,
+            max_iterations: 10,
+            relative_tolerance: 1e-9,
+            ..WindowConfig::default()
+        },
+        front_end,
+        body_from_camera: body_from_camera(),
+        min_tracked: 8,
+        imu_start: Some(ImuStartConfig::default()),
+        ..VioConfig::default()
+    };
+    let vio = Vio::with_camera(cfg, *sim.camera()).unwrap();
+    let spp = SppConfig { max_pdop: Some(8.0), max_residual_rms_m: Some(15.0), ..SppConfig::default() };
+    let dcfg =
+        DriverConfig { mode: DriverMode::Vio, spp, origin: Some(*sim.enu().origin()), ..DriverConfig::default() };
+    let mut drv = Driver::with_vio(dcfg, vio).unwrap();
+    let nav = chiro_sim::gnss::builtin_nav().unwrap();
+    let mut store = EphemerisStore::new();
+    for e in &nav.ephemerides {
+        store.insert(*e);
+    }
+    store.klobuchar = nav.ionosphere;
+    let t_start = sim.start_stamp().as_secs_f64();
+    let (mut frames, mut predicted) = (0usize, 0usize);
+    let mut first_ok: Option<f64> = None;
+    let mut kf_ok = 0usize;
+    let mut pairs: (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = (Vec::new(), Vec::new());
+    for sample in sim.samples() {
+        match sample {
+            SimSample::Imu(i) => {
+                drv.push_imu(i.stamp.as_secs_f64(), i.accel.0, i.gyro.0).unwrap();
+                drv.poll(&store).unwrap();
+            }
+            SimSample::Gnss(g) => drv.push_epoch(&g.observations).unwrap(),
+            SimSample::Camera(frame) => {
+                frames += 1;
+                let ts = frame.stamp.as_secs_f64();
+                let bytes = frame.depth_mm_bytes();
+                let depth = DepthInput::Mm(frame.depth_view(&bytes).unwrap());
+                if let Some(e) = drv.push_frame(frame.stamp, &frame.rgb_view().unwrap(), Some(depth)).unwrap() {
+                    kf_ok += usize::from(e.status == Status::Ok);
+                }
+                if drv.status() == &Status::Ok {
+                    first_ok.get_or_insert(ts - t_start);
+                }
+                if drv.predict(ts).is_some() {
+                    predicted += 1;
+                }
+                // The odometry frame's pose (before and after the GNSS fit) against the truth.
+                if let Some(x) = drv.vio().and_then(|v| v.predict(ts)) {
+                    pairs.0.push(x.position);
+                    pairs.1.push(sim.trajectory().state(ts - t_start).position);
+                }
+            }
+            SimSample::Truth(_) => {}
+        }
+    }
+    let c = drv.vio().unwrap().counters();
+    let ate = crate::align::ate_rmse_se3_m(&pairs.0, &pairs.1).unwrap();
+    let coverage = predicted as f64 / frames as f64;
+    eprintln!(
+        "160x120 door flight, IMU start: first ok {first_ok:?} s, {predicted}/{frames} frames with a pose, \
+         {kf_ok}/{} keyframes ok, SE(3) ATE {ate:.3} m, world frame {}; {c:?}",
+        c.keyframes,
+        drv.world().is_some()
+    );
+    assert!(first_ok.is_some_and(|t| t < 3.0), "first ok at {first_ok:?} s");
+    assert!(c.initializations <= 2 && c.init_restarts == 0, "{c:?}");
+    assert!(coverage >= 0.9, "{predicted} of {frames} frames with a pose");
+    assert!(kf_ok as f64 >= 0.8 * c.keyframes as f64, "{kf_ok} of {} keyframes ok", c.keyframes);
+    assert!(ate < 0.5, "SE(3) ATE {ate} m");
+    assert!(drv.world().is_some(), "the GNSS-VI alignment has a fit");
+}
+
+/// [`VioConfig::imu_start`] at rest: 0.5 s of a tilted, still IMU with a gyro bias, then one
+/// keyframe: the window starts there with roll and pitch from the accelerometer, zero velocity
+/// and the mean gyro as its bias; an IMU that moves gets the gyro bias 0.
+#[test]
+fn imu_start_at_rest_takes_gravity_and_gyro_bias_from_the_imu() {
+    let g = 9.80665;
+    let tilt = Rotation3::from_euler_angles(0.05, -0.08, 0.7);
+    let bias = Vector3::new(0.004, -0.003, 0.002);
+    let cfg = VioConfig {
+        window: WindowConfig { gravity_mps2: g, ..VioConfig::default().window },
+        imu_start: Some(ImuStartConfig::default()),
+        ..VioConfig::default()
+    };
+    let mut vio = Vio::new(cfg.clone(), 300.0).unwrap();
+    // At rest the specific force is gravity's reaction, +g up, in the body frame.
+    let f_body = tilt.inverse() * Vector3::new(0.0, 0.0, g);
+    for k in 0..=100 {
+        vio.push_imu(k as f64 * 0.005, f_body, bias).unwrap();
+    }
+    let obs: Vec<FeatureObservation> = (0..20)
+        .map(|i| FeatureObservation {
+            depth_m: Some(2.0),
+            ..FeatureObservation::new(i, Vector2::new(0.01 * i as f64 - 0.1, 0.005 * i as f64))
+        })
+        .collect();
+    let e = vio.push_features(0.5, &obs).unwrap().expect("the window starts at the first keyframe");
+    assert_eq!(vio.counters().initializations, 1);
+    assert!(vio.window().is_some() && vio.predict(0.5).is_some());
+    assert_eq!(e.status.name(), "initializing", "{:?}", e.status);
+    // Roll and pitch: the estimate's up axis in the body frame is the true one.
+    let up_est = e.orientation.inverse() * Vector3::z();
+    let up_true = tilt.inverse() * Vector3::z();
+    assert!(up_est.angle(&up_true) < 1e-6, "tilt error {} rad", up_est.angle(&up_true));
+    assert!(e.velocity_mps.norm() < 1e-6 && e.position_m.norm() < 1e-6, "{e:?}");
+    assert!((e.bias.gyro - bias).norm() < 1e-9, "{:?}", e.bias.gyro);
+    // Moving (a 1 m/s² sway): no gyro bias taken from it.
+    let mut vio = Vio::new(cfg, 300.0).unwrap();
+    for k in 0..=100 {
+        let sway = Vector3::new((k as f64 * 0.2).sin(), 0.0, 0.0);
+        vio.push_imu(k as f64 * 0.005, f_body + sway, bias).unwrap();
+    }
+    let e = vio.push_features(0.5, &obs).unwrap().unwrap();
+    assert_eq!(e.bias.gyro, Vector3::zeros());
+    assert!(e.status.reason().contains("not at rest"), "{:?}", e.status);
+    assert!(
+        VioConfig { imu_start: Some(ImuStartConfig { window_s: 0.0, ..Default::default() }), ..VioConfig::default() }
+            .validate()
+            .is_err()
+    );
+}
