@@ -120,9 +120,25 @@ fn demo_runs_and_reports_measured_figures() {
     assert_eq!(from_log_graph.num_vertices(), graph.num_vertices());
     assert_eq!(from_log_graph.num_edges(), graph.num_edges());
     let tum_out = dir.path().join("from_log.tum");
-    export(&["trajectory", "--format", "tum"], &tum_out);
+    export(&["trajectory", "--format", "tum", "--topic", "/chiro/ldmf/pose"], &tum_out);
     let rows = |p: &Path| std::fs::read_to_string(p).unwrap().lines().filter(|l| !l.starts_with('#')).count();
-    assert_eq!(rows(&tum_out), rows(&out.join("ldmf.tum")), "poses in the log vs ldmf.tum");
+    assert_eq!(rows(&tum_out), rows(&out.join("ldmf.tum")), "LDMF poses in the log vs ldmf.tum");
+    // `/chiro/pose` carries the VIO's keyframes, as vio.tum (none when it never ran in these 5 s).
+    let vio_rows = rows(&out.join("vio.tum"));
+    assert_eq!(vio_rows, figure(&report, "vio_keyframes_running") as usize, "{report}");
+    let st = Command::new(env!("CARGO_BIN_EXE_chiro"))
+        .args(["export", "trajectory"])
+        .arg(&log)
+        .arg("-o")
+        .arg(dir.path().join("vio_from_log.tum"))
+        .output()
+        .expect("running chiro export");
+    if vio_rows > 0 {
+        assert!(st.status.success());
+        assert_eq!(rows(&dir.path().join("vio_from_log.tum")), vio_rows, "VIO poses in the log vs vio.tum");
+    } else {
+        assert!(String::from_utf8_lossy(&st.stderr).contains("no /chiro/pose messages"), "{st:?}");
+    }
 }
 
 /// (vertices, triangles) from a PLY header.
@@ -204,11 +220,12 @@ fn demo_ldmf_window_outdoors_and_indoors() {
 }
 
 /// `--map-poses estimate` at 320×240 (the VIO's front end needs the resolution: at 160×120 too
-/// few corners have depth to start it): the map is fused at the VIO's poses in the world frame
-/// once the GNSS–VI alignment has a fit (17 s into this take-off, when the flight has moved
-/// 3 m horizontally), every other frame is skipped and counted. Measured: 30 frames fused,
-/// VIO 0.036 m after an SE(3) alignment before GNSS, 1.09 m world ATE after it (the SPP
-/// anchor's error), mesh median 0.10 m at 0.2 m voxels (0.005 m at the true poses).
+/// few corners have depth to start it): the map is fused at the VIO's poses in its odometry frame
+/// from the VIO's first keyframe on (frames while it initializes are skipped and counted), then
+/// moved into the world by the GNSS–VI alignment's final `world_from_odom` (first fit 17 s into
+/// this take-off). Measured: 180 of 201 frames fused; VIO 0.038 m after an SE(3) alignment,
+/// 1.10 m world ATE (the SPP anchor's error); mesh median 0.72 m in the world, 0.029 m after the
+/// oracle fit of the map (0.005 m at the true poses), at 0.2 m voxels.
 #[test]
 fn demo_maps_at_estimated_poses() {
     let dir = tempfile::tempdir().unwrap();
@@ -226,17 +243,31 @@ fn demo_maps_at_estimated_poses() {
     assert_eq!(figure(&report, "frames_at_true_pose"), 0.0, "{report}");
     assert_eq!(at_estimate + skipped, 201.0, "{report}");
     assert_eq!(figure(&report, "frames_fused"), at_estimate, "{report}");
-    assert!(at_estimate >= 10.0, "{at_estimate} frames at estimated poses\n{report}");
-    // The VIO itself (odometry frame, before the alignment): centimetres after SE(3) alignment.
+    // The map is built from the VIO's first keyframe on, not from the first GNSS fit (17 s).
+    assert!(at_estimate >= 150.0, "{at_estimate} frames at estimated poses\n{report}");
+    // The VIO itself (odometry frame, whole flight): centimetres after SE(3) alignment.
     let se3 = figure(&report, "vio_ate_se3_m");
     assert!(se3 < 0.15, "VIO ATE (SE(3)-aligned) {se3} m\n{report}");
     // In the world frame, without any alignment to the truth: the SPP anchor's metre.
-    let world = figure(&report, "vio_ate_world_m");
-    assert!(world < 2.5, "VIO world ATE {world} m\n{report}");
-    let cam = figure(&report, "camera_position_error_rms_m");
-    assert!(cam < 2.5, "camera position error {cam} m\n{report}");
+    for key in ["vio_ate_world_m", "vio_ate_world_final_m", "camera_position_error_rms_m"] {
+        let v = figure(&report, key);
+        assert!(v < 2.5, "{key} {v} m\n{report}");
+    }
+    // The mesh in the world carries the anchor's error; the map itself is consistent to a
+    // fraction of a voxel (after the oracle fit of its camera positions to the truth).
     let median = figure(&report, "mesh_error_median_m");
-    assert!(median < 0.5, "mesh median {median} m at estimated poses\n{report}");
+    assert!(median < 1.5, "mesh median {median} m at estimated poses\n{report}");
+    let fit = figure(&report, "mesh_error_median_fit_m");
+    assert!(fit < 0.1, "mesh median after the map fit {fit} m\n{report}");
+    // The log's `/chiro/pose` is the VIO in the world frame, as vio.tum.
+    let log = chiro_runtime::log::read_messages(&out.join("demo.mcap")).unwrap();
+    let poses: Vec<chiro_runtime::wire::PoseStampedMsg> = log
+        .iter()
+        .filter(|m| m.topic == "/chiro/pose")
+        .map(|m| chiro_runtime::wire::decode(&m.data).unwrap())
+        .collect();
+    assert_eq!(poses.len() as f64, figure(&report, "vio_keyframes_running"), "{report}");
+    assert!(poses.iter().all(|p| p.header.frame_id == "world"));
     // vio.tum: the world-frame keyframes, 8 columns.
     let tum = std::fs::read_to_string(out.join("vio.tum")).unwrap();
     let rows: Vec<&str> = tum.lines().filter(|l| !l.starts_with('#')).collect();

@@ -77,11 +77,12 @@ pub struct DemoArgs {
     #[arg(long, default_value = "models/batnet-tiny-sim.onnx")]
     pub model: PathBuf,
     /// The camera poses the map (TSDF, mesh, scene graph) is fused at: `estimate` = the
-    /// visual–inertial odometry's (chiro-estimator `vio`, camera + IMU) taken into the world ENU
-    /// frame by the GNSS–VI alignment (ψ and anchor from the SPP fixes), frames without such a
-    /// pose skipped and counted (the VIO needs `--resolution 320x240` or more); `truth` (the
-    /// default) = the simulator's true `world_from_camera`. The estimators run either way and
-    /// are scored in metres (world ENU) against the truth.
+    /// visual–inertial odometry's (chiro-estimator `vio`, camera + IMU) in its odometry frame,
+    /// frames without one (VIO initializing) skipped and counted; the finished map, mesh and
+    /// graph are then moved into the world ENU frame by the GNSS–VI alignment's final
+    /// `world_from_odom` (ψ and anchor from the SPP fixes). `truth` = the simulator's true
+    /// `world_from_camera`. The estimators run either way and are scored in metres (world ENU)
+    /// against the truth.
     #[arg(long = "map-poses", value_enum, default_value_t = MapPoses::Truth)]
     pub map_poses: MapPoses,
     /// Fuse the simulator's true labels instead of BatNet's (for comparison; no ONNX Runtime needed).
@@ -98,6 +99,8 @@ pub enum MapPoses {
     Estimate,
 }
 
+/// The LDMF window's (IMU + GNSS) keyframe poses in `demo.mcap` (`/chiro/pose` carries the VIO's).
+const LDMF_POSE_TOPIC: &str = "/chiro/ldmf/pose";
 /// Probability given to the true class of a pixel (the rest is spread over the other classes).
 const TRUE_CLASS_PROBABILITY: f32 = 0.9;
 /// Truth trajectory rows are written every this many IMU ticks.
@@ -225,6 +228,27 @@ fn miou(confusion: &[Vec<u64>]) -> (Option<f64>, Option<f64>) {
 
 fn fmt_opt(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "n/a".to_owned(), |x| format!("{x:.digits$}"))
+}
+
+/// A TUM trajectory file (`stamp x y z qx qy qz qw`, `evo` reads it) with a `# chiro demo:` header.
+fn write_tum(
+    path: &Path,
+    header: &str,
+    rows: impl Iterator<Item = (Stamp, Vector3<f64>, UnitQuaternion<f64>)>,
+) -> anyhow::Result<()> {
+    let ctx = || format!("writing {}", path.display());
+    let mut w = create(path)?;
+    writeln!(w, "# chiro demo: {header}").with_context(ctx)?;
+    for (t, p, q) in rows {
+        writeln!(w, "{} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}", tum_time(t), p.x, p.y, p.z, q.i, q.j, q.k, q.w)
+            .with_context(ctx)?;
+    }
+    w.flush().with_context(ctx)
+}
+
+/// `v` in metres, or `n/a` (no unit) when there is none.
+fn fmt_m(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "n/a".to_owned(), |v| format!("{v:.digits$} m"))
 }
 
 fn create(path: &Path) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
@@ -498,13 +522,89 @@ fn ate_se3_m(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<f64> {
     chiro_estimator::align::ate_rmse_se3_m(&est, &truth)
 }
 
+/// `world_from_body` of a navigation state.
+fn nav_iso(x: &chiro_estimator::preintegration::NavState) -> nalgebra::Isometry3<f64> {
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::from(x.position),
+        UnitQuaternion::from_rotation_matrix(&x.rotation),
+    )
+}
+
+/// The yaw of a rotation (about z), rad.
+fn yaw_of(q: &UnitQuaternion<f64>) -> f64 {
+    let m = q.to_rotation_matrix();
+    m[(1, 0)].atan2(m[(0, 0)])
+}
+
+/// `mesh` with every vertex moved by `iso` (the map frame into the world).
+fn moved_mesh(mesh: &chiro_tsdf::BlockMesh, iso: &nalgebra::Isometry3<f64>) -> chiro_tsdf::BlockMesh {
+    let mut m = mesh.clone();
+    for v in &mut m.positions {
+        let q = iso * Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2]));
+        *v = [q.x as f32, q.y as f32, q.z as f32];
+    }
+    m
+}
+
+/// Mesh accuracy against the simulator's static boxes: distances of (at most
+/// [`MAX_ACCURACY_VERTICES`], evenly strided) vertices to the nearest true face, sorted, and
+/// (labelled vertices within `voxel_m` of a face, of them with that face's class).
+struct MeshScore {
+    stride: usize,
+    dists: Vec<f64>,
+    label_checked: usize,
+    label_correct: usize,
+}
+
+fn score_mesh(mesh: &chiro_tsdf::BlockMesh, boxes: &[chiro_sim::scene::SceneBox], voxel_m: f64) -> MeshScore {
+    let stride = mesh.positions.len().div_ceil(MAX_ACCURACY_VERTICES).max(1);
+    let (mut label_checked, mut label_correct) = (0usize, 0usize);
+    let mut dists: Vec<f64> = Vec::new();
+    for (v, l) in mesh.positions.iter().zip(mesh.labels.iter().map(Some).chain(std::iter::repeat(None))).step_by(stride)
+    {
+        let Some((d, class)) = nearest_face(&Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])), boxes)
+        else {
+            continue;
+        };
+        dists.push(d);
+        // Vertex label vs the class of the nearest true face, where the vertex lies on it.
+        if d <= voxel_m
+            && let Some(Some(l)) = l
+        {
+            label_checked += 1;
+            if l.0 == class.id() {
+                label_correct += 1;
+            }
+        }
+    }
+    dists.sort_by(f64::total_cmp);
+    MeshScore { stride, dists, label_checked, label_correct }
+}
+
+impl MeshScore {
+    fn median(&self) -> Option<f64> {
+        percentile(&self.dists, 0.5)
+    }
+    fn p90(&self) -> Option<f64> {
+        percentile(&self.dists, 0.9)
+    }
+    fn mean(&self) -> Option<f64> {
+        (!self.dists.is_empty()).then(|| self.dists.iter().sum::<f64>() / self.dists.len() as f64)
+    }
+    fn within_pct(&self, voxel_m: f64) -> f64 {
+        let n = self.dists.iter().filter(|&&d| d <= voxel_m).count();
+        if self.dists.is_empty() { 0.0 } else { 100.0 * n as f64 / self.dists.len() as f64 }
+    }
+}
+
 /// One VIO keyframe of the run.
 #[derive(Debug, Clone)]
 struct VioRow {
     /// Its stamp.
     stamp: Stamp,
-    /// Body position in the VIO's odometry frame, m (before the first GNSS–VI alignment).
-    odom_m: Option<Vector3<f64>>,
+    /// `world_from_body` in the VIO's odometry frame (the frame `--map-poses estimate` builds
+    /// the map in).
+    odom: Option<nalgebra::Isometry3<f64>>,
     /// Body position and `world_from_body` in the world ENU frame with the GNSS–VI alignment
     /// current at its time (from the first alignment on).
     world: Option<(Vector3<f64>, UnitQuaternion<f64>)>,
@@ -630,6 +730,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut vio_refused = 0usize;
     let mut frames_without_estimate: BTreeMap<&'static str, usize> = BTreeMap::new();
     let mut frames_by_vio_status: BTreeMap<&'static str, usize> = BTreeMap::new();
+    // (map-frame camera position, true camera position) of each frame fused at an estimate.
+    let mut map_camera_pairs: Vec<(Vector3<f64>, Vector3<f64>)> = Vec::new();
 
     // ---- 2. the TSDF ----
     let tsdf_cfg =
@@ -655,7 +757,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut pixels_integrated = 0usize;
     let mut instance_pixels: HashMap<u16, u64> = HashMap::new();
     let mut epochs: Vec<(ObservationEpoch, Stamp, Vector3<f64>, bool)> = Vec::new();
-    let mut truth_rows: Vec<String> = Vec::new();
+    let mut truth_rows: Vec<(Stamp, Vector3<f64>, UnitQuaternion<f64>)> = Vec::new();
     let mut truth_xyz: Vec<(f64, Vector3<f64>)> = Vec::new();
     let mut rooms_visited: BTreeSet<u32> = BTreeSet::new();
     let (mut truth_ticks, mut ticks_indoors) = (0usize, 0usize);
@@ -682,18 +784,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 }
                 if truth_ticks % TRUTH_DECIMATION == 0 {
                     truth_xyz.push((t.stamp.secs_since(sim.start_stamp()), p));
-                    let q = t.body.world_from_body.quaternion();
-                    truth_rows.push(format!(
-                        "{} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
-                        tum_time(t.stamp),
-                        p.x,
-                        p.y,
-                        p.z,
-                        q.i,
-                        q.j,
-                        q.k,
-                        q.w
-                    ));
+                    truth_rows.push((t.stamp, p, t.body.world_from_body));
                 }
                 truth_ticks += 1;
                 if sim.scene().is_inside(&p) {
@@ -767,7 +858,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                         let in_world = vio_driver.world().is_some();
                         vio_rows.push(VioRow {
                             stamp: frame.stamp,
-                            odom_m: (!in_world).then_some(e.position_m),
+                            odom: vio_driver.vio().and_then(|v| v.predict(frame_s)).map(|x| nav_iso(&x)),
                             world: in_world.then_some((e.position_m, e.orientation)),
                             truth_m: truth,
                             indoors: sim.scene().is_inside(&truth),
@@ -778,6 +869,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     Err(_) => vio_refused += 1,
                 }
                 let vio_status = vio_driver.status().name();
+                // The map's pose in `--map-poses estimate`: the VIO's, in its odometry frame (the
+                // map is built there and taken into the world once, at the end, with the final
+                // `world_from_odom`: one rigid motion for the whole map, as a `world → odom`
+                // transform would in ROS).
+                let odom_camera =
+                    vio_driver.vio().and_then(|v| v.predict(frame_s)).map(|x| nav_iso(&x) * body_from_camera);
                 let estimated: Result<nalgebra::Isometry3<f64>, &'static str> =
                     match (vio_driver.predict(frame_s), vio_driver.world().is_some()) {
                         (None, _) => Err("VIO not running (initializing or reinitializing)"),
@@ -791,19 +888,22 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     camera_errors_m.push((e.translation.vector - frame.world_from_camera.translation.vector).norm());
                     camera_rot_errors_rad.push(e.rotation.angle_to(&frame.world_from_camera.rotation));
                 }
-                let world_from_camera = match (args.map_poses, estimated) {
+                let world_from_camera = match (args.map_poses, odom_camera) {
                     (MapPoses::Truth, _) => {
                         frames_at_truth += 1;
                         Some(frame.world_from_camera)
                     }
-                    (MapPoses::Estimate, Ok(e)) => {
+                    (MapPoses::Estimate, Some(e)) => {
                         frames_at_estimate += 1;
                         *frames_by_vio_status.entry(vio_status).or_default() += 1;
+                        map_camera_pairs.push((e.translation.vector, frame.world_from_camera.translation.vector));
                         Some(e)
                     }
-                    (MapPoses::Estimate, Err(why)) => {
+                    (MapPoses::Estimate, None) => {
                         // Not fused (still in the true-pose reference map and the label scores).
-                        *frames_without_estimate.entry(why).or_default() += 1;
+                        *frames_without_estimate
+                            .entry("VIO not running (initializing or reinitializing)")
+                            .or_default() += 1;
                         None
                     }
                 };
@@ -899,39 +999,43 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let t_mesh = Instant::now();
     let mut mesher = Mesher::default();
     mesher.update(map.tsdf(), map.semantic());
-    let mesh = mesher.combined();
+    // The map's frame in the world: the world itself at true poses; the VIO's odometry frame at
+    // estimated ones, taken into the world by the GNSS–VI alignment's final `world_from_odom`
+    // (None if it never fitted: the outputs then stay in the odometry frame).
+    let world_from_map: Option<nalgebra::Isometry3<f64>> = match args.map_poses {
+        MapPoses::Truth => Some(nalgebra::Isometry3::identity()),
+        MapPoses::Estimate => vio_driver.world_from_odom(),
+    };
+    let map_mesh = mesher.combined();
+    let mesh = match &world_from_map {
+        Some(w) if args.map_poses == MapPoses::Estimate => moved_mesh(&map_mesh, w),
+        _ => map_mesh.clone(),
+    };
     times.mesh = t_mesh.elapsed();
 
-    // Mesh accuracy: distance of the vertices to the true (static box) surfaces.
+    // Mesh accuracy: distance of the vertices to the true (static box) surfaces, in the world
+    // frame the system put the map in (none without a GNSS–VI alignment).
     let t_acc = Instant::now();
-    let stride = mesh.positions.len().div_ceil(MAX_ACCURACY_VERTICES).max(1);
-    let (mut label_checked, mut label_correct) = (0usize, 0usize);
-    let mut dists: Vec<f64> = Vec::new();
-    for (v, l) in mesh.positions.iter().zip(mesh.labels.iter().map(Some).chain(std::iter::repeat(None))).step_by(stride)
-    {
-        let Some((d, class)) =
-            nearest_face(&Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])), &sim.scene().boxes)
-        else {
-            continue;
-        };
-        dists.push(d);
-        // Vertex label vs the class of the nearest true face, where the vertex lies on it.
-        if d <= args.voxel_size_m
-            && let Some(Some(l)) = l
-        {
-            label_checked += 1;
-            if l.0 == class.id() {
-                label_correct += 1;
-            }
-        }
-    }
+    let score = world_from_map.is_some().then(|| score_mesh(&mesh, &sim.scene().boxes, args.voxel_size_m));
+    // At estimated poses also: the map after the SE(3) fit of its fused camera positions to the
+    // true ones (an oracle the system does not have): the map's own consistency, without the
+    // GNSS anchor's error.
+    let (fit_est, fit_truth): (Vec<_>, Vec<_>) = map_camera_pairs.iter().copied().unzip();
+    let truth_from_map_fit = chiro_estimator::align::umeyama_se3(&fit_est, &fit_truth).map(|(r, t)| {
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+        nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(t), q)
+    });
+    let fit_score = truth_from_map_fit
+        .as_ref()
+        .map(|f| score_mesh(&moved_mesh(&map_mesh, f), &sim.scene().boxes, args.voxel_size_m));
+    let stride = score.as_ref().map_or(1, |s| s.stride);
+    let (label_checked, label_correct) = score.as_ref().map_or((0, 0), |s| (s.label_checked, s.label_correct));
     let mesh_label_accuracy = (label_checked > 0).then(|| label_correct as f64 / label_checked as f64);
     let (seg_miou, seg_pixel_acc) = miou(&confusion);
-    dists.sort_by(f64::total_cmp);
-    let mesh_mean_m = (!dists.is_empty()).then(|| dists.iter().sum::<f64>() / dists.len() as f64);
-    let mesh_median_m = percentile(&dists, 0.5);
-    let mesh_p90_m = percentile(&dists, 0.9);
-    let within_voxel = dists.iter().filter(|&&d| d <= args.voxel_size_m).count();
+    let mesh_mean_m = score.as_ref().and_then(MeshScore::mean);
+    let mesh_median_m = score.as_ref().and_then(MeshScore::median);
+    let mesh_p90_m = score.as_ref().and_then(MeshScore::p90);
+    let scored_vertices = score.as_ref().map_or(0, |s| s.dists.len());
     let labelled = mesh.labels.iter().filter(|l| l.is_some()).count();
     // The same figures for the map fused at the true poses (when the main map used estimates).
     // (None when every frame was fused at the truth: the main map is then the reference.)
@@ -939,24 +1043,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let mut m = Mesher::default();
         m.update(rm.tsdf(), None);
         let ref_mesh = m.combined();
-        let stride = ref_mesh.positions.len().div_ceil(MAX_ACCURACY_VERTICES).max(1);
-        let mut d: Vec<f64> = ref_mesh
-            .positions
-            .iter()
-            .step_by(stride)
-            .filter_map(|v| {
-                nearest_face(&Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])), &sim.scene().boxes)
-                    .map(|x| x.0)
-            })
-            .collect();
-        d.sort_by(f64::total_cmp);
-        let within = d.iter().filter(|&&x| x <= args.voxel_size_m).count();
-        (
-            ref_mesh.triangles.len(),
-            percentile(&d, 0.5),
-            percentile(&d, 0.9),
-            if d.is_empty() { 0.0 } else { 100.0 * within as f64 / d.len() as f64 },
-        )
+        let sc = score_mesh(&ref_mesh, &sim.scene().boxes, args.voxel_size_m);
+        (ref_mesh.triangles.len(), sc.median(), sc.p90(), sc.within_pct(args.voxel_size_m))
     });
     times.accuracy = t_acc.elapsed();
 
@@ -1045,7 +1133,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     };
     for (k, p, q) in &ldmf.poses {
         if let Some(e) = epochs.get(*k) {
-            log.pose(e.1, p, q)?;
+            log.pose(LDMF_POSE_TOPIC, "world", e.1, p, q)?;
         }
     }
     let ldmf_3d = ldmf_err(None);
@@ -1083,11 +1171,27 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let vio_ate_world = vio_world_err(None);
     let vio_ate_world_out = vio_world_err(Some(false));
     let vio_ate_world_in = vio_world_err(Some(true));
-    // Before the first alignment the keyframes are in the VIO's odometry frame (yaw and origin
-    // arbitrary): their ATE after an SE(3) alignment to the truth.
+    // Every keyframe in the VIO's odometry frame (yaw and origin arbitrary): the ATE after an
+    // SE(3) alignment to the truth, the VIO's own drift.
     let vio_odom_pairs: Vec<(Vector3<f64>, Vector3<f64>)> =
-        vio_rows.iter().filter_map(|r| r.odom_m.map(|p| (p, r.truth_m))).collect();
+        vio_rows.iter().filter_map(|r| r.odom.map(|x| (x.translation.vector, r.truth_m))).collect();
     let vio_ate_se3 = ate_se3_m(&vio_odom_pairs);
+    // Every keyframe taken into the world with the final `world_from_odom` (as the map at
+    // estimated poses is): no alignment to the truth.
+    let world_from_odom_final = vio_driver.world_from_odom();
+    // (In the odometry frame if the alignment never fitted: `vio_frame` says which.)
+    let vio_frame = if world_from_odom_final.is_some() { "world" } else { "odom" };
+    let vio_final: Vec<(Stamp, nalgebra::Isometry3<f64>)> =
+        vio_rows.iter().filter_map(|r| r.odom.map(|x| (r.stamp, world_from_odom_final.map_or(x, |w| w * x)))).collect();
+    let vio_ate_world_final = rms(vio_rows
+        .iter()
+        .filter_map(|r| Some((world_from_odom_final? * r.odom?).translation.vector - r.truth_m))
+        .map(|e| e.norm()));
+    // `/chiro/pose` (and `/tf`) in the log: the map's estimator, the VIO, in the world by the final
+    // fit (in its odometry frame if the alignment never fitted).
+    for (t, x) in &vio_final {
+        log.pose(chiro_runtime::import::topics::POSE, vio_frame, *t, &x.translation.vector, &x.rotation)?;
+    }
     let mut vio_status_counts: BTreeMap<&'static str, usize> = BTreeMap::new();
     for r in &vio_rows {
         *vio_status_counts.entry(r.status).or_default() += 1;
@@ -1122,6 +1226,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut surface_roles: BTreeMap<String, usize> = BTreeMap::new();
     volume.occupied(&mut |o| *surface_roles.entry(o.role.as_str().to_owned()).or_default() += 1);
     let hsg_stats = builder.update(&mut graph, &volume, last_stamp).context("building the scene graph")?;
+    // Built in the map's frame; into the world with the mesh (a yaw and a translation).
+    if args.map_poses == MapPoses::Estimate
+        && let Some(w) = &world_from_map
+    {
+        graph.move_by_yaw(yaw_of(&w.rotation), &w.translation.vector).context("moving the scene graph")?;
+    }
     times.hsg = t_hsg.elapsed();
     let truth = &sim.scene().truth;
     let found_rooms: Vec<_> = graph.layer_vertices(LayerId::ROOMS).map(|v| v.attributes.common().position).collect();
@@ -1180,74 +1290,36 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         .write_ply(create(&truth_mesh_path)?)
         .with_context(|| format!("writing {}", truth_mesh_path.display()))?;
     let spp_path = out.join("spp.tum");
-    {
-        let mut w = create(&spp_path)?;
-        writeln!(w, "# chiro demo: GPS L1 single-point fixes in the world ENU frame (no attitude: identity)")?;
-        for r in &spp_rows {
-            if let Some((p, _)) = r.fix {
-                writeln!(w, "{} {:.4} {:.4} {:.4} 0 0 0 1", tum_time(r.stamp), p.x, p.y, p.z)?;
-            }
-        }
-        w.flush().with_context(|| format!("writing {}", spp_path.display()))?;
-    }
+    write_tum(
+        &spp_path,
+        "GPS L1 single-point fixes in the world ENU frame (no attitude: identity)",
+        spp_rows.iter().filter_map(|r| r.fix.map(|(p, _)| (r.stamp, p, UnitQuaternion::identity()))),
+    )?;
     let ldmf_path = out.join("ldmf.tum");
-    {
-        let mut w = create(&ldmf_path)?;
-        writeln!(w, "# chiro demo: LDMF sliding-window keyframes (IMU + raw GNSS), world ENU, world_from_body")?;
-        for (k, p, q) in &ldmf.poses {
-            let Some(e) = epochs.get(*k) else { continue };
-            writeln!(
-                w,
-                "{} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
-                tum_time(e.1),
-                p.x,
-                p.y,
-                p.z,
-                q.i,
-                q.j,
-                q.k,
-                q.w
-            )?;
-        }
-        w.flush().with_context(|| format!("writing {}", ldmf_path.display()))?;
-    }
+    write_tum(
+        &ldmf_path,
+        "LDMF sliding-window keyframes (IMU + raw GNSS), world ENU, world_from_body",
+        ldmf.poses.iter().filter_map(|(k, p, q)| epochs.get(*k).map(|e| (e.1, *p, *q))),
+    )?;
     let vio_path = out.join("vio.tum");
-    {
-        let mut w = create(&vio_path)?;
-        writeln!(
-            w,
-            "# chiro demo: VIO keyframes (camera + IMU) in the world ENU frame by the GNSS-VI alignment current at \
-             each one's time, world_from_body; keyframes before the first alignment are not in it"
-        )?;
-        for r in &vio_rows {
-            let Some((p, q)) = r.world else { continue };
-            writeln!(
-                w,
-                "{} {:.4} {:.4} {:.4} {:.9} {:.9} {:.9} {:.9}",
-                tum_time(r.stamp),
-                p.x,
-                p.y,
-                p.z,
-                q.i,
-                q.j,
-                q.k,
-                q.w
-            )?;
-        }
-        w.flush().with_context(|| format!("writing {}", vio_path.display()))?;
-    }
+    write_tum(
+        &vio_path,
+        &format!(
+            "VIO keyframes (camera + IMU), {}, world_from_body",
+            if world_from_odom_final.is_some() {
+                "in the world ENU frame by the GNSS-VI alignment's final world_from_odom"
+            } else {
+                "in the VIO's odometry frame (the GNSS-VI alignment never fitted)"
+            }
+        ),
+        vio_final.iter().map(|(t, x)| (*t, x.translation.vector, x.rotation)),
+    )?;
     let truth_path = out.join("truth.tum");
-    {
-        let mut w = create(&truth_path)?;
-        writeln!(
-            w,
-            "# chiro demo: true body trajectory (world ENU, world_from_body), every {TRUTH_DECIMATION} IMU ticks"
-        )?;
-        for row in &truth_rows {
-            writeln!(w, "{row}")?;
-        }
-        w.flush().with_context(|| format!("writing {}", truth_path.display()))?;
-    }
+    write_tum(
+        &truth_path,
+        &format!("true body trajectory (world ENU, world_from_body), every {TRUTH_DECIMATION} IMU ticks"),
+        truth_rows.iter().copied(),
+    )?;
     let hsg_path = out.join("scene_graph.json");
     chiro_hsg::io::write_file(&graph, &hsg_path, chiro_hsg::io::Format::Chiro)
         .with_context(|| format!("writing {}", hsg_path.display()))?;
@@ -1292,7 +1364,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             name: "VIO + GNSS alignment".into(),
             color: [0, 160, 60],
             style: crate::render::Style::Line,
-            points: vio_rows.iter().filter_map(|r| r.world.map(|(p, _)| (r.stamp.secs_since(start), p))).collect(),
+            points: if world_from_odom_final.is_some() {
+                vio_final.iter().map(|(t, x)| (t.secs_since(start), x.translation.vector)).collect()
+            } else {
+                Vec::new()
+            },
         },
     ];
     crate::render::trajectory_view(&series, TRAJECTORY_PX)
@@ -1305,7 +1381,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     // ---- report ----
     let total_s = t_total.elapsed().as_secs_f64();
     let frame_s = (times.render + times.segment + times.integrate).as_secs_f64();
-    let fps = if frame_s > 0.0 { frames_ok as f64 / frame_s } else { 0.0 };
+    // Every frame rendered and labelled counts, fused or not.
+    let frames_processed = frames_ok + frames_skipped + frames_without_estimate.values().sum::<usize>();
+    let fps = if frame_s > 0.0 { frames_processed as f64 / frame_s } else { 0.0 };
     let mut r = String::new();
     let _ = writeln!(r, "# chiro demo report\n");
     let _ = writeln!(
@@ -1336,8 +1414,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let pose_line = match args.map_poses {
         MapPoses::Truth => "the simulator's **true** `world_from_camera` (`--map-poses truth`)".to_owned(),
         MapPoses::Estimate => format!(
-            "the **estimated** camera pose (`--map-poses estimate`: the VIO of step 4 in the world frame, in \
-             lock-step: {frames_at_estimate} frames; {skipped_no_estimate} frames without such a pose not fused)"
+            "the **estimated** camera pose (`--map-poses estimate`: the VIO of step 4 in its odometry frame, in \
+             lock-step: {frames_at_estimate} frames; {skipped_no_estimate} frames without such a pose not fused; the \
+             map then moved into the world ENU frame by the GNSS–VI alignment's final `world_from_odom`)"
         ),
     };
     let _ = writeln!(r, "## What ran\n");
@@ -1396,20 +1475,47 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(r, "- `mesh_vertices`: {}", mesh.positions.len());
     let _ = writeln!(r, "- `mesh_triangles`: {}", mesh.triangles.len());
     let _ = writeln!(r, "- `mesh_labelled_vertices`: {labelled}");
+    let frame_line = match (args.map_poses, &world_from_map) {
+        (MapPoses::Truth, _) => "the world ENU frame (fused at true poses)".to_owned(),
+        (MapPoses::Estimate, Some(w)) => format!(
+            "the VIO's odometry frame, then moved into the world ENU frame by the GNSS–VI alignment's final \
+             `world_from_odom` (yaw {:.4} rad, translation ({:.2}, {:.2}, {:.2}) m; no alignment to the truth)",
+            yaw_of(&w.rotation),
+            w.translation.x,
+            w.translation.y,
+            w.translation.z
+        ),
+        (MapPoses::Estimate, None) => "the VIO's odometry frame: **the GNSS–VI alignment never fitted**, so the map \
+             and its files stay there and are not scored in the world"
+            .to_owned(),
+    };
+    let _ = writeln!(r, "- The map was built in {frame_line}.");
     let _ = writeln!(
         r,
-        "- Mesh accuracy: unsigned distance of {} mesh vertices (every {stride}th) to the nearest face of the \
-         simulator's static boxes (a lower bound where boxes overlap; moving persons are not in the static map):",
-        dists.len()
+        "- Mesh accuracy: unsigned distance of {scored_vertices} mesh vertices (every {stride}th) to the nearest face \
+         of the simulator's static boxes (a lower bound where boxes overlap; moving persons are not in the static \
+         map):"
     );
     let _ = writeln!(r, "  - `mesh_error_mean_m`: {}", fmt_opt(mesh_mean_m, 4));
     let _ = writeln!(r, "  - `mesh_error_median_m`: {}", fmt_opt(mesh_median_m, 4));
     let _ = writeln!(r, "  - `mesh_error_p90_m`: {}", fmt_opt(mesh_p90_m, 4));
     let _ = writeln!(
         r,
-        "  - `mesh_within_voxel_pct`: {:.1}",
-        if dists.is_empty() { 0.0 } else { 100.0 * within_voxel as f64 / dists.len() as f64 }
+        "  - `mesh_within_voxel_pct`: {}",
+        fmt_opt(score.as_ref().map(|s| s.within_pct(args.voxel_size_m)), 1)
     );
+    if let Some(fs) = &fit_score {
+        let _ = writeln!(
+            r,
+            "  - The same mesh after the SE(3) fit of its {} fused camera positions to the true ones (an oracle the \
+             system lacks; what is left is the VIO's drift, not the GNSS anchor): `mesh_error_median_fit_m`: {}, \
+             `mesh_error_p90_fit_m`: {}, `mesh_within_voxel_fit_pct`: {:.1}",
+            map_camera_pairs.len(),
+            fmt_opt(fs.median(), 4),
+            fmt_opt(fs.p90(), 4),
+            fs.within_pct(args.voxel_size_m)
+        );
+    }
     let _ = writeln!(
         r,
         "- `mesh_label_accuracy_pct`: {} ({label_checked} labelled vertices within a voxel of a true face, label = \
@@ -1424,8 +1530,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             MapPoses::Truth => "`--map-poses truth`: every frame at the simulator's pose",
             MapPoses::Estimate =>
                 "`--map-poses estimate`: the VIO's pose at each exposure (`Vio::predict`, the newest keyframe \
-                 propagated with the IMU) in the world frame by the GNSS–VI alignment current then, times the \
-                 simulator's `body_from_camera`; a frame without one is not fused",
+                 propagated with the IMU) in its odometry frame, times the simulator's `body_from_camera`; a frame \
+                 without one is not fused",
         }
     );
     for (why, n) in &frames_without_estimate {
@@ -1438,7 +1544,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(
         r,
         "  - `camera_position_error_rms_m`: {} (median {}, max {}) over the {} frames with an estimated world pose \
-         (fused or not)",
+         (fused or not; the GNSS–VI alignment current at each frame)",
         fmt_opt(rms(camera_errors_m.iter().copied()), 3),
         fmt_opt(percentile(&camera_errors_m, 0.5), 3),
         fmt_opt(camera_errors_m.last().copied(), 3),
@@ -1558,7 +1664,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
             "loosely coupled: the VIO window has no GNSS factors"
         }
     );
-    let _ = writeln!(r, "- `vio_keyframes`: {}", vio_rows.len());
+    let _ = writeln!(
+        r,
+        "- `vio_keyframes`: {} (`vio_keyframes_running`: {} with a window state, in `vio.tum` and on `/chiro/pose`)",
+        vio_rows.len(),
+        vio_final.len()
+    );
     let statuses: Vec<String> = vio_status_counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
     let _ = writeln!(r, "- VIO status at its keyframes: {}", statuses.join(", "));
     let _ = writeln!(
@@ -1611,8 +1722,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     );
     let _ = writeln!(
         r,
-        "- `vio_ate_se3_m`: {} over the {} keyframes before the first alignment (the VIO's odometry frame, yaw and \
-         origin arbitrary), **after an SE(3) (Umeyama) alignment** to the truth",
+        "- `vio_ate_world_final_m`: {} over all {} keyframes, each taken into the world by the **final** \
+         `world_from_odom` (as the map at estimated poses is; `vio.tum`)",
+        fmt_opt(vio_ate_world_final, 3),
+        vio_final.len()
+    );
+    let _ = writeln!(
+        r,
+        "- `vio_ate_se3_m`: {} over all {} keyframes in the VIO's odometry frame (yaw and origin arbitrary), **after \
+         an SE(3) (Umeyama) alignment** to the truth: the VIO's drift",
         fmt_opt(vio_ate_se3, 3),
         vio_odom_pairs.len()
     );
@@ -1701,7 +1819,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     ] {
         let _ = writeln!(r, "| {name} | {:.3} |", d.as_secs_f64());
     }
-    let _ = writeln!(r, "\n- `frames_per_second`: {fps:.1} (render + segmentation + integration)");
+    let _ = writeln!(
+        r,
+        "\n- `frames_per_second`: {fps:.1} ({frames_processed} frames; render + segmentation + integration)"
+    );
     let _ = writeln!(r, "- `integration_ms_per_frame`: {:.2}", times.integrate.as_secs_f64() * 1e3 / frames_ok as f64);
     let _ = writeln!(r, "- `total_s`: {total_s:.2} (before writing this report)");
     let _ = writeln!(r, "\n## Not built yet (so not in this demo)\n");
@@ -1722,7 +1843,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&truth_mesh_path, "the simulator's true surface mesh"),
         (&spp_path, "SPP trajectory (TUM, world ENU)"),
         (&ldmf_path, "LDMF window keyframes (TUM, world ENU)"),
-        (&vio_path, "VIO keyframes in the world frame after the GNSS-VI alignment (TUM, world ENU)"),
+        (&vio_path, "VIO keyframes, moved into the world by the final GNSS-VI alignment as the map (TUM)"),
         (&truth_path, "true trajectory (TUM, world ENU)"),
         (&hsg_path, "scene graph (chiro HSG JSON)"),
         (&scene_path, "simulator scene truth (JSON)"),
@@ -1730,8 +1851,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF, VIO (PNG)"),
         (
             &mcap_path,
-            "output MCAP: the simulated inputs plus /chiro/pose, /tf, /chiro/labels, /chiro/mesh (Foxglove \
-             SceneUpdate), /chiro/hsg and this report (attachment)",
+            "output MCAP: the simulated inputs plus /chiro/pose and /tf (VIO), /chiro/ldmf/pose, /chiro/labels, \
+             /chiro/mesh (Foxglove SceneUpdate), /chiro/hsg and this report (attachment)",
         ),
     ];
     for (p, what) in &files {
@@ -1739,20 +1860,25 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     }
     let report_path = out.join("report.md");
     std::fs::write(&report_path, &r).with_context(|| format!("writing {}", report_path.display()))?;
-    let log_counts = log.finish(last_stamp, &mesher, &graph, &r)?;
+    let mesh_frame = match (args.map_poses, &world_from_map) {
+        (MapPoses::Estimate, Some(w)) => demo_log::MeshFrame::Moved(*w),
+        (MapPoses::Estimate, None) => demo_log::MeshFrame::Odom,
+        (MapPoses::Truth, _) => demo_log::MeshFrame::World,
+    };
+    let log_counts = log.finish(last_stamp, &mesher, mesh_frame, &graph, &r)?;
 
     println!(
-        "chiro demo: {frames_ok} frames fused at {fps:.1} FPS, mesh {} triangles (median error {} m), \
-         SPP {}/{} epochs (3-D RMS {} m), VIO {} keyframes (world ATE {} m, no alignment), map at {} poses \
+        "chiro demo: {frames_ok} of {frames_processed} frames fused ({fps:.1} FPS), mesh {} triangles (median error {}), \
+         SPP {}/{} epochs (3-D RMS {}), VIO {} keyframes (world ATE {}, no alignment to the truth), map at {} poses \
          ({frames_at_estimate} estimated, {skipped_no_estimate} skipped), scene graph {} stories / {} rooms / {} \
          objects, {total_s:.1} s",
         mesh.triangles.len(),
-        fmt_opt(mesh_median_m, 3),
+        fmt_m(mesh_median_m, 3),
         solved.len(),
         spp_rows.len(),
-        fmt_opt(spp_3d_rms, 2),
+        fmt_m(spp_3d_rms, 2),
         vio_rows.len(),
-        fmt_opt(vio_ate_world, 3),
+        fmt_m(vio_ate_world_final, 3),
         match args.map_poses {
             MapPoses::Truth => "true",
             MapPoses::Estimate => "estimated",

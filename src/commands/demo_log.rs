@@ -2,7 +2,9 @@
 //! `chiro sim -o` writes them, plus what the pipeline made, on the topics `chiro run` uses, so
 //! that `chiro info`, `chiro export` and Foxglove read it like any output log:
 //!
-//! - `/chiro/pose` (`geometry_msgs/PoseStamped`, world ← body) and `/tf` per estimator output;
+//! - `/chiro/pose` (`geometry_msgs/PoseStamped`, world ← body) and `/tf` per VIO keyframe (the
+//!   map's estimator; frame `odom` if the GNSS–VI alignment never fitted), `/chiro/ldmf/pose`
+//!   per LDMF window keyframe;
 //! - `/chiro/labels` (`sensor_msgs/Image` mono8) per frame, with `/chiro/label_map` once;
 //! - `/chiro/mesh` (`foxglove.SceneUpdate` JSON, one entity per TSDF block) at the end;
 //! - `/chiro/hsg` (chiro HSG JSON) at the end;
@@ -30,6 +32,17 @@ pub(crate) struct LogCounts {
     pub mesh_blocks: usize,
 }
 
+/// Where the map's mesh blocks are.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum MeshFrame {
+    /// Already in the world frame.
+    World,
+    /// In the map frame; this `world_from_map` moves them into the world.
+    Moved(nalgebra::Isometry3<f64>),
+    /// In the VIO's odometry frame, with no way into the world (frame `odom`).
+    Odom,
+}
+
 pub(crate) struct DemoLog {
     export: McapExport,
     path: PathBuf,
@@ -55,24 +68,35 @@ impl DemoLog {
         self.export.sample(sample)
     }
 
-    /// An estimated body pose (world ← body) at `stamp`: `/chiro/pose` and `/tf` (world → body).
-    pub(crate) fn pose(&mut self, stamp: Stamp, p: &Vector3<f64>, q: &UnitQuaternion<f64>) -> anyhow::Result<()> {
+    /// An estimated body pose (`frame` ← body) at `stamp` on `topic`; on `/chiro/pose` also
+    /// `/tf` (`frame` → body), counted.
+    pub(crate) fn pose(
+        &mut self,
+        topic: &str,
+        frame: &str,
+        stamp: Stamp,
+        p: &Vector3<f64>,
+        q: &UnitQuaternion<f64>,
+    ) -> anyhow::Result<()> {
         let t = log_time_ns(stamp)?;
         let w = &mut self.export.writer;
+        let ctx = || format!("writing {}", self.path.display());
         w.write_ros(
-            topics::POSE,
+            topic,
             t,
-            &PoseStampedMsg { header: Header::new(stamp, "world"), position: v3(p), orientation: quat(q) },
-        )?;
-        let tf = TransformStampedMsg {
-            header: Header::new(stamp, "world"),
-            child_frame_id: "body".into(),
-            translation: v3(p),
-            rotation: quat(q),
-        };
-        w.write_ros(topics::TF, t, &TfMessage { transforms: vec![tf] })
-            .with_context(|| format!("writing {}", self.path.display()))?;
-        self.counts.poses += 1;
+            &PoseStampedMsg { header: Header::new(stamp, frame), position: v3(p), orientation: quat(q) },
+        )
+        .with_context(ctx)?;
+        if topic == topics::POSE {
+            let tf = TransformStampedMsg {
+                header: Header::new(stamp, frame),
+                child_frame_id: "body".into(),
+                translation: v3(p),
+                rotation: quat(q),
+            };
+            w.write_ros(topics::TF, t, &TfMessage { transforms: vec![tf] }).with_context(ctx)?;
+            self.counts.poses += 1;
+        }
         Ok(())
     }
 
@@ -95,12 +119,13 @@ impl DemoLog {
         Ok(())
     }
 
-    /// The mesh (one `SceneUpdate` per block, vertex colors as given by `colors`), the scene graph
-    /// and the report, then the summary and index; returns the counts.
+    /// The mesh (one `SceneUpdate` per block, its vertices in the world as `frame` says), the
+    /// scene graph and the report, then the summary and index; returns the counts.
     pub(crate) fn finish(
         mut self,
         stamp: Stamp,
         mesher: &Mesher,
+        frame: MeshFrame,
         graph: &SceneGraph,
         report: &str,
     ) -> anyhow::Result<LogCounts> {
@@ -128,7 +153,19 @@ impl DemoLog {
                 continue;
             }
             let id = format!("block_{}_{}_{}", b.x, b.y, b.z);
-            let json = chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(m));
+            let json = match frame {
+                MeshFrame::World => chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(m)),
+                MeshFrame::Moved(w) => {
+                    chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(&super::moved_mesh(m, &w)))
+                }
+                MeshFrame::Odom => {
+                    let mut j = chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(m));
+                    if let Some(e) = j.get_mut("entities").and_then(|e| e.get_mut(0)) {
+                        e["frame_id"] = "odom".into();
+                    }
+                    j
+                }
+            };
             self.export.writer.write(channel, t, json.to_string().as_bytes()).with_context(ctx)?;
             self.counts.mesh_blocks += 1;
         }

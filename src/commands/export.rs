@@ -27,6 +27,10 @@ pub enum ExportWhat {
         /// File format.
         #[arg(long, value_enum, default_value_t = TrajectoryFormat::Tum)]
         format: TrajectoryFormat,
+        /// The `geometry_msgs/PoseStamped` topic to export (`tum` only; `llh` reads
+        /// `/chiro/pose`), e.g. `/chiro/ldmf/pose` in a `chiro demo` log.
+        #[arg(long, default_value = "/chiro/pose")]
+        topic: String,
         /// Output file.
         #[arg(short, long)]
         output: PathBuf,
@@ -63,10 +67,10 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     use chiro_runtime::import::topics;
     use chiro_runtime::wire::{self, PoseStampedMsg};
     match args.what {
-        ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, output } => {
+        ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, topic, output } => {
             let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
             let mut n = 0;
-            for m in chiro_runtime::log::read_messages(&log)?.iter().filter(|m| m.topic == topics::POSE) {
+            for m in chiro_runtime::log::read_messages(&log)?.iter().filter(|m| m.topic == topic) {
                 let p: PoseStampedMsg = wire::decode(&m.data)?;
                 let (t, q) = (p.header.stamp().as_secs_f64(), p.orientation);
                 writeln!(
@@ -77,11 +81,11 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
                 n += 1;
             }
             out.flush()?;
-            anyhow::ensure!(n > 0, "{}: no {} messages", log.display(), topics::POSE);
+            anyhow::ensure!(n > 0, "{}: no {topic} messages", log.display());
             println!("wrote {n} poses to {}", output.display());
             Ok(())
         }
-        ExportWhat::Trajectory { log, format: TrajectoryFormat::Llh, output } => {
+        ExportWhat::Trajectory { log, format: TrajectoryFormat::Llh, output, .. } => {
             let (source, rows) = chiro_runtime::export::trajectory_llh(&log)?;
             let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
             chiro_runtime::export::write_llh_csv(&rows, &mut out)?;

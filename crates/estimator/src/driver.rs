@@ -363,6 +363,17 @@ impl Driver {
         self.world.as_ref()
     }
 
+    /// [`DriverMode::Vio`] with GNSS, once aligned: `world_from_odom`, the VIO's odometry frame
+    /// (where [`crate::vio::Vio::predict`] and a map built at its poses live) in the world ENU
+    /// frame of [`Driver::world`], as it stands now (the alignment's latest fit, or the window's
+    /// ψ and anchor when tightly coupled).
+    pub fn world_from_odom(&self) -> Option<nalgebra::Isometry3<f64>> {
+        let vio = self.vio.as_ref()?;
+        let w = self.vio_gnss.as_ref()?.world_from_odom(vio)?;
+        let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(w.rotation));
+        Some(nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(w.translation), rotation))
+    }
+
     /// Whether estimates are being made.
     pub fn is_running(&self) -> bool {
         if let Some(v) = &self.vio {

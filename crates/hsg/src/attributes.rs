@@ -44,10 +44,37 @@ impl Aabb {
     pub fn union(&self, other: &Aabb) -> Aabb {
         Aabb { min: self.min.inf(&other.min), max: self.max.sup(&other.max) }
     }
+    /// The smallest axis-aligned box holding this box moved by `yaw_rad` about z, then by
+    /// `translation_m` (exact for the translation; a rotated box is enclosed, so it grows unless
+    /// the yaw is a multiple of 90°).
+    pub fn moved_by_yaw(&self, yaw_rad: f64, translation_m: &nalgebra::Vector3<f64>) -> Aabb {
+        let m = yaw_mover(yaw_rad, translation_m);
+        let corners = (0..8).map(|i| {
+            Point3::new(
+                if i & 1 == 0 { self.min.x } else { self.max.x },
+                if i & 2 == 0 { self.min.y } else { self.max.y },
+                if i & 4 == 0 { self.min.z } else { self.max.z },
+            )
+        });
+        let (mut lo, mut hi) = (Point3::from([f64::INFINITY; 3]), Point3::from([f64::NEG_INFINITY; 3]));
+        for c in corners {
+            let q = m(&c);
+            lo = lo.inf(&q);
+            hi = hi.sup(&q);
+        }
+        Aabb { min: lo, max: hi }
+    }
     /// Whether every coordinate is finite and min <= max.
     pub fn is_valid(&self) -> bool {
         (0..3).all(|i| self.min[i].is_finite() && self.max[i].is_finite() && self.min[i] <= self.max[i])
     }
+}
+
+/// `p ↦ Rz(yaw)·p + t`.
+fn yaw_mover(yaw_rad: f64, t: &nalgebra::Vector3<f64>) -> impl Fn(&Point3<f64>) -> Point3<f64> + use<> {
+    let (s, c) = yaw_rad.sin_cos();
+    let t = *t;
+    move |p| Point3::new(c * p.x - s * p.y + t.x, s * p.x + c * p.y + t.y, p.z + t.z)
 }
 
 /// A time-stamped position of a time-varying vertex.
@@ -308,6 +335,30 @@ impl Attributes {
             | Attributes::Construction { common }
             | Attributes::Entity { common, .. }
             | Attributes::Generic { common } => common,
+        }
+    }
+
+    /// Moves the geometry by a gravity-preserving rigid motion: `yaw_rad` about z, then
+    /// `translation_m` (e.g. a map built in an odometry frame into the world ENU frame). The
+    /// position, the bounding box (re-enclosed), a story's floor and ceiling heights (shifted by
+    /// `translation_m.z`) and a track's samples move; `mesh_blocks` keep naming the blocks of the
+    /// map the vertex was built from.
+    pub fn move_by_yaw(&mut self, yaw_rad: f64, translation_m: &nalgebra::Vector3<f64>) {
+        let m = yaw_mover(yaw_rad, translation_m);
+        let common = self.common_mut();
+        common.position = m(&common.position);
+        common.bbox = common.bbox.map(|b| b.moved_by_yaw(yaw_rad, translation_m));
+        match self {
+            Attributes::Story { floor_z_m, ceiling_z_m, .. } => {
+                *floor_z_m += translation_m.z;
+                *ceiling_z_m += translation_m.z;
+            }
+            Attributes::Entity { track: Some(track), .. } => {
+                for s in &mut track.samples {
+                    s.position = m(&s.position);
+                }
+            }
+            _ => {}
         }
     }
 

@@ -362,6 +362,17 @@ impl SceneGraph {
         Ok(())
     }
 
+    /// Moves every vertex's geometry by `yaw_rad` about z, then `translation_m`
+    /// ([`Attributes::move_by_yaw`]): a graph built in an odometry frame, taken into the world
+    /// frame by the estimator's `world_from_odom`. Each vertex is marked updated.
+    pub fn move_by_yaw(&mut self, yaw_rad: f64, translation_m: &nalgebra::Vector3<f64>) -> Result<(), HsgError> {
+        let ids: Vec<NodeId> = self.vertices().map(|v| v.id).collect();
+        for id in ids {
+            self.update_vertex(id, |a| a.move_by_yaw(yaw_rad, translation_m))?;
+        }
+        Ok(())
+    }
+
     /// Removes a vertex and every edge touching it (no dangling edges).
     pub fn remove_vertex(&mut self, id: NodeId) -> Result<Vertex, HsgError> {
         let h = self.handle(id).ok_or(HsgError::UnknownVertex(id))?;
@@ -647,6 +658,47 @@ mod tests {
             g.add_parent(p, c, t(1)).unwrap();
         }
         (g, [b, s1, s2, r1, r2, r3, slab, wall])
+    }
+
+    /// A graph moved by 90° about z and (10, -2, 1.5) m: positions, boxes, story heights and
+    /// tracks move; the structure does not.
+    #[test]
+    fn move_by_yaw_moves_geometry_only() {
+        use crate::attributes::Aabb;
+        let (mut g, [_, s1, _, r1, ..]) = two_story();
+        g.update_vertex(r1, |a| {
+            let c = a.common_mut();
+            c.position = Point3::new(1.0, 2.0, 0.5);
+            c.bbox = Some(Aabb::from_corners(Point3::new(0.0, 0.0, 0.0), Point3::new(2.0, 4.0, 3.0)));
+        })
+        .unwrap();
+        let person = g
+            .add_vertex(
+                LayerId::ENTITIES,
+                Attributes::entity(Common::at(Point3::new(1.0, 0.0, 0.0)).with_role(Role::Person)),
+            )
+            .unwrap();
+        g.update_vertex(person, |a| {
+            if let Attributes::Entity { track: Some(tr), .. } = a {
+                tr.push(t(1), Point3::new(1.0, 0.0, 0.0)).unwrap();
+            }
+        })
+        .unwrap();
+        let edges = g.num_edges();
+        let d = nalgebra::Vector3::new(10.0, -2.0, 1.5);
+        g.move_by_yaw(std::f64::consts::FRAC_PI_2, &d).unwrap();
+        let close = |a: Point3<f64>, b: Point3<f64>| (a - b).norm() < 1e-12;
+        let room = g.attributes(r1).unwrap().common();
+        assert!(close(room.position, Point3::new(8.0, -1.0, 2.0)), "{:?}", room.position);
+        let b = room.bbox.unwrap();
+        assert!(close(b.min, Point3::new(6.0, -2.0, 1.5)) && close(b.max, Point3::new(10.0, 0.0, 4.5)), "{b:?}");
+        assert!(
+            matches!(g.attributes(s1), Some(Attributes::Story { floor_z_m, ceiling_z_m, .. }) if *floor_z_m == 1.5 && *ceiling_z_m == 4.5)
+        );
+        let Some(Attributes::Entity { track: Some(tr), .. }) = g.attributes(person) else { panic!("no track") };
+        assert!(close(tr.samples()[0].position, Point3::new(10.0, -1.0, 1.5)));
+        assert_eq!(g.num_edges(), edges);
+        g.check_invariants().unwrap();
     }
 
     #[test]
