@@ -805,3 +805,37 @@ fn imu_start_at_rest_takes_gravity_and_gyro_bias_from_the_imu() {
             .is_err()
     );
 }
+
+/// [`VioConfig::imu_start`] on the indoor flight (synthetic landmarks, noisy IMU, 1 px) with
+/// the same dark stretches as [`indoor_flight_ate_nees_drift_and_recovery`]: the 1 s one is
+/// bridged by the IMU, the 2.6 s one restarts the window at once from the IMU-propagated
+/// state (no keyframe without an estimate, no jump), and the trajectory stays on the truth.
+#[test]
+fn imu_start_restarts_from_the_imu_after_a_long_dark_stretch() {
+    let (t0, t1) = (1.0, 21.0);
+    let flight = Flight::new(Scenario::TwoStoryOffice, t1 + 1.0, 11, 20);
+    let cfg = VioConfig { imu_start: Some(ImuStartConfig::default()), ..flight.config() };
+    let mut vio = Vio::new(cfg, flight.fx).unwrap();
+    let dark = [(8.0, 8.95), (13.0, 15.55)];
+    let run = run(&mut vio, &flight, (t0, t1), false, Vector3::zeros(), 1.0, &dark, (200.0, 11));
+    let c = vio.counters();
+    let statuses = |a: f64, b: f64| -> Vec<&str> {
+        run.iter().filter(|(e, _)| e.time_s >= a && e.time_s <= b).map(|(e, _)| e.status.name()).collect()
+    };
+    let (ate, _) = ate_se3(&run);
+    let largest_step = run
+        .windows(2)
+        .map(|w| ((w[1].0.position_m - w[0].0.position_m).norm() - (w[1].1.position - w[0].1.position).norm()).abs())
+        .fold(0.0, f64::max);
+    eprintln!("IMU start, indoor flight: {c:?}; ATE {ate:.3} m; largest step error {largest_step:.3} m");
+    assert_eq!(c.initializations, 2, "{c:?}");
+    assert_eq!(c.init_restarts + c.alignment_failures, 0, "{c:?}");
+    // One estimate per keyframe from the first frame on (t0 to t1 at 0.3 s, the dark ones too).
+    assert_eq!(run.len() as u64, c.keyframes, "{c:?}");
+    assert!(statuses(8.1, 8.95).iter().all(|s| *s == "degraded"), "{:?}", statuses(8.1, 8.95));
+    assert!(statuses(9.5, 12.9).iter().all(|s| *s == "ok"), "{:?}", statuses(9.5, 12.9));
+    assert!(statuses(13.1, 15.5).iter().all(|s| *s == "degraded"), "{:?}", statuses(13.1, 15.5));
+    assert!(statuses(17.0, 21.0).iter().all(|s| *s == "ok"), "{:?}", statuses(17.0, 21.0));
+    assert!(ate < 0.15, "ATE {ate} m");
+    assert!(largest_step < 0.05, "a jump of {largest_step} m");
+}
