@@ -27,16 +27,16 @@ fn onnx_runtime_available() -> bool {
     }
 }
 
-/// The default demo at its default 160×120: BatNet-tiny-sim labels the frames (when ONNX
-/// Runtime is available), the map is fused at the simulator's poses (`--map-poses truth`, the
-/// default); the VIO runs beside it.
+/// The demo at its default 160×120 with the map at the simulator's poses (`--map-poses truth`:
+/// its GNSS–VI alignment needs 14 s of this flight): BatNet-tiny-sim labels the frames (when ONNX
+/// Runtime is available); the estimators run beside it. The files, the labels, SPP and LDMF.
 #[test]
 fn demo_runs_and_reports_measured_figures() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let batnet = onnx_runtime_available();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_chiro"));
-    cmd.args(["demo", "--duration", "5", "-o"]).arg(&out);
+    cmd.args(["demo", "--duration", "5", "--map-poses", "truth", "-o"]).arg(&out);
     if !batnet {
         cmd.arg("--true-labels");
     }
@@ -181,7 +181,8 @@ fn demo_ldmf_window_outdoors_and_indoors() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .args(["demo", "--duration", "40", "--resolution", "32x24", "--voxel-size", "0.2", "--true-labels", "-o"])
+        .args(["demo", "--duration", "40", "--resolution", "32x24", "--voxel-size", "0.2", "--true-labels"])
+        .args(["--map-poses", "truth", "-o"])
         .arg(&out)
         .status()
         .expect("running chiro demo");
@@ -219,20 +220,19 @@ fn demo_ldmf_window_outdoors_and_indoors() {
     assert!(rows.windows(2).all(|w| w[1][0] > w[0][0]));
 }
 
-/// `--map-poses estimate` at 320×240 (the VIO's front end needs the resolution: at 160×120 too
-/// few corners have depth to start it): the map is fused at the VIO's poses in its odometry frame
-/// from the VIO's first keyframe on (frames while it initializes are skipped and counted), then
-/// moved into the world by the GNSS–VI alignment's final `world_from_odom` (first fit 17 s into
-/// this take-off). Measured: 180 of 201 frames fused; VIO 0.038 m after an SE(3) alignment,
-/// 1.10 m world ATE (the SPP anchor's error); mesh median 0.72 m in the world, 0.029 m after the
-/// oracle fit of the map (0.005 m at the true poses), at 0.2 m voxels.
+/// The default demo (`--map-poses estimate`, 160×120), 20 s of it with the simulator's labels:
+/// the VIO starts from the IMU at the first keyframe, every frame is fused at its pose in the
+/// VIO's odometry frame, and the map is moved into the world by the GNSS–VI alignment's final
+/// `world_from_odom` (first fit 14 s into this take-off). Measured: 201 of 201 frames fused, no
+/// init restart; VIO 0.174 m after an SE(3) alignment, 1.31 m world ATE (the SPP anchor's error:
+/// SPP is about 1 m low on average on this flight); mesh median 0.047 m after the oracle fit of
+/// the map, 0.96 m in the world (0.002 m at the true poses), at 0.1 m voxels.
 #[test]
 fn demo_maps_at_estimated_poses() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .args(["demo", "--duration", "20", "--resolution", "320x240", "--voxel-size", "0.2", "--true-labels"])
-        .args(["--map-poses", "estimate", "-o"])
+        .args(["demo", "--duration", "20", "--voxel-size", "0.1", "--true-labels", "-o"])
         .arg(&out)
         .status()
         .expect("running chiro demo");
@@ -243,11 +243,12 @@ fn demo_maps_at_estimated_poses() {
     assert_eq!(figure(&report, "frames_at_true_pose"), 0.0, "{report}");
     assert_eq!(at_estimate + skipped, 201.0, "{report}");
     assert_eq!(figure(&report, "frames_fused"), at_estimate, "{report}");
-    // The map is built from the VIO's first keyframe on, not from the first GNSS fit (17 s).
-    assert!(at_estimate >= 150.0, "{at_estimate} frames at estimated poses\n{report}");
+    // The map is built from the VIO's first keyframe on, not from the first GNSS fit (14 s).
+    assert!(at_estimate >= 190.0, "{at_estimate} frames at estimated poses\n{report}");
+    assert_eq!(figure(&report, "vio_init_restarts"), 0.0, "{report}");
     // The VIO itself (odometry frame, whole flight): centimetres after SE(3) alignment.
     let se3 = figure(&report, "vio_ate_se3_m");
-    assert!(se3 < 0.15, "VIO ATE (SE(3)-aligned) {se3} m\n{report}");
+    assert!(se3 < 0.3, "VIO ATE (SE(3)-aligned) {se3} m\n{report}");
     // In the world frame, without any alignment to the truth: the SPP anchor's metre.
     for key in ["vio_ate_world_m", "vio_ate_world_final_m", "camera_position_error_rms_m"] {
         let v = figure(&report, key);

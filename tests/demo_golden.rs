@@ -1,14 +1,18 @@
-//! Golden regression test of the `chiro demo` pipeline: a short simulated flight (6 s at 32×24,
-//! 0.2 m voxels, the simulator's labels so that no ONNX Runtime is needed) played back in
-//! lock-step through the estimator driver, the TSDF at the simulator's poses (`--map-poses
-//! truth`: at 32×24 the VIO has too few features to start), the mesher and the scene-graph
-//! builder; its outputs are compared with the committed files in
-//! `tests/golden/demo_6s/`:
+//! Golden regression tests of the `chiro demo` pipeline: short simulated flights (6 s, 0.2 m
+//! voxels, the simulator's labels so that no ONNX Runtime is needed) played back in lock-step
+//! through the estimators, the TSDF, the mesher and the scene-graph builder; their outputs are
+//! compared with the committed files in `tests/golden/<case>/`:
 //!
-//! - `ldmf.tum`: the estimator's trajectory, every row within 1 mm (position) and 1e-5
-//!   (quaternion components) of the golden one, same times;
-//! - `summary.json`: the mesh (vertex and triangle counts within 0.5 %, the vertex centroid
-//!   within 5 mm) and the scene graph (vertex and edge counts per layer, exactly).
+//! - `demo_6s`: 32×24, the map at the simulator's poses (`--map-poses truth`: at 32×24 the VIO
+//!   has too few features), the LDMF window's trajectory `ldmf.tum`;
+//! - `demo_6s_vio`: 160×120, the default `--map-poses estimate`: the map fused at the VIO's poses
+//!   (in its odometry frame: the GNSS–VI alignment's first fit comes later than 6 s), the VIO's
+//!   trajectory `vio.tum` and `ldmf.tum`.
+//!
+//! Each trajectory row must be within 1 mm (position) and 1e-5 (quaternion components) of the
+//! golden one at the same time; `summary.json` holds the mesh (vertex and triangle counts within
+//! 0.5 %, the vertex centroid within 5 mm) and the scene graph (vertex and edge counts per layer,
+//! exactly).
 //!
 //! When a change of output is intended, regenerate the golden files with
 //!
@@ -32,8 +36,8 @@ const MESH_COUNT_TOL: f64 = 0.005;
 /// Tolerance of the mesh vertex centroid, m.
 const MESH_CENTROID_TOL_M: f64 = 5e-3;
 
-fn golden_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/demo_6s")
+fn golden_dir(case: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden").join(case)
 }
 
 /// TUM rows (8 numbers each), comments skipped.
@@ -114,59 +118,54 @@ fn summary(out: &Path) -> serde_json::Value {
     })
 }
 
-#[test]
-fn demo_matches_golden_outputs() {
+/// Runs `chiro demo -o OUT ARGS` and compares `trajectories` (TUM files in OUT) and the summary
+/// with the golden files of `case` (or writes them with `CHIRO_BLESS=1`).
+fn check_golden(case: &str, args: &[&str], trajectories: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let status = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .args([
-            "demo",
-            "--duration",
-            "6",
-            "--resolution",
-            "32x24",
-            "--voxel-size",
-            "0.2",
-            "--true-labels",
-            "--map-poses",
-            "truth",
-            "-o",
-        ])
+        .arg("demo")
+        .args(args)
+        .arg("-o")
         .arg(&out)
         .status()
         .expect("running chiro demo");
     assert!(status.success(), "chiro demo failed: {status}");
-    let golden = golden_dir();
+    let golden = golden_dir(case);
     let got_summary = summary(&out);
     if std::env::var_os("CHIRO_BLESS").is_some_and(|v| !v.is_empty() && v != "0") {
         std::fs::create_dir_all(&golden).unwrap();
-        std::fs::copy(out.join("ldmf.tum"), golden.join("ldmf.tum")).unwrap();
+        for t in trajectories {
+            std::fs::copy(out.join(t), golden.join(t)).unwrap();
+        }
         let text = serde_json::to_string_pretty(&got_summary).unwrap() + "\n";
         std::fs::write(golden.join("summary.json"), text).unwrap();
         println!("CHIRO_BLESS: golden files written to {}", golden.display());
         return;
     }
     assert!(
-        golden.join("ldmf.tum").is_file(),
+        golden.join("summary.json").is_file(),
         "no golden files in {}: run `CHIRO_BLESS=1 cargo test --test demo_golden` and commit them",
         golden.display()
     );
-    // The trajectory, row by row.
-    let (got, want) = (read_tum(&out.join("ldmf.tum")), read_tum(&golden.join("ldmf.tum")));
-    assert!(!want.is_empty(), "the golden trajectory is empty");
-    assert_eq!(got.len(), want.len(), "trajectory rows: got {}, golden {}", got.len(), want.len());
-    for (g, w) in got.iter().zip(&want) {
-        assert!((g[0] - w[0]).abs() < 1e-6, "row time {} vs golden {}", g[0], w[0]);
-        let dp = ((g[1] - w[1]).powi(2) + (g[2] - w[2]).powi(2) + (g[3] - w[3]).powi(2)).sqrt();
-        assert!(dp < TUM_POSITION_TOL_M, "at {} s the position moved {dp} m from the golden one", g[0]);
-        for k in 4..8 {
-            assert!(
-                (g[k] - w[k]).abs() < TUM_QUATERNION_TOL,
-                "at {} s quaternion component {k}: {} vs golden {}",
-                g[0],
-                g[k],
-                w[k]
-            );
+    // The trajectories, row by row.
+    for t in trajectories {
+        let (got, want) = (read_tum(&out.join(t)), read_tum(&golden.join(t)));
+        assert!(!want.is_empty(), "the golden {t} is empty");
+        assert_eq!(got.len(), want.len(), "{t} rows: got {}, golden {}", got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g[0] - w[0]).abs() < 1e-6, "{t}: row time {} vs golden {}", g[0], w[0]);
+            let dp = ((g[1] - w[1]).powi(2) + (g[2] - w[2]).powi(2) + (g[3] - w[3]).powi(2)).sqrt();
+            assert!(dp < TUM_POSITION_TOL_M, "{t}: at {} s the position moved {dp} m from the golden one", g[0]);
+            for k in 4..8 {
+                assert!(
+                    (g[k] - w[k]).abs() < TUM_QUATERNION_TOL,
+                    "{t}: at {} s quaternion component {k}: {} vs golden {}",
+                    g[0],
+                    g[k],
+                    w[k]
+                );
+            }
         }
     }
     // The mesh and the graph.
@@ -187,4 +186,17 @@ fn demo_matches_golden_outputs() {
     for key in ["graph_vertices", "graph_edges", "graph_stories_rooms_entities"] {
         assert_eq!(got_summary[key], want_summary[key], "scene graph `{key}` differs from the golden one");
     }
+}
+
+#[test]
+fn demo_matches_golden_outputs() {
+    let args =
+        ["--duration", "6", "--resolution", "32x24", "--voxel-size", "0.2", "--true-labels", "--map-poses", "truth"];
+    check_golden("demo_6s", &args, &["ldmf.tum"]);
+}
+
+#[test]
+fn demo_at_estimated_poses_matches_golden_outputs() {
+    let args = ["--duration", "6", "--resolution", "160x120", "--voxel-size", "0.2", "--true-labels"];
+    check_golden("demo_6s_vio", &args, &["vio.tum", "ldmf.tum"]);
 }

@@ -80,10 +80,10 @@ pub struct DemoArgs {
     /// visual–inertial odometry's (chiro-estimator `vio`, camera + IMU) in its odometry frame,
     /// frames without one (VIO initializing) skipped and counted; the finished map, mesh and
     /// graph are then moved into the world ENU frame by the GNSS–VI alignment's final
-    /// `world_from_odom` (ψ and anchor from the SPP fixes). `truth` = the simulator's true
-    /// `world_from_camera`. The estimators run either way and are scored in metres (world ENU)
-    /// against the truth.
-    #[arg(long = "map-poses", value_enum, default_value_t = MapPoses::Truth)]
+    /// `world_from_odom` (ψ and anchor from the SPP fixes; the default). `truth` = the
+    /// simulator's true `world_from_camera`. The estimators run either way and are scored in
+    /// metres (world ENU) against the truth.
+    #[arg(long = "map-poses", value_enum, default_value_t = MapPoses::Estimate)]
     pub map_poses: MapPoses,
     /// Fuse the simulator's true labels instead of BatNet's (for comparison; no ONNX Runtime needed).
     #[arg(long)]
@@ -95,10 +95,16 @@ pub struct DemoArgs {
 pub enum MapPoses {
     /// The simulator's true camera pose.
     Truth,
-    /// The VIO pose in the world frame (GNSS–VI aligned); frames without one are skipped.
+    /// The VIO's pose (the map built in its odometry frame, moved into the world by the final
+    /// GNSS–VI alignment); frames without one are skipped.
     Estimate,
 }
 
+/// Why a frame is not fused at an estimated pose: no VIO pose.
+const FRAME_VIO_NOT_RUNNING: &str = "VIO not running (initializing or reinitializing)";
+/// The ESDF (for the scene graph's free space) covers at most this radius about the map's
+/// centre, m: a map spread by a drifting estimate must not make it unbounded.
+const MAX_ESDF_RADIUS_M: f64 = 60.0;
 /// The LDMF window's (IMU + GNSS) keyframe poses in `demo.mcap` (`/chiro/pose` carries the VIO's).
 const LDMF_POSE_TOPIC: &str = "/chiro/ldmf/pose";
 /// Probability given to the true class of a pixel (the rest is spread over the other classes).
@@ -129,6 +135,8 @@ const VIO_GRID_CELL_PX_AT_320: f64 = 16.0;
 /// levels² per px²; chiro-estimator's default 2): the simulator's flat-shaded surfaces are
 /// weakly textured.
 const VIO_MIN_CORNER_SCORE: f64 = 0.5;
+/// Inlier features a VIO keyframe needs to be tracked (chiro-estimator's default 12).
+const VIO_MIN_TRACKED: usize = 8;
 /// Whether the GNSS epochs go into the visual window (chiro-estimator's
 /// `VioGnssConfig::tightly_coupled`) or only into the GNSS–VI alignment.
 const VIO_GNSS_TIGHTLY_COUPLED: bool = false;
@@ -489,6 +497,14 @@ fn vio_config(sim: &Simulation) -> chiro_estimator::vio::VioConfig {
         border_px: ((d.border_px as f64 * scale).round() as usize).max(4),
         pyramid_levels: if scale < 1.0 { d.pyramid_levels.min(3) } else { d.pyramid_levels },
         min_corner_score: VIO_MIN_CORNER_SCORE,
+        // Below 320 px the tracks are short-lived (the façade's speckle aliases): a tighter
+        // forward–backward check, a smaller KLT window and a frame is usable from 6 features
+        // (measured with chiro-estimator's `vio_door` example: 160x120 SE(3) ATE 0.26 m, every
+        // frame posed).
+        fb_max_error_px: if scale < 1.0 { 1.0 } else { d.fb_max_error_px },
+        template_max_shift_px: if scale < 1.0 { 2.0 } else { d.template_max_shift_px },
+        klt_half_window: if scale < 1.0 { 6 } else { d.klt_half_window },
+        min_features_ok: if scale < 1.0 { 6 } else { d.min_features_ok },
         ..d
     };
     VioConfig {
@@ -508,6 +524,12 @@ fn vio_config(sim: &Simulation) -> chiro_estimator::vio::VioConfig {
         },
         front_end,
         body_from_camera: chiro_sim::body_from_camera(),
+        // Outdoors only 3-12 features a frame have depth (the façades lie beyond the 8 m depth
+        // range): the window starts at the first keyframe from the IMU (gravity from the mean
+        // accelerometer, at rest the gyro bias from the mean gyro) instead of waiting for 8
+        // keyframes tracked by depth points (which restarted 39 times at 160x120).
+        min_tracked: VIO_MIN_TRACKED,
+        imu_start: Some(chiro_estimator::vio::ImuStartConfig::default()),
         gnss: chiro_estimator::vio::gnss_fusion::VioGnssConfig {
             tightly_coupled: VIO_GNSS_TIGHTLY_COUPLED,
             ..Default::default()
@@ -888,22 +910,27 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     camera_errors_m.push((e.translation.vector - frame.world_from_camera.translation.vector).norm());
                     camera_rot_errors_rad.push(e.rotation.angle_to(&frame.world_from_camera.rotation));
                 }
+                // Only a healthy VIO's poses go into the map: a degraded one (reinitializing on the
+                // IMU alone, or too few tracked features) can drift by metres in seconds.
+                let odom_camera = match vio_driver.status() {
+                    chiro_estimator::driver::Status::Ok => odom_camera.ok_or(FRAME_VIO_NOT_RUNNING),
+                    _ if odom_camera.is_none() => Err(FRAME_VIO_NOT_RUNNING),
+                    _ => Err("VIO degraded (its pose is not trusted for the map)"),
+                };
                 let world_from_camera = match (args.map_poses, odom_camera) {
                     (MapPoses::Truth, _) => {
                         frames_at_truth += 1;
                         Some(frame.world_from_camera)
                     }
-                    (MapPoses::Estimate, Some(e)) => {
+                    (MapPoses::Estimate, Ok(e)) => {
                         frames_at_estimate += 1;
                         *frames_by_vio_status.entry(vio_status).or_default() += 1;
                         map_camera_pairs.push((e.translation.vector, frame.world_from_camera.translation.vector));
                         Some(e)
                     }
-                    (MapPoses::Estimate, None) => {
+                    (MapPoses::Estimate, Err(why)) => {
                         // Not fused (still in the true-pose reference map and the label scores).
-                        *frames_without_estimate
-                            .entry("VIO not running (initializing or reinitializing)")
-                            .or_default() += 1;
+                        *frames_without_estimate.entry(why).or_default() += 1;
                         None
                     }
                 };
@@ -1212,7 +1239,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         hi = hi.sup(&(o + Vector3::repeat(bs)));
     }
     let center = nalgebra::center(&lo, &hi);
-    let radius = (hi - lo).norm() / 2.0;
+    let radius = ((hi - lo).norm() / 2.0).min(MAX_ESDF_RADIUS_M);
     let mut esdf = Esdf::new(EsdfConfig::default(), tsdf_cfg.voxel_size_m);
     let esdf_blocks = if blocks.is_empty() { 0 } else { esdf.update(map.tsdf(), &center, radius) };
     times.esdf = t_esdf.elapsed();
@@ -1237,6 +1264,17 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let found_rooms: Vec<_> = graph.layer_vertices(LayerId::ROOMS).map(|v| v.attributes.common().position).collect();
     let matched_rooms: BTreeSet<u32> =
         found_rooms.iter().filter_map(|p| sim.scene().room_at(&p.coords).map(|r| r.id)).collect();
+    // At estimated poses, also with the map taken to the truth by the oracle fit (the graph's
+    // structure without the GNSS anchor's metre, which puts room centres below their floors).
+    let matched_rooms_fit: Option<BTreeSet<u32>> = match (args.map_poses, &world_from_map, &truth_from_map_fit) {
+        (MapPoses::Estimate, Some(w), Some(f)) => Some(
+            found_rooms
+                .iter()
+                .filter_map(|p| sim.scene().room_at(&(f * w.inverse() * p).coords).map(|r| r.id))
+                .collect(),
+        ),
+        _ => None,
+    };
     let found_stories: Vec<f64> = graph
         .layer_vertices(LayerId::STORIES)
         .filter_map(|v| match v.attributes {
@@ -1762,6 +1800,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         truth.rooms.len(),
         rooms_visited.len()
     );
+    if let Some(m) = &matched_rooms_fit {
+        let _ = writeln!(
+            r,
+            "  - after the oracle fit of the map to the truth (as `mesh_error_median_fit_m`): `hsg_rooms_matched_fit`: {}",
+            m.len()
+        );
+    }
     let _ = writeln!(r, "- `hsg_constructions`: {}", hsg_stats.constructions);
     let roles: Vec<String> = surface_roles.iter().map(|(k, n)| format!("{k} {n}")).collect();
     let _ = writeln!(r, "- Builder: default config except `min_floor_area_m2` = {MIN_FLOOR_AREA_M2} (default 2).");
