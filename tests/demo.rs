@@ -61,6 +61,11 @@ fn demo_runs_and_reports_measured_figures() {
         assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 0, "{} missing or empty", p.display());
     }
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    // Every frame's label image, at the camera's size.
+    let labels: Vec<_> = std::fs::read_dir(out.join("labels")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(labels.len(), 51);
+    let img = image::open(out.join("labels/000050.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (160, 120));
     // 5 s at 10 Hz, both ends included.
     assert_eq!(figure(&report, "frames_fused"), 51.0);
     assert_eq!(figure(&report, "frames_at_true_pose"), 51.0);

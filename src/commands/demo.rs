@@ -259,6 +259,17 @@ fn fmt_m(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "n/a".to_owned(), |v| format!("{v:.digits$} m"))
 }
 
+/// A frame's label image as `DIR/NNNNNN.png` (frame index), each class in its simulator color
+/// (ids: `chiro export labels demo.mcap`).
+fn write_label_png(dir: &Path, index: u64, width: u32, height: u32, labels: &[u8]) -> anyhow::Result<()> {
+    let path = dir.join(format!("{index:06}.png"));
+    let rgb: Vec<u8> =
+        labels.iter().flat_map(|&l| chiro_sim::Class::from_id(l).map_or([0, 0, 0], |c| c.color())).collect();
+    let img = image::RgbImage::from_raw(width, height, rgb)
+        .with_context(|| format!("{}: {} labels for {width}x{height}", path.display(), labels.len()))?;
+    img.save(&path).with_context(|| format!("writing {}", path.display()))
+}
+
 fn create(path: &Path) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
     let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
     Ok(std::io::BufWriter::new(f))
@@ -788,6 +799,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let gps_s = |stamp: Stamp| GpsTime::from_stamp(stamp).map(|g| g.secs_since_epoch());
     let mut last_stamp = sim.start_stamp();
     let mcap_path = args.output.join("demo.mcap");
+    let labels_dir = args.output.join("labels");
+    std::fs::create_dir_all(&labels_dir).with_context(|| format!("creating {}", labels_dir.display()))?;
     let mut log = demo_log::DemoLog::create(&mcap_path, &sim)?;
     let mut samples = sim.samples();
     loop {
@@ -951,6 +964,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     times.segment += t_seg.elapsed();
                     let t_log = Instant::now();
                     log.labels(frame.stamp, frame.width, frame.height, out.labels())?;
+                    write_label_png(&labels_dir, frame.index, frame.width, frame.height, out.labels())?;
                     times.log += t_log.elapsed();
                     for (&t, &p) in frame.labels.iter().zip(out.labels()) {
                         if let Some(c) = confusion.get_mut(usize::from(t)).and_then(|r| r.get_mut(usize::from(p))) {
@@ -961,6 +975,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                     probs.extend_from_slice(out.probability_data());
                 } else {
                     log.labels(frame.stamp, frame.width, frame.height, &frame.labels)?;
+                    write_label_png(&labels_dir, frame.index, frame.width, frame.height, &frame.labels)?;
                     // One-hot-ish probabilities from the true labels, planar C×H×W.
                     let rest = if classes > 1 { (1.0 - TRUE_CLASS_PROBABILITY) / (classes - 1) as f32 } else { 0.0 };
                     probs.clear();
@@ -1893,6 +1908,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         (&hsg_path, "scene graph (chiro HSG JSON)"),
         (&scene_path, "simulator scene truth (JSON)"),
         (&plan_path, "top-down plan per story: semantic mesh with the room graph over it (PNG)"),
+        (&labels_dir, "every frame's labels, NNNNNN.png by frame index, classes in their colors"),
         (&traj_path, "trajectories from above and height over time: truth, SPP, LDMF, VIO (PNG)"),
         (
             &mcap_path,
