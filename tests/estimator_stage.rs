@@ -283,12 +283,17 @@ fn ate_se3_m(est: &[[f64; 8]], truth: &BTreeMap<i64, [f64; 3]>) -> (f64, usize) 
 }
 
 /// `mode = "vio"` (configs/vio.toml) through `chiro run` on a simulated indoor flight with
-/// rendered images: camera + IMU, no GNSS; ATE after SE(3) alignment against the sim's truth.
+/// rendered images: camera + IMU, no GNSS (the log's `/gnss/raw` taken out); ATE after SE(3)
+/// alignment against the sim's truth; everything in `odom`, no `world → odom`.
 #[test]
 fn vio_through_chiro_run_on_a_rendered_sim_flight() {
     let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim_gnss.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "320x240", "-o", s(&sim)]);
     let log = tmp.path().join("sim.mcap");
-    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "320x240", "-o", s(&log)]);
+    let no_gnss: Vec<LogMessage> =
+        read_messages(&sim).unwrap().into_iter().filter(|m| m.topic != "/gnss/raw").collect();
+    write_log(&log, &no_gnss);
     let out = tmp.path().join("out.mcap");
     // configs/vio.toml, with a coarse TSDF map (the TSDF stage runs too; at 5 cm it takes
     // most of the run's time in a debug build).
@@ -298,6 +303,22 @@ fn vio_through_chiro_run_on_a_rendered_sim_flight() {
         .unwrap();
     let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
     assert!(text.contains("stage estimator"), "{text}");
+    // Without GNSS: the camera poses, the poses and the map in `odom`, no `world → odom`.
+    let msgs = read_messages(&out).unwrap();
+    let frames = vio_frames(&msgs);
+    assert_eq!(frames.first_world, None, "a pose in world without GNSS");
+    assert!(frames.world_from_odom.is_empty() && !frames.poses.is_empty() && !frames.camera.is_empty());
+    assert!(
+        msgs.iter().filter(|m| m.topic == "/chiro/mesh").all(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            v["entities"].as_array().into_iter().flatten().all(|e| e["frame_id"] == "odom")
+        }),
+        "a mesh block not in odom"
+    );
+    // `chiro export mesh --frame world` needs a `world → odom`: none here.
+    let (success, text) =
+        chiro_env(&["export", "mesh", s(&out), "--frame", "world", "-o", s(&tmp.path().join("w.ply"))], &[]);
+    assert!(!success && text.contains("world → odom"), "{text}");
     let tum = tmp.path().join("est.tum");
     ok(&["export", "trajectory", s(&out), "--format", "tum", "-o", s(&tum)]);
     let est = read_tum(&tum);
@@ -306,14 +327,18 @@ fn vio_through_chiro_run_on_a_rendered_sim_flight() {
     let st = statuses(&out);
     let last = st.last().unwrap();
     eprintln!(
-        "vio via chiro run: {} estimates, {matched} matched, ATE (SE(3) aligned) {ate:.3} m; last status {last}",
-        est.len()
+        "vio via chiro run: {} estimates, {matched} matched, ATE (SE(3) aligned) {ate:.3} m, {} camera poses; \
+         last status {last}",
+        est.len(),
+        frames.camera.len()
     );
     assert!(st.iter().all(|v| v["mode"] == "vio"), "{st:?}");
     assert!(st.iter().any(|v| v["status"] == "ok"), "{st:?}");
-    // Keyframes 0.3 s apart after an initialization of 8 keyframes (2.4 s), which starts late:
-    // the first seconds of the flight (take-off) give the front end few features with depth.
-    assert!(matched >= 20, "only {matched} of {} estimates matched the truth", est.len());
+    // Keyframes 0.3 s apart from the first (the IMU start, `vio_imu_start` on by default): all
+    // 60 of the 18 s. Measured: 0.245 m over the 60, most of it in the take-off, where the front
+    // end has few features with depth (without the IMU start the window started at about 10 s:
+    // 26 keyframes, 0.010 m; the camera poses of the frames both have, 78, 0.0108 vs 0.0105 m).
+    assert!(matched >= 50, "only {matched} of {} estimates matched the truth", est.len());
     assert!(ate < 0.3, "ATE {ate:.3} m over {matched} estimates");
     // The estimates are on the frames' stamps: each matches a truth sample within 1 ms.
     assert_eq!(matched, est.len());
@@ -450,4 +475,177 @@ fn ublox_walk_runs_and_follows_the_rtk_track() {
     let about = (errs.iter().map(|(e, nn)| (e - me).powi(2) + (nn - mn).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
     assert!(rms < 15.0, "horizontal RMS {rms:.2} m against the RTK track");
     assert!(about < 1.5, "horizontal RMS about the mean offset {about:.2} m");
+}
+
+/// A pose message's stamp (ns), frame and isometry.
+fn pose_of(m: &LogMessage) -> (i64, String, nalgebra::Isometry3<f64>) {
+    let p: wire::PoseStampedMsg = wire::decode(&m.data).unwrap();
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        p.orientation.w,
+        p.orientation.x,
+        p.orientation.y,
+        p.orientation.z,
+    ));
+    let t = nalgebra::Translation3::new(p.position.x, p.position.y, p.position.z);
+    (p.header.stamp().as_nanos(), p.header.frame_id, nalgebra::Isometry3::from_parts(t, q))
+}
+
+/// The frames of a VIO run's output (each checked: camera poses in `odom`; `/chiro/pose` in
+/// `odom` up to the first in `world`, `world` from there on; a `world → odom` with each pose in
+/// `world`).
+struct VioFrames {
+    /// `/chiro/estimator/camera_pose`: stamp (ns), frame, `odom_from_camera`.
+    camera: Vec<(i64, String, nalgebra::Isometry3<f64>)>,
+    /// `/chiro/pose`.
+    poses: Vec<(i64, String, nalgebra::Isometry3<f64>)>,
+    /// The first `/chiro/pose` in `world`.
+    first_world: Option<usize>,
+    /// `/tf` `world → odom` by stamp (ns).
+    world_from_odom: Vec<(i64, nalgebra::Isometry3<f64>)>,
+}
+
+fn vio_frames(msgs: &[LogMessage]) -> VioFrames {
+    // Every camera pose is in `odom`.
+    let camera: Vec<_> = msgs.iter().filter(|m| m.topic == "/chiro/estimator/camera_pose").map(pose_of).collect();
+    let frames: BTreeMap<&str, usize> = camera.iter().fold(BTreeMap::new(), |mut a, c| {
+        *a.entry(c.1.as_str()).or_default() += 1;
+        a
+    });
+    assert_eq!(frames.keys().copied().collect::<Vec<_>>(), ["odom"], "camera pose frames {frames:?}");
+    // `/chiro/pose`: `odom` before the first fit, `world` from it on.
+    let poses: Vec<_> = msgs.iter().filter(|m| m.topic == "/chiro/pose").map(pose_of).collect();
+    let first_world = poses.iter().position(|p| p.1 == "world");
+    let n_odom = first_world.unwrap_or(poses.len());
+    assert!(poses[..n_odom].iter().all(|p| p.1 == "odom"), "{:?}", poses.iter().map(|p| &p.1).collect::<Vec<_>>());
+    assert!(poses[n_odom..].iter().all(|p| p.1 == "world"), "a pose back in odom after the first fit");
+    // `world → odom` on /tf once aligned, with every keyframe estimate from then on.
+    let world_from_odom: Vec<(i64, nalgebra::Isometry3<f64>)> = msgs
+        .iter()
+        .filter(|m| m.topic == "/tf")
+        .flat_map(|m| wire::decode::<wire::TfMessage>(&m.data).unwrap().transforms)
+        .filter(|t| t.header.frame_id == "world" && t.child_frame_id == "odom")
+        .map(|t| {
+            let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                t.rotation.w,
+                t.rotation.x,
+                t.rotation.y,
+                t.rotation.z,
+            ));
+            let p = nalgebra::Translation3::new(t.translation.x, t.translation.y, t.translation.z);
+            (t.header.stamp().as_nanos(), nalgebra::Isometry3::from_parts(p, q))
+        })
+        .collect();
+    assert_eq!(world_from_odom.len(), poses.len() - n_odom, "a world → odom per keyframe in world");
+    VioFrames { camera, poses, first_world, world_from_odom }
+}
+
+/// `mode = "vio"` on the outdoor-to-indoor flight, whose log has GNSS (raw epochs and the
+/// broadcast ephemerides): the camera poses (and the map) stay in the VIO's rigid `odom` frame,
+/// `/chiro/pose` goes into `world` at the GNSS–VI alignment's first fit, `world → odom` goes
+/// out on `/tf`, and the camera poses moved by the last one lie on the truth up to the SPP
+/// anchor's error.
+#[test]
+fn vio_with_gnss_keeps_the_map_in_odom_and_sends_world_to_odom() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("sim.mcap");
+    ok(&["sim", "--scenario", "outdoor-to-indoor", "--duration", "20", "--resolution", "320x240", "-o", s(&log)]);
+    let out = tmp.path().join("out.mcap");
+    // configs/vio.toml (IMU start on by default), the world ENU frame at the simulator's origin
+    // (so the truth needs no alignment), a coarse TSDF map.
+    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
+    let [lat, lon, h] = sim_origin();
+    let vio = vio.replace("[estimator]\n", &format!("[estimator]\norigin_llh = [{lat:.10}, {lon:.10}, {h:.4}]\n"));
+    let cfg = tmp.path().join("vio.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n[hsg]\nenabled = true\n"
+        ),
+    )
+    .unwrap();
+    let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    let msgs = read_messages(&out).unwrap();
+    let input = read_messages(&log).unwrap();
+
+    let VioFrames { camera, poses, first_world, world_from_odom } = vio_frames(&msgs);
+    let first_world = first_world.expect("a /chiro/pose in world");
+    let (_, last) = *world_from_odom.last().unwrap();
+
+    // The camera poses in the world by the last `world → odom`, against the truth.
+    let truth: BTreeMap<i64, nalgebra::Isometry3<f64>> =
+        input.iter().filter(|m| m.topic == "/ground_truth/pose").map(|m| (pose_of(m).0, pose_of(m).2)).collect();
+    let mut errors_m: Vec<f64> = camera
+        .iter()
+        .filter_map(|(t, _, c)| Some(((last * c).translation.vector - truth.get(t)?.translation.vector).norm()))
+        .collect();
+    assert_eq!(errors_m.len(), camera.len(), "camera poses without a truth pose of their stamp");
+    errors_m.sort_by(f64::total_cmp);
+    let rms = (errors_m.iter().map(|e| e * e).sum::<f64>() / errors_m.len() as f64).sqrt();
+    let (median, max) = (errors_m[errors_m.len() / 2], errors_m[errors_m.len() - 1]);
+    // The same poses in `odom`, SE(3)-aligned to the truth: the VIO's own error.
+    let (est, tru): (Vec<_>, Vec<_>) =
+        camera.iter().filter_map(|(t, _, c)| Some((c.translation.vector, truth.get(t)?.translation.vector))).unzip();
+    let se3 = chiro_estimator::align::ate_rmse_se3_m(&est, &tru).unwrap();
+    let mesh_frames: std::collections::BTreeSet<String> = msgs
+        .iter()
+        .filter(|m| m.topic == "/chiro/mesh")
+        .flat_map(|m| {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            v["entities"].as_array().cloned().unwrap_or_default()
+        })
+        .map(|e| e["frame_id"].as_str().unwrap().to_owned())
+        .collect();
+    let delta_frames: std::collections::BTreeSet<String> = msgs
+        .iter()
+        .filter(|m| m.topic == "/chiro/hsg/delta")
+        .map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).unwrap()["frame_id"].as_str().unwrap().to_owned())
+        .collect();
+    eprintln!(
+        "vio + GNSS via chiro run: {} camera poses (odom), {} poses ({} in odom before the first fit), {} world → odom; \
+         camera in the world by the last: RMS {rms:.3} m, median {median:.3} m, max {max:.3} m; SE(3)-aligned {se3:.3} m; \
+         mesh frames {mesh_frames:?}, scene-graph delta frames {delta_frames:?}\n{text}",
+        camera.len(),
+        poses.len(),
+        first_world,
+        world_from_odom.len()
+    );
+    assert!(camera.len() >= 100, "only {} camera poses", camera.len());
+    // Measured: RMS 1.15 m, max 1.21 m (the SPP anchor's error; `chiro demo` sees 1.03 m on
+    // this flight), 0.053 m SE(3)-aligned.
+    assert!(rms < 2.0, "camera poses in the world by the last world → odom: RMS {rms:.3} m");
+    assert!(se3 < 0.3, "camera poses SE(3)-aligned: {se3:.3} m");
+    // The map is in `odom` (it was fused at the camera poses).
+    assert_eq!(mesh_frames.into_iter().collect::<Vec<_>>(), ["odom"]);
+    assert_eq!(delta_frames.into_iter().collect::<Vec<_>>(), ["odom"]);
+
+    // `chiro export mesh --frame world`: the `odom` mesh moved by the log's last `world → odom`.
+    let odom_mesh = chiro_runtime::tsdf_stage::mesh_from_log(&out).unwrap();
+    assert_eq!(odom_mesh.frame_id, "odom");
+    let ply = tmp.path().join("world.ply");
+    let text = ok(&["export", "mesh", s(&out), "--frame", "world", "-o", s(&ply)]);
+    assert!(text.contains("frame world"), "{text}");
+    let world = ply_positions(&ply);
+    assert_eq!(world.len(), odom_mesh.positions.len());
+    let worst_m = world
+        .iter()
+        .zip(&odom_mesh.positions)
+        .map(|(w, o)| {
+            let moved = last * nalgebra::Point3::new(f64::from(o[0]), f64::from(o[1]), f64::from(o[2]));
+            (nalgebra::Vector3::new(f64::from(w[0]), f64::from(w[1]), f64::from(w[2])) - moved.coords).norm()
+        })
+        .fold(0.0, f64::max);
+    assert!(worst_m < 1e-3, "a vertex {worst_m} m off the odom mesh moved by world → odom");
+}
+
+/// The vertex positions of a binary little-endian PLY as `chiro export mesh` writes it
+/// (x, y, z f32 then r, g, b u8).
+fn ply_positions(path: &Path) -> Vec<[f32; 3]> {
+    let bytes = std::fs::read(path).unwrap();
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let header = String::from_utf8_lossy(&bytes[..end]);
+    let n: usize = header.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().trim().parse().unwrap();
+    bytes[end..end + 15 * n]
+        .chunks_exact(15)
+        .map(|v| std::array::from_fn(|k| f32::from_le_bytes(v[4 * k..4 * k + 4].try_into().unwrap())))
+        .collect()
 }

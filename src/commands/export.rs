@@ -42,6 +42,11 @@ pub enum ExportWhat {
         /// Output PLY file.
         #[arg(short, long)]
         output: PathBuf,
+        /// Move the mesh into this frame by the log's last `/tf` transform from it to the
+        /// mesh's frame, e.g. `--frame world` for a map fused in the VIO's `odom` frame (by the
+        /// estimator's last `world → odom`). Default: the frame the mesh was fused in.
+        #[arg(long)]
+        frame: Option<String>,
     },
     /// The last scene graph (`/chiro/hsg`) as chiro HSG JSON.
     Hsg {
@@ -99,23 +104,36 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             println!("wrote {} rows from {from} to {}", rows.len(), output.display());
             Ok(())
         }
-        ExportWhat::Mesh { log, output } => {
-            let mesh = chiro_runtime::tsdf_stage::mesh_from_log(&log)?;
+        ExportWhat::Mesh { log, output, frame } => {
+            let mut mesh = chiro_runtime::tsdf_stage::mesh_from_log(&log)?;
             anyhow::ensure!(
                 mesh.blocks > 0,
                 "{}: no mesh blocks on {}",
                 log.display(),
                 chiro_runtime::tsdf_stage::MESH_TOPIC
             );
+            if let Some(to) = frame.filter(|f| *f != mesh.frame_id) {
+                let Some(t) = chiro_runtime::tsdf_stage::last_tf_from_log(&log, &to, &mesh.frame_id)? else {
+                    anyhow::bail!(
+                        "{}: the mesh is in `{}` and the log has no {} transform `{to} → {}`",
+                        log.display(),
+                        mesh.frame_id,
+                        topics::TF,
+                        mesh.frame_id
+                    );
+                };
+                mesh = mesh.transformed(&t, &to);
+            }
             let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
             mesh.write_ply(&mut out)?;
             out.flush()?;
             println!(
-                "wrote {} ({} blocks, {} vertices, {} triangles)",
+                "wrote {} ({} blocks, {} vertices, {} triangles, frame {})",
                 output.display(),
                 mesh.blocks,
                 mesh.positions.len(),
-                mesh.triangles.len()
+                mesh.triangles.len(),
+                mesh.frame_id
             );
             Ok(())
         }

@@ -9,21 +9,35 @@
 //! front end and the window's visual factors with depth, camera only): each colour frame is paired
 //! with the depth image of the same stamp (a colour frame whose depth never comes is processed
 //! without depth, counted in [`Skips::depth_missing`]), and every frame gets a pose. In mode
-//! `vio` ([`chiro_estimator::vio`], camera + IMU, no GNSS) the same colour/depth pairs go through
+//! `vio` ([`chiro_estimator::vio`], camera + IMU; GNSS only places it in the world) the same colour/depth pairs go through
 //! the front end into the visual–inertial window with the IMU; the IMU is taken on the image
-//! stamp scale (the messages' header stamps, not GPS time), one estimate per keyframe, the world
-//! frame gravity-aligned at the first keyframe. In the other modes they are counted only.
+//! stamp scale (the messages' header stamps, not GPS time), one estimate per keyframe. In the
+//! other modes they are counted only.
+//!
+//! Frames in `vio` (ROS REP-105): the VIO's odometry frame `odom` is gravity-aligned with the
+//! first keyframe's yaw and position, and rigid: the map is built there. With GNSS in the log
+//! (raw epochs and ephemerides) the GNSS–VI alignment fits `world_from_odom` (ψ and anchor from
+//! the SPP fixes, refit as fixes come; [`Driver::world_from_odom`]); from its first fit on
+//! [`topics::POSE`] is in `world` and each keyframe estimate also sends the `world → odom`
+//! transform on [`topics::TF`]. Without GNSS everything is in `odom` and no `world → odom` goes
+//! out. [`CAMERA_POSE`] is always in `odom`, so the map never jumps at a fit.
 //!
 //! Outputs, only once the window is initialized (before that, [`STATUS`] alone):
 //! - [`topics::POSE`] `geometry_msgs/PoseStamped` `world_from_body` in the world ENU frame
-//!   (frame `world`), and the same as a [`topics::TF`] transform `world → body`;
+//!   (frame `world`; in `vio` frame `odom` until the GNSS–VI alignment's first fit), and the
+//!   same as a [`topics::TF`] transform `world → body` (`odom → body`);
+//! - `vio`, once aligned: [`topics::TF`] `world → odom` (header frame `world`, child `odom`)
+//!   with each keyframe estimate;
 //! - [`STATE`] (JSON with a JSON schema): velocity, IMU biases, position and orientation
 //!   covariance, status, GNSS measurements used;
 //! - [`FIX`] `sensor_msgs/NavSatFix` of the body (GNSS runs, or with a configured origin);
 //! - [`topics::ENU_ORIGIN`] `sensor_msgs/NavSatFix` once, when the world frame is known;
 //! - [`CAMERA_POSE`] `world_from_camera` at each depth frame's stamp (the latest keyframe
 //!   propagated with the IMU since, then `body_from_camera` from `/tf_static` or identity),
-//!   which the TSDF stage can take as its poses (`runtime.pose_source = "estimator"`).
+//!   which the TSDF stage can take as its poses (`runtime.pose_source = "estimator"`). In `vio`:
+//!   `odom_from_camera` (frame `odom`) at each colour+depth frame while the VIO runs with status
+//!   `ok` (a degraded VIO's pose, on the IMU alone or with too few tracked features, can drift
+//!   by metres in seconds and is not sent), as `chiro demo --map-poses estimate` fuses.
 //!
 //! [`STATUS`] (JSON with a JSON schema) goes out whenever the status changes and with each
 //! estimate: `initializing` / `ok` / `degraded` with the reason and the skip counters. Bad
@@ -36,7 +50,7 @@ use chiro_estimator::driver::{Driver, DriverConfig, DriverMode, Estimate, Status
 use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, ubx};
 use chiro_estimator::preintegration::ImuNoise;
 use chiro_estimator::rgbd::{RgbdConfig, RgbdEstimate, RgbdOdometry};
-use chiro_estimator::vio::{Vio, VioConfig};
+use chiro_estimator::vio::{ImuStartConfig, Vio, VioConfig};
 use chiro_estimator::vision::DepthInput;
 use chiro_estimator::window::WindowConfig;
 use chiro_estimator::window::gnss_input::GnssInputConfig;
@@ -59,7 +73,8 @@ pub const STATE: &str = "/chiro/estimator/state";
 pub const STATUS: &str = "/chiro/estimator/status";
 /// The estimated body position as a fix (`sensor_msgs/NavSatFix`).
 pub const FIX: &str = "/chiro/estimator/fix";
-/// `world_from_camera` at each depth frame (`geometry_msgs/PoseStamped`).
+/// `world_from_camera` at each depth frame (`geometry_msgs/PoseStamped`); in mode `vio`
+/// `odom_from_camera`, frame `odom`.
 pub const CAMERA_POSE: &str = "/chiro/estimator/camera_pose";
 /// The static transforms (`body → camera`).
 pub const TF_STATIC: &str = "/tf_static";
@@ -81,8 +96,9 @@ pub enum EstimatorMode {
     /// RGB-D odometry: camera only (colour + depth + camera info), no IMU, no GNSS; the world
     /// frame is the first camera frame and the body is the camera.
     RgbdOdometry,
-    /// Visual–inertial odometry: camera (colour + depth + camera info) and IMU, no GNSS; the
-    /// world frame is gravity-aligned with the first keyframe's yaw and position.
+    /// Visual–inertial odometry: camera (colour + depth + camera info) and IMU in the odometry
+    /// frame `odom` (gravity-aligned with the first keyframe's yaw and position); with GNSS in
+    /// the log the GNSS–VI alignment's `world → odom` places it in the world ENU frame.
     Vio,
 }
 
@@ -143,6 +159,16 @@ pub struct EstimatorStageConfig {
     /// `rgbd-odometry`: refine keyframe poses in the sliding window (default true; false:
     /// frame-to-frame motion-only poses against depth points only).
     pub rgbd_use_window: bool,
+    /// `vio`: start the window at the first keyframe from the IMU (roll and pitch from the mean
+    /// accelerometer over 0.5 s, velocity 0, at rest the mean gyro as its bias; chiro-estimator's
+    /// `ImuStartConfig` defaults) instead of after the visual–inertial alignment of 8 keyframes
+    /// tracked by depth points, which restarts while few features have depth (outdoors, façades
+    /// beyond the depth range). A reinitialization then restarts at once from the IMU-propagated
+    /// state. Default true.
+    pub vio_imu_start: bool,
+    /// `vio`: a keyframe with fewer tracked landmarks than this is `degraded` (its camera pose
+    /// is not sent), count (12, chiro-estimator's default; `chiro demo` uses 8 at 160x120).
+    pub vio_min_tracked: usize,
 }
 
 impl Default for EstimatorStageConfig {
@@ -173,6 +199,8 @@ impl Default for EstimatorStageConfig {
             gnss_timeout_s: 5.0,
             lever_arm_body_m: [0.0; 3],
             rgbd_use_window: true,
+            vio_imu_start: true,
+            vio_min_tracked: 12,
         }
     }
 }
@@ -214,6 +242,9 @@ impl EstimatorStageConfig {
         }
         if self.max_iterations == 0 {
             return Err("estimator.max_iterations must be at least 1".into());
+        }
+        if !(1..=10_000).contains(&self.vio_min_tracked) {
+            return Err(format!("estimator.vio_min_tracked must be in 1..=10000, is {}", self.vio_min_tracked));
         }
         if self.init_min_epochs < 2 || self.init_max_epochs < self.init_min_epochs {
             return Err(format!(
@@ -531,12 +562,26 @@ impl EstimatorStage {
         }
     }
 
+    /// `vio`: `world_from_odom` once the GNSS–VI alignment has a fit (else `None`: the
+    /// estimates are in `odom`); `None` in the other modes.
+    fn world_from_odom(&self) -> Option<Isometry3<f64>> {
+        if self.cfg.mode == EstimatorMode::Vio { self.driver.world_from_odom() } else { None }
+    }
+
+    /// The frame [`topics::POSE`] is in now: `odom` in `vio` before the GNSS–VI alignment's
+    /// first fit (and without GNSS), else `world`.
+    fn pose_frame(&self) -> &'static str {
+        if self.cfg.mode == EstimatorMode::Vio && self.world_from_odom().is_none() { "odom" } else { "world" }
+    }
+
     fn publish(&mut self, e: Estimate, log_time_ns: u64, out: &mut Vec<Envelope>) {
         self.estimates += 1;
+        let world_from_odom = self.world_from_odom();
+        let frame = self.pose_frame();
         // VIO runs on the image stamps: its keyframe is the frame just given to it.
         let header = match (&self.frame_header, self.cfg.mode) {
-            (Some(h), EstimatorMode::Vio) => Header { frame_id: "world".into(), ..h.clone() },
-            _ => gps_header(e.time_s, "world"),
+            (Some(h), EstimatorMode::Vio) => Header { frame_id: frame.into(), ..h.clone() },
+            _ => gps_header(e.time_s, frame),
         };
         if !self.origin_sent
             && let Some(world) = self.driver.world()
@@ -564,20 +609,22 @@ impl EstimatorStage {
             rotation: pose.orientation,
         };
         out.push(Envelope::ros(topics::TF, log_time_ns, &TfMessage { transforms: vec![tf] }));
-        if self.cfg.mode == EstimatorMode::Vio {
-            let c = Isometry3::from_parts(Translation3::from(e.position_m), e.orientation) * self.body_from_camera;
-            let msg = PoseStampedMsg {
-                header: header.clone(),
-                position: v3(&c.translation.vector),
-                orientation: quat(&c.rotation),
+        if let Some(w) = world_from_odom {
+            // REP-105's `world → odom` (refit while GNSS comes): the map built in `odom` goes
+            // into the world by it.
+            let tf = TransformStampedMsg {
+                header: Header { frame_id: "world".into(), ..header.clone() },
+                child_frame_id: "odom".into(),
+                translation: v3(&w.translation.vector),
+                rotation: quat(&w.rotation),
             };
-            out.push(Envelope::ros(CAMERA_POSE, log_time_ns, &msg));
+            out.push(Envelope::ros(topics::TF, log_time_ns, &TfMessage { transforms: vec![tf] }));
         }
         let st = self.current_status();
         let flat = |m: &Option<nalgebra::Matrix3<f64>>| m.map(|m| m.transpose().iter().copied().collect::<Vec<f64>>());
         let state = serde_json::json!({
             "stamp": stamp_json(&header),
-            "frame_id": "world",
+            "frame_id": frame,
             "status": st.0,
             "reason": st.1,
             "position_m": [e.position_m.x, e.position_m.y, e.position_m.z],
@@ -741,6 +788,28 @@ impl EstimatorStage {
 
 /// `rgbd-odometry`: camera info, colour and depth in; a pose per colour frame out.
 impl EstimatorStage {
+    /// `vio`: `odom_from_camera` at the frame's stamp (the VIO's odometry frame, never moved by
+    /// the GNSS–VI alignment: the newest keyframe propagated with the IMU since, then
+    /// `body_from_camera`), while the VIO runs with status `ok`.
+    fn vio_camera_pose(&self, header: &Header, log_time_ns: u64) -> Option<Envelope> {
+        if *self.driver.status() != Status::Ok {
+            return None;
+        }
+        let x = self.driver.vio()?.predict(header_stamp(header).as_secs_f64())?;
+        let body =
+            Isometry3::from_parts(Translation3::from(x.position), UnitQuaternion::from_rotation_matrix(&x.rotation));
+        let c = body * self.body_from_camera;
+        if !(c.translation.vector.iter().all(|v| v.is_finite()) && c.rotation.coords.iter().all(|v| v.is_finite())) {
+            return None;
+        }
+        let msg = PoseStampedMsg {
+            header: Header { frame_id: "odom".into(), ..header.clone() },
+            position: v3(&c.translation.vector),
+            orientation: quat(&c.rotation),
+        };
+        Some(Envelope::ros(CAMERA_POSE, log_time_ns, &msg))
+    }
+
     fn on_rgbd_input(&mut self, input: &Envelope, out: &mut Vec<Envelope>) {
         match &*input.topic {
             t if t == topics::COLOR_INFO && self.cfg.mode == EstimatorMode::Vio => {
@@ -758,6 +827,8 @@ impl EstimatorStage {
                         let cfg = VioConfig {
                             window: WindowConfig { relative_tolerance: 1e-9, ..dc.window },
                             body_from_camera: self.body_from_camera,
+                            min_tracked: self.cfg.vio_min_tracked,
+                            imu_start: self.cfg.vio_imu_start.then(ImuStartConfig::default),
                             ..VioConfig::default()
                         };
                         let vio = Vio::with_camera(cfg, cam)?;
@@ -867,13 +938,18 @@ impl EstimatorStage {
                 return self.maybe_status(log_time_ns, &header, false, out);
             }
             self.frame_header = Some(header.clone());
-            match self.driver.push_frame(header_stamp(&header), &view, dview.map(DepthInput::Mm)) {
+            let stamp = header_stamp(&header);
+            let has_depth = dview.is_some();
+            match self.driver.push_frame(stamp, &view, dview.map(DepthInput::Mm)) {
                 Ok(Some(e)) => self.publish(e, log_time_ns, out),
                 Ok(None) => self.maybe_status(log_time_ns, &header, false, out),
                 Err(e) => {
                     self.skip("camera", e.to_string());
-                    self.maybe_status(log_time_ns, &header, false, out);
+                    return self.maybe_status(log_time_ns, &header, false, out);
                 }
+            }
+            if has_depth && let Some(e) = self.vio_camera_pose(&header, log_time_ns) {
+                out.push(e);
             }
             return;
         }
@@ -1066,7 +1142,7 @@ impl Stage for EstimatorStage {
             return Ok(());
         }
         let header = match (self.cfg.mode, &self.frame_header) {
-            (EstimatorMode::Vio, Some(h)) => Header { frame_id: "world".into(), ..h.clone() },
+            (EstimatorMode::Vio, Some(h)) => Header { frame_id: self.pose_frame().into(), ..h.clone() },
             _ => self
                 .latest
                 .as_ref()
@@ -1088,6 +1164,8 @@ mod tests {
         EstimatorStageConfig { mode: EstimatorMode::Vio, ..Default::default() }.validate().unwrap();
         let e = EstimatorStageConfig { pseudorange_sigma_m: -1.0, ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.pseudorange_sigma_m"), "{e}");
+        let e = EstimatorStageConfig { vio_min_tracked: 0, ..Default::default() }.validate().unwrap_err();
+        assert!(e.contains("estimator.vio_min_tracked"), "{e}");
         let e = EstimatorStageConfig { origin_llh: vec![1.0], ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.origin_llh"), "{e}");
         assert!(EstimatorStageConfig { origin_llh: vec![35.0, 139.0, 40.0], ..Default::default() }.validate().is_ok());

@@ -14,6 +14,12 @@
 //! and once more at the end, chiro-hsg's [`Builder`] runs over the map (an ESDF updated over
 //! the map's bounding sphere) and the whole graph goes out as chiro HSG JSON in a
 //! `std_msgs/String` on [`topics::HSG`].
+//!
+//! Frames: the map lives in the frame of the poses it is fused at (their `frame_id`; `world`
+//! when empty): `world` for the simulator's truth, `odom` for the VIO's camera poses (the
+//! estimator stage in mode `vio`, REP-105's rigid odometry frame; `world → odom` is on `/tf`).
+//! The mesh's `SceneUpdate` entities and the scene-graph deltas ([`HsgDelta::frame_id`]) carry
+//! that frame.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -268,7 +274,10 @@ pub struct TsdfStage {
     camera: Option<PinholeCamera>,
     depth: BTreeMap<u64, Arc<[u8]>>,
     color: BTreeMap<u64, Arc<[u8]>>,
-    poses: BTreeMap<u64, Isometry3<f64>>,
+    /// The poses waiting for their depth image, with their frame.
+    poses: BTreeMap<u64, (Isometry3<f64>, String)>,
+    /// The frame of the poses fused (`world` until the first).
+    map_frame: String,
     labels_source: Option<(String, String)>,
     labels: BTreeMap<u64, Arc<[u8]>>,
     classes: usize,
@@ -314,6 +323,7 @@ impl TsdfStage {
             depth: BTreeMap::new(),
             color: BTreeMap::new(),
             poses: BTreeMap::new(),
+            map_frame: "world".to_owned(),
             labels_source: None,
             labels: BTreeMap::new(),
             classes: 0,
@@ -429,7 +439,7 @@ impl TsdfStage {
         let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
         h.builder.update(&mut h.graph, &volume, stamp).map_err(|e| format!("scene graph: {e}"))?;
         let changes = h.graph.drain_changes();
-        let delta = HsgDelta::of(&h.graph, &changes, self.graphs_published, t);
+        let delta = HsgDelta::of(&h.graph, &changes, self.graphs_published, t, &self.map_frame);
         let json = chiro_hsg::io::to_string(&h.graph, chiro_hsg::io::Format::Chiro).map_err(|e| e.to_string())?;
         out.push(Envelope::ros(topics::HSG, t, &StringMsg { data: json }));
         let delta = serde_json::to_value(&delta).map_err(|e| format!("scene graph delta: {e}"))?;
@@ -454,7 +464,7 @@ impl TsdfStage {
         else {
             return Ok(());
         };
-        let (depth_bytes, pose) = (depth_bytes.clone(), *pose);
+        let (depth_bytes, (pose, frame)) = (depth_bytes.clone(), pose.clone());
         if self.map.label_map().is_some() && !self.labels.contains_key(&t) {
             return Ok(());
         }
@@ -471,7 +481,7 @@ impl TsdfStage {
             .filter(|c| c.width == d.width && c.height == d.height)
             .and_then(|c| ImageView::<Rgb8>::from_ros(c.width, c.height, &c.encoding, false, c.step, c.data).ok());
         let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
-        let frame =
+        let depth_frame =
             DepthFrame { depth: Depth::Mm(depth), color, camera, world_from_camera: Transform::new(pose), stamp };
         let probabilities = if have_probabilities {
             Some(
@@ -481,7 +491,17 @@ impl TsdfStage {
         } else {
             None
         };
-        self.integrator.integrate(&mut self.map, &frame, probabilities.as_ref()).map_err(|e| e.to_string())?;
+        self.integrator.integrate(&mut self.map, &depth_frame, probabilities.as_ref()).map_err(|e| e.to_string())?;
+        if frame != self.map_frame {
+            if self.frames_integrated > 0 {
+                tracing::warn!(
+                    "tsdf: a pose in frame `{frame}` after {} frames fused in `{}`: the map is now labelled `{frame}`",
+                    self.frames_integrated,
+                    self.map_frame
+                );
+            }
+            self.map_frame = frame;
+        }
         self.frames_integrated += 1;
         self.counters.peak_blocks = self.counters.peak_blocks.max(self.map.tsdf().block_count() as u64);
         if let Some((radius_m, budget)) = self.bound {
@@ -496,7 +516,7 @@ impl TsdfStage {
         let changed = self.mesher.update(self.map.tsdf(), self.map.semantic());
         for b in changed {
             let id = format!("block_{}_{}_{}", b.x, b.y, b.z);
-            let entity = scene_update_json(&id, t, self.mesher.mesh(b));
+            let entity = scene_update_json_in(&id, &self.map_frame, t, self.mesher.mesh(b));
             let mut e = Envelope::json(MESH_TOPIC, t, &entity);
             e.schema = Some(Arc::new((
                 SCENE_UPDATE_SCHEMA.to_owned(),
@@ -572,7 +592,8 @@ impl Stage for TsdfStage {
                     p.orientation.z,
                 ));
                 let iso = Isometry3::from_parts(Translation3::new(p.position.x, p.position.y, p.position.z), q);
-                self.poses.insert(t, iso);
+                let frame = if p.header.frame_id.is_empty() { "world".to_owned() } else { p.header.frame_id };
+                self.poses.insert(t, (iso, frame));
                 keep_recent(&mut self.poses);
             }
             _ => return Ok(()),
@@ -633,12 +654,27 @@ pub struct HsgDelta {
     pub edges_updated: Vec<chiro_hsg::Edge>,
     /// Edges removed (the two vertex ids).
     pub edges_removed: Vec<[chiro_hsg::NodeId; 2]>,
+    /// The frame of the graph's positions: that of the poses the map was fused at (`world`,
+    /// `odom` for the VIO's; `world` in logs from before the field).
+    #[serde(default = "world_frame")]
+    pub frame_id: String,
+}
+
+fn world_frame() -> String {
+    "world".to_owned()
 }
 
 impl HsgDelta {
     /// The delta of `changes` (drained from `graph` after an update) with `graph`'s values.
-    /// The first delta (`sequence` 0) also lists the layers the graph started with.
-    pub fn of(graph: &SceneGraph, changes: &chiro_hsg::ChangeSet, sequence: u64, stamp_ns: u64) -> Self {
+    /// The first delta (`sequence` 0) also lists the layers the graph started with. `frame_id`:
+    /// the frame of the graph's positions (the map's).
+    pub fn of(
+        graph: &SceneGraph,
+        changes: &chiro_hsg::ChangeSet,
+        sequence: u64,
+        stamp_ns: u64,
+        frame_id: &str,
+    ) -> Self {
         let vertex =
             |id: &chiro_hsg::NodeId| graph.attributes(*id).map(|a| DeltaVertex { id: *id, attributes: a.clone() });
         let edge = |k: &chiro_hsg::EdgeKey| graph.edge(k.first(), k.second()).cloned();
@@ -659,6 +695,7 @@ impl HsgDelta {
             edges_added: changes.edges_added.iter().filter_map(edge).collect(),
             edges_updated: changes.edges_updated.iter().filter_map(edge).collect(),
             edges_removed: changes.edges_removed.iter().map(|k| [k.first(), k.second()]).collect(),
+            frame_id: frame_id.to_owned(),
         }
     }
 
@@ -731,6 +768,9 @@ pub struct LogMesh {
     pub triangles: Vec<[u32; 3]>,
     /// Blocks in the mesh.
     pub blocks: usize,
+    /// The frame of the positions (the blocks' `frame_id`: `world`, or `odom` for a map fused
+    /// at the VIO's camera poses; `world` where a block has none).
+    pub frame_id: String,
 }
 
 /// Collects the mesh of a log written by `chiro run`.
@@ -749,9 +789,12 @@ pub fn mesh_from_log(path: &std::path::Path) -> Result<LogMesh, crate::log::LogE
             }
         }
     }
-    let mut mesh = LogMesh { blocks: blocks.len(), ..Default::default() };
+    let mut mesh = LogMesh { blocks: blocks.len(), frame_id: "world".to_owned(), ..Default::default() };
     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0) as f32;
     for e in blocks.values() {
+        if let Some(frame) = e["frame_id"].as_str().filter(|f| !f.is_empty()) {
+            frame.clone_into(&mut mesh.frame_id);
+        }
         for tri in e["triangles"].as_array().into_iter().flatten() {
             let base = u32::try_from(mesh.positions.len()).unwrap_or(u32::MAX);
             let points = tri["points"].as_array().cloned().unwrap_or_default();
@@ -774,7 +817,40 @@ pub fn mesh_from_log(path: &std::path::Path) -> Result<LogMesh, crate::log::LogE
     Ok(mesh)
 }
 
+/// The last `/tf` transform `parent → child` of a log (`parent_from_child`), e.g. the
+/// estimator's `world → odom` in a VIO run with GNSS; `None` if there is none. Undecodable
+/// `/tf` messages and non-finite transforms are skipped.
+pub fn last_tf_from_log(
+    path: &std::path::Path,
+    parent: &str,
+    child: &str,
+) -> Result<Option<Isometry3<f64>>, crate::log::LogError> {
+    let mut last = None;
+    for m in crate::log::read_messages(path)?.iter().filter(|m| m.topic == topics::TF) {
+        let Ok(tf) = wire::decode::<wire::TfMessage>(&m.data) else { continue };
+        for t in tf.transforms.iter().filter(|t| t.header.frame_id == parent && t.child_frame_id == child) {
+            let (p, r) = (&t.translation, &t.rotation);
+            let q = NQuaternion::new(r.w, r.x, r.y, r.z);
+            if [p.x, p.y, p.z, r.x, r.y, r.z, r.w].iter().all(|v| v.is_finite()) && q.norm() > 0.5 {
+                last =
+                    Some(Isometry3::from_parts(Translation3::new(p.x, p.y, p.z), UnitQuaternion::from_quaternion(q)));
+            }
+        }
+    }
+    Ok(last)
+}
+
 impl LogMesh {
+    /// The mesh moved by `to_from_mesh` into frame `to`.
+    pub fn transformed(mut self, to_from_mesh: &Isometry3<f64>, to: &str) -> Self {
+        for p in &mut self.positions {
+            let v = to_from_mesh * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            *p = [v.x as f32, v.y as f32, v.z as f32];
+        }
+        to.clone_into(&mut self.frame_id);
+        self
+    }
+
     /// Writes binary little-endian PLY with vertex colors.
     pub fn write_ply(&self, out: &mut impl std::io::Write) -> std::io::Result<()> {
         write!(
@@ -799,10 +875,21 @@ impl LogMesh {
     }
 }
 
-/// One TSDF block's mesh as a Foxglove `SceneUpdate` (JSON, frame `world`) at `stamp_ns`: an
-/// entity `id` with a triangle list and per-vertex colors, or the entity's deletion when `mesh`
-/// is `None` or empty. What the TSDF stage publishes on [`MESH_TOPIC`] and [`mesh_from_log`] reads.
+/// [`scene_update_json_in`] frame `world` (kept for `chiro demo`'s log writer).
 pub fn scene_update_json(id: &str, stamp_ns: u64, mesh: Option<&chiro_tsdf::BlockMesh>) -> serde_json::Value {
+    scene_update_json_in(id, "world", stamp_ns, mesh)
+}
+
+/// One TSDF block's mesh as a Foxglove `SceneUpdate` (JSON) in frame `frame_id` (that of the
+/// poses the map was fused at) at `stamp_ns`: an entity `id` with a triangle list and
+/// per-vertex colors, or the entity's deletion when `mesh` is `None` or empty. What the TSDF
+/// stage publishes on [`MESH_TOPIC`] and [`mesh_from_log`] reads.
+pub fn scene_update_json_in(
+    id: &str,
+    frame_id: &str,
+    stamp_ns: u64,
+    mesh: Option<&chiro_tsdf::BlockMesh>,
+) -> serde_json::Value {
     let (sec, nsec) = (stamp_ns / 1_000_000_000, stamp_ns % 1_000_000_000);
     match mesh.filter(|m| !m.is_empty()) {
         Some(m) => {
@@ -820,7 +907,7 @@ pub fn scene_update_json(id: &str, stamp_ns: u64, mesh: Option<&chiro_tsdf::Bloc
             serde_json::json!({
                 "deletions": [],
                 "entities": [{
-                    "timestamp": {"sec": sec, "nsec": nsec}, "frame_id": "world", "id": id,
+                    "timestamp": {"sec": sec, "nsec": nsec}, "frame_id": frame_id, "id": id,
                     "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": false, "metadata": [],
                     "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [],
                     "texts": [], "models": [],
