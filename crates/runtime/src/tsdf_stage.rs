@@ -926,3 +926,73 @@ pub fn scene_update_json_in(
         }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::Header;
+
+    /// The mesh entities' frames after fusing one frame of a flat wall 2 m ahead at a pose in
+    /// `pose_frame`.
+    fn mesh_frames(pose_frame: &str) -> std::collections::BTreeSet<String> {
+        let mut stage = TsdfStage::new(&TsdfStageConfig::default(), topics::GROUND_TRUTH_POSE).unwrap();
+        let (w, h) = (32u32, 24u32);
+        let info = CameraInfoMsg {
+            header: Header::new(Stamp::ZERO, "camera"),
+            width: w,
+            height: h,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [20.0, 0.0, 16.0, 0.0, 20.0, 12.0, 0.0, 0.0, 1.0],
+            ..Default::default()
+        };
+        let depth: Vec<u8> = (0..w * h).flat_map(|_| 2000u16.to_le_bytes()).collect();
+        let img = ImageMsg {
+            header: Header::new(Stamp::ZERO, "camera"),
+            width: w,
+            height: h,
+            encoding: "16UC1".into(),
+            is_bigendian: 0,
+            step: 2 * w,
+            data: &depth,
+        };
+        let pose = PoseStampedMsg { header: Header::new(Stamp::ZERO, pose_frame), ..Default::default() };
+        let pose = PoseStampedMsg { orientation: wire::Quaternion { w: 1.0, ..pose.orientation }, ..pose };
+        let mut out = Vec::new();
+        for e in [
+            Envelope::ros(topics::COLOR_INFO, 1, &info),
+            Envelope::ros(topics::DEPTH, 1, &img),
+            Envelope::ros(topics::GROUND_TRUTH_POSE, 1, &pose),
+        ] {
+            stage.process(&e, &mut out).unwrap();
+        }
+        assert_eq!(stage.frames_integrated, 1);
+        out.iter()
+            .filter(|e| &*e.topic == MESH_TOPIC)
+            .flat_map(|e| {
+                let v: serde_json::Value = serde_json::from_slice(&e.data).unwrap();
+                v["entities"].as_array().cloned().unwrap_or_default()
+            })
+            .map(|e| e["frame_id"].as_str().unwrap().to_owned())
+            .collect()
+    }
+
+    #[test]
+    fn the_mesh_is_in_the_frame_of_the_poses_fused() {
+        assert_eq!(mesh_frames("odom").into_iter().collect::<Vec<_>>(), ["odom"]);
+        assert_eq!(mesh_frames("world").into_iter().collect::<Vec<_>>(), ["world"]);
+        assert_eq!(mesh_frames("").into_iter().collect::<Vec<_>>(), ["world"]);
+    }
+
+    #[test]
+    fn a_delta_without_a_frame_reads_as_world() {
+        let mut graph = SceneGraph::new();
+        let changes = graph.drain_changes();
+        let d = HsgDelta::of(&graph, &changes, 0, 5, "odom");
+        assert_eq!(d.frame_id, "odom");
+        let mut v = serde_json::to_value(&d).unwrap();
+        v.as_object_mut().unwrap().remove("frame_id");
+        let old: HsgDelta = serde_json::from_value(v).unwrap();
+        assert_eq!(old.frame_id, "world");
+    }
+}
