@@ -158,13 +158,7 @@ impl DemoLog {
                 MeshFrame::Moved(w) => {
                     chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(&super::moved_mesh(m, &w)))
                 }
-                MeshFrame::Odom => {
-                    let mut j = chiro_runtime::tsdf_stage::scene_update_json(&id, t, Some(m));
-                    if let Some(e) = j.get_mut("entities").and_then(|e| e.get_mut(0)) {
-                        e["frame_id"] = "odom".into();
-                    }
-                    j
-                }
+                MeshFrame::Odom => chiro_runtime::tsdf_stage::scene_update_json_in(&id, "odom", t, Some(m)),
             };
             self.export.writer.write(channel, t, json.to_string().as_bytes()).with_context(ctx)?;
             self.counts.mesh_blocks += 1;
