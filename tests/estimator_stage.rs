@@ -635,6 +635,21 @@ fn vio_with_gnss_keeps_the_map_in_odom_and_sends_world_to_odom() {
         })
         .fold(0.0, f64::max);
     assert!(worst_m < 1e-3, "a vertex {worst_m} m off the odom mesh moved by world → odom");
+
+    // `chiro export trajectory`: `/chiro/pose` is in `odom`, then `world`. As logged it is
+    // refused; `--frame world` moves the `odom` rows by the last `world → odom`.
+    let tum = tmp.path().join("world.tum");
+    let (success, text) = chiro_env(&["export", "trajectory", s(&out), "-o", s(&tum)], &[]);
+    assert!(!success && text.contains("--frame"), "{text}");
+    let text = ok(&["export", "trajectory", s(&out), "--frame", "world", "-o", s(&tum)]);
+    assert!(text.contains(&format!("{first_world} moved into it")), "{text}");
+    let rows = read_tum(&tum);
+    assert_eq!(rows.len(), poses.len());
+    for (row, (_, frame, x)) in rows.iter().zip(&poses) {
+        let want = if frame == "odom" { last * x } else { *x };
+        let got = nalgebra::Vector3::new(row[1], row[2], row[3]);
+        assert!((got - want.translation.vector).norm() < 1e-6, "{frame} row {row:?} vs {want:?}");
+    }
 }
 
 /// The vertex positions of a binary little-endian PLY as `chiro export mesh` writes it

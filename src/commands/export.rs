@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 
 #[derive(Debug, Args)]
@@ -31,6 +32,13 @@ pub enum ExportWhat {
         /// `/chiro/pose`), e.g. `/chiro/ldmf/pose` in a `chiro demo` log.
         #[arg(long, default_value = "/chiro/pose")]
         topic: String,
+        /// `tum`: put every pose in this frame, moving those logged in another one by the log's
+        /// last `/tf` transform from this frame to theirs: `--frame world` for a VIO run with
+        /// GNSS, whose poses are in `odom` until the GNSS–VI alignment's first fit (moved by
+        /// its last `world → odom`, as `export mesh --frame world` moves the map). Default: as
+        /// logged; a log whose poses are in more than one frame is then refused.
+        #[arg(long)]
+        frame: Option<String>,
         /// Output file.
         #[arg(short, long)]
         output: PathBuf,
@@ -72,22 +80,51 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     use chiro_runtime::import::topics;
     use chiro_runtime::wire::{self, PoseStampedMsg};
     match args.what {
-        ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, topic, output } => {
-            let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
-            let mut n = 0;
+        ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, topic, frame, output } => {
+            let mut poses: Vec<PoseStampedMsg> = Vec::new();
             for m in chiro_runtime::log::read_messages(&log)?.iter().filter(|m| m.topic == topic) {
-                let p: PoseStampedMsg = wire::decode(&m.data)?;
-                let (t, q) = (p.header.stamp().as_secs_f64(), p.orientation);
-                writeln!(
-                    out,
-                    "{t:.9} {} {} {} {} {} {} {}",
-                    p.position.x, p.position.y, p.position.z, q.x, q.y, q.z, q.w
-                )?;
-                n += 1;
+                poses.push(wire::decode(&m.data).with_context(|| format!("{}: a {topic} message", log.display()))?);
+            }
+            anyhow::ensure!(!poses.is_empty(), "{}: no {topic} messages", log.display());
+            let frames: std::collections::BTreeSet<String> = poses.iter().map(|p| p.header.frame_id.clone()).collect();
+            // Per logged frame: the transform into the output frame (identity for the output frame).
+            let mut moves: std::collections::BTreeMap<String, nalgebra::Isometry3<f64>> = Default::default();
+            match &frame {
+                None => anyhow::ensure!(
+                    frames.len() == 1,
+                    "{}: {topic} is in frames {frames:?}; choose one with --frame (e.g. --frame world)",
+                    log.display()
+                ),
+                Some(to) => {
+                    for f in frames.iter().filter(|f| *f != to) {
+                        let t = chiro_runtime::tsdf_stage::last_tf_from_log(&log, to, f)?.with_context(|| {
+                            format!("{}: no /tf {to} -> {f} to move the {f} poses with", log.display())
+                        })?;
+                        moves.insert(f.clone(), t);
+                    }
+                }
+            }
+            let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
+            for p in &poses {
+                let (t, pp, q) = (p.header.stamp().as_secs_f64(), p.position, p.orientation);
+                let mut x = nalgebra::Isometry3::from_parts(
+                    nalgebra::Translation3::new(pp.x, pp.y, pp.z),
+                    nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
+                );
+                if let Some(m) = moves.get(&p.header.frame_id) {
+                    x = m * x;
+                }
+                let (v, r) = (x.translation.vector, x.rotation);
+                writeln!(out, "{t:.9} {} {} {} {} {} {} {}", v.x, v.y, v.z, r.i, r.j, r.k, r.w)?;
             }
             out.flush()?;
-            anyhow::ensure!(n > 0, "{}: no {topic} messages", log.display());
-            println!("wrote {n} poses to {}", output.display());
+            let moved: usize = poses.iter().filter(|p| moves.contains_key(&p.header.frame_id)).count();
+            println!(
+                "wrote {} poses to {} (frame {}; {moved} moved into it)",
+                poses.len(),
+                output.display(),
+                frame.as_deref().unwrap_or_else(|| frames.first().map_or("?", String::as_str))
+            );
             Ok(())
         }
         ExportWhat::Trajectory { log, format: TrajectoryFormat::Llh, output, .. } => {
