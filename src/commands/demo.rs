@@ -78,7 +78,8 @@ pub struct DemoArgs {
     pub model: PathBuf,
     /// The camera poses the map (TSDF, mesh, scene graph) is fused at: `estimate` = the
     /// visual–inertial odometry's (chiro-estimator `vio`, camera + IMU) in its odometry frame,
-    /// frames without one (VIO initializing) skipped and counted; the finished map, mesh and
+    /// frames without a healthy one (VIO initializing or degraded) skipped and counted; the
+    /// finished map, mesh and
     /// graph are then moved into the world ENU frame by the GNSS–VI alignment's final
     /// `world_from_odom` (ψ and anchor from the SPP fixes; the default). `truth` = the
     /// simulator's true `world_from_camera`. The estimators run either way and are scored in
@@ -96,7 +97,7 @@ pub enum MapPoses {
     /// The simulator's true camera pose.
     Truth,
     /// The VIO's pose (the map built in its odometry frame, moved into the world by the final
-    /// GNSS–VI alignment); frames without one are skipped.
+    /// GNSS–VI alignment); frames without an `ok` one are skipped.
     Estimate,
 }
 
