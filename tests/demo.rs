@@ -228,10 +228,11 @@ fn demo_ldmf_window_outdoors_and_indoors() {
 /// The default demo (`--map-poses estimate`, 160×120), 20 s of it with the simulator's labels:
 /// the VIO starts from the IMU at the first keyframe, every frame is fused at its pose in the
 /// VIO's odometry frame, and the map is moved into the world by the GNSS–VI alignment's final
-/// `world_from_odom` (first fit 14 s into this take-off). Measured: 201 of 201 frames fused, no
-/// init restart; VIO 0.174 m after an SE(3) alignment, 1.31 m world ATE (the SPP anchor's error:
-/// SPP is about 1 m low on average on this flight); mesh median 0.047 m after the oracle fit of
-/// the map, 0.96 m in the world (0.002 m at the true poses), at 0.1 m voxels.
+/// `world_from_odom` (first fit 14 s into this take-off). Measured: 198 of 201 frames fused (3
+/// while the VIO was degraded), no init restart; VIO 0.174 m after an SE(3) alignment, 1.31 m
+/// world ATE (the SPP anchor's error: SPP is about 1 m low on average on this flight); mesh median
+/// 0.045 m after the oracle fit of the map, 0.95 m in the world (0.002 m at the true poses), at
+/// 0.1 m voxels.
 #[test]
 fn demo_maps_at_estimated_poses() {
     let dir = tempfile::tempdir().unwrap();
