@@ -131,7 +131,7 @@ const SPP_MAX_RESIDUAL_RMS_M: f64 = 15.0;
 /// half chiro-estimator's default 32 px. With the default grid and corner threshold the
 /// simulator's apron and façades give too few corners with depth, and the initialization
 /// keeps restarting (measured at 320×240 on the 40 s flight: 306 of 401 frames initializing).
-const VIO_GRID_CELL_PX_AT_320: f64 = 16.0;
+const VIO_GRID_CELL_PX_AT_320: usize = 16;
 /// The front end's absolute corner threshold (smaller structure-tensor eigenvalue, grey
 /// levels² per px²; chiro-estimator's default 2): the simulator's flat-shaded surfaces are
 /// weakly textured.
@@ -501,24 +501,14 @@ fn vio_config(sim: &Simulation) -> chiro_estimator::vio::VioConfig {
     use chiro_estimator::vision::FrontEndConfig;
     use chiro_estimator::window::WindowConfig;
     let n = sim.config().imu;
-    let scale = (f64::from(sim.camera().width) / 320.0).min(1.0);
-    let d = FrontEndConfig::default();
+    // The grid and corner score for the simulator's weakly textured surfaces, scaled from 320 px
+    // (and the small-image tracking below it: chiro-estimator's `for_image_width`).
     let front_end = FrontEndConfig {
-        grid_cell_px: (VIO_GRID_CELL_PX_AT_320 * scale).round().max(8.0) as usize,
-        min_distance_px: (d.min_distance_px * scale).max(4.0),
-        border_px: ((d.border_px as f64 * scale).round() as usize).max(4),
-        pyramid_levels: if scale < 1.0 { d.pyramid_levels.min(3) } else { d.pyramid_levels },
+        grid_cell_px: VIO_GRID_CELL_PX_AT_320,
         min_corner_score: VIO_MIN_CORNER_SCORE,
-        // Below 320 px the tracks are short-lived (the façade's speckle aliases): a tighter
-        // forward–backward check, a smaller KLT window and a frame is usable from 6 features
-        // (measured with chiro-estimator's `vio_door` example: 160x120 SE(3) ATE 0.26 m, every
-        // frame posed).
-        fb_max_error_px: if scale < 1.0 { 1.0 } else { d.fb_max_error_px },
-        template_max_shift_px: if scale < 1.0 { 2.0 } else { d.template_max_shift_px },
-        klt_half_window: if scale < 1.0 { 6 } else { d.klt_half_window },
-        min_features_ok: if scale < 1.0 { 6 } else { d.min_features_ok },
-        ..d
-    };
+        ..FrontEndConfig::default()
+    }
+    .for_image_width(sim.camera().width);
     VioConfig {
         window: WindowConfig {
             max_keyframes: 10,
@@ -887,6 +877,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                         .map_err(|e| e.to_string()),
                     (Err(e), _) | (_, Err(e)) => Err(e.to_string()),
                 };
+                // `world_from_body` in the VIO's odometry frame now (the keyframe's state on a
+                // keyframe), propagated once for the keyframe row, the map and the scores.
+                let odom_body = vio_driver.vio().and_then(|v| v.predict(frame_s)).map(|x| nav_iso(&x));
                 match pushed {
                     Ok(Some(e)) => {
                         let truth = sim.trajectory().state(frame_s - sim.start_stamp().as_secs_f64()).position;
@@ -894,7 +887,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                         let in_world = vio_driver.world().is_some();
                         vio_rows.push(VioRow {
                             stamp: frame.stamp,
-                            odom: vio_driver.vio().and_then(|v| v.predict(frame_s)).map(|x| nav_iso(&x)),
+                            odom: odom_body,
                             world: in_world.then_some((e.position_m, e.orientation)),
                             truth_m: truth,
                             indoors: sim.scene().is_inside(&truth),
@@ -909,18 +902,11 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
                 // map is built there and taken into the world once, at the end, with the final
                 // `world_from_odom`: one rigid motion for the whole map, as a `world → odom`
                 // transform would in ROS).
-                let odom_camera =
-                    vio_driver.vio().and_then(|v| v.predict(frame_s)).map(|x| nav_iso(&x) * body_from_camera);
-                let estimated: Result<nalgebra::Isometry3<f64>, &'static str> =
-                    match (vio_driver.predict(frame_s), vio_driver.world().is_some()) {
-                        (None, _) => Err("VIO not running (initializing or reinitializing)"),
-                        (Some(_), false) => Err("VIO running, not yet GNSS-aligned"),
-                        (Some((p, q)), true) => {
-                            Ok(nalgebra::Isometry3::from_parts(nalgebra::Translation3::from(p), q) * body_from_camera)
-                        }
-                    };
+                let odom_camera = odom_body.map(|x| x * body_from_camera);
+                // The same pose in the world by the GNSS–VI alignment current now (scored only).
+                let world_camera = odom_camera.zip(vio_driver.world_from_odom()).map(|(c, w)| w * c);
                 times.vio += t_vio.elapsed();
-                if let Ok(e) = &estimated {
+                if let Some(e) = &world_camera {
                     camera_errors_m.push((e.translation.vector - frame.world_from_camera.translation.vector).norm());
                     camera_rot_errors_rad.push(e.rotation.angle_to(&frame.world_from_camera.rotation));
                 }

@@ -655,22 +655,10 @@ fn imu_start_on_the_rendered_outdoor_to_indoor_flight_at_160x120() {
     };
     let sim = Simulation::new(config).unwrap();
     let n = sim.config().imu;
-    // The demo's `vio_config()` at 160 px (front end scaled from 320 px) and what this test
-    // recommends on top: the IMU start, a looser forward-backward check and template shift,
-    // a 13×13 KLT window, a frame with 6 features still used, 8 tracked landmarks for "ok".
-    let d = FrontEndConfig::default();
-    let front_end = FrontEndConfig {
-        grid_cell_px: 8,
-        min_distance_px: (d.min_distance_px * 0.5).max(4.0),
-        border_px: ((d.border_px as f64 * 0.5).round() as usize).max(4),
-        pyramid_levels: 3,
-        min_corner_score: 0.5,
-        fb_max_error_px: 1.0,
-        template_max_shift_px: 2.0,
-        klt_half_window: 6,
-        min_features_ok: 6,
-        ..d
-    };
+    // The demo's `vio_config()` at 160 px: its grid and corner score scaled from 320 px with
+    // the small-image tracking (`for_image_width`), the IMU start, 8 tracked landmarks for "ok".
+    let front_end =
+        FrontEndConfig { grid_cell_px: 16, min_corner_score: 0.5, ..FrontEndConfig::default() }.for_image_width(160);
     let cfg = VioConfig {
         window: WindowConfig {
             max_keyframes: 10,

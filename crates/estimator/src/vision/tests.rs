@@ -658,3 +658,22 @@ fn seven_scenes_tracks_agree_with_ground_truth_poses() {
     assert!(occupancy > 0.35, "mean grid occupancy {occupancy}");
     assert!(keyframes >= 2 && keyframes < frames, "{keyframes} keyframes of {frames}");
 }
+
+/// `for_image_width`: unchanged from 320 px up; at 160 px the pixel sizes halve (with their
+/// floors), at most 3 levels, and the small-image tracking settings.
+#[test]
+fn front_end_for_image_width() {
+    let d = FrontEndConfig { grid_cell_px: 16, min_corner_score: 0.5, ..FrontEndConfig::default() };
+    assert_eq!(d.clone().for_image_width(320), d);
+    assert_eq!(d.clone().for_image_width(640), d);
+    let s = d.clone().for_image_width(160);
+    assert_eq!(
+        (s.grid_cell_px, s.min_distance_px, s.border_px, s.pyramid_levels),
+        (8, d.min_distance_px / 2.0, (d.border_px as f64 / 2.0).round() as usize, 3)
+    );
+    assert_eq!((s.fb_max_error_px, s.template_max_shift_px, s.klt_half_window, s.min_features_ok), (1.0, 2.0, 6, 6));
+    assert_eq!((s.min_corner_score, s.max_features), (0.5, d.max_features));
+    // The floors at a tiny width.
+    let t = d.clone().for_image_width(32);
+    assert_eq!((t.grid_cell_px, t.min_distance_px, t.border_px), (8, 4.0, 4));
+}
