@@ -480,14 +480,8 @@ fn ublox_walk_runs_and_follows_the_rtk_track() {
 /// A pose message's stamp (ns), frame and isometry.
 fn pose_of(m: &LogMessage) -> (i64, String, nalgebra::Isometry3<f64>) {
     let p: wire::PoseStampedMsg = wire::decode(&m.data).unwrap();
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        p.orientation.w,
-        p.orientation.x,
-        p.orientation.y,
-        p.orientation.z,
-    ));
-    let t = nalgebra::Translation3::new(p.position.x, p.position.y, p.position.z);
-    (p.header.stamp().as_nanos(), p.header.frame_id, nalgebra::Isometry3::from_parts(t, q))
+    let x = p.isometry();
+    (p.header.stamp().as_nanos(), p.header.frame_id, x)
 }
 
 /// The frames of a VIO run's output (each checked: camera poses in `odom`; `/chiro/pose` in
@@ -524,16 +518,7 @@ fn vio_frames(msgs: &[LogMessage]) -> VioFrames {
         .filter(|m| m.topic == "/tf")
         .flat_map(|m| wire::decode::<wire::TfMessage>(&m.data).unwrap().transforms)
         .filter(|t| t.header.frame_id == "world" && t.child_frame_id == "odom")
-        .map(|t| {
-            let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                t.rotation.w,
-                t.rotation.x,
-                t.rotation.y,
-                t.rotation.z,
-            ));
-            let p = nalgebra::Translation3::new(t.translation.x, t.translation.y, t.translation.z);
-            (t.header.stamp().as_nanos(), nalgebra::Isometry3::from_parts(p, q))
-        })
+        .map(|t| (t.header.stamp().as_nanos(), t.isometry()))
         .collect();
     assert_eq!(world_from_odom.len(), poses.len() - n_odom, "a world → odom per keyframe in world");
     VioFrames { camera, poses, first_world, world_from_odom }

@@ -106,11 +106,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             }
             let mut out = std::io::BufWriter::new(std::fs::File::create(&output)?);
             for p in &poses {
-                let (t, pp, q) = (p.header.stamp().as_secs_f64(), p.position, p.orientation);
-                let mut x = nalgebra::Isometry3::from_parts(
-                    nalgebra::Translation3::new(pp.x, pp.y, pp.z),
-                    nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
-                );
+                let (t, mut x) = (p.header.stamp().as_secs_f64(), p.isometry());
                 if let Some(m) = moves.get(&p.header.frame_id) {
                     x = m * x;
                 }

@@ -32,7 +32,7 @@ use chiro_tsdf::{
 };
 use chiro_types::labels::LabelMap;
 use chiro_types::{DepthMm, ImageView, PinholeCamera, ProbabilityView, Rgb8, Stamp, Transform};
-use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Vector3};
 
 use crate::import::topics;
 use crate::pipeline::{Envelope, Stage};
@@ -585,13 +585,7 @@ impl Stage for TsdfStage {
             }
             topic if topic == self.pose_source => {
                 let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
-                let q = UnitQuaternion::from_quaternion(NQuaternion::new(
-                    p.orientation.w,
-                    p.orientation.x,
-                    p.orientation.y,
-                    p.orientation.z,
-                ));
-                let iso = Isometry3::from_parts(Translation3::new(p.position.x, p.position.y, p.position.z), q);
+                let iso = p.isometry();
                 let frame = if p.header.frame_id.is_empty() { "world".to_owned() } else { p.header.frame_id };
                 self.poses.insert(t, (iso, frame));
                 keep_recent(&mut self.poses);
@@ -832,8 +826,7 @@ pub fn last_tf_from_log(
             let (p, r) = (&t.translation, &t.rotation);
             let q = NQuaternion::new(r.w, r.x, r.y, r.z);
             if [p.x, p.y, p.z, r.x, r.y, r.z, r.w].iter().all(|v| v.is_finite()) && q.norm() > 0.5 {
-                last =
-                    Some(Isometry3::from_parts(Translation3::new(p.x, p.y, p.z), UnitQuaternion::from_quaternion(q)));
+                last = Some(t.isometry());
             }
         }
     }

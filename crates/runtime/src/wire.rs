@@ -741,6 +741,22 @@ pub struct PoseStampedMsg {
     pub orientation: Quaternion,
 }
 
+/// `p` and `q` as a nalgebra isometry (`q` normalized; a non-finite or zero one gives
+/// non-finite values, for the caller's finiteness check).
+pub fn isometry(p: &Vector3, q: &Quaternion) -> nalgebra::Isometry3<f64> {
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(p.x, p.y, p.z),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
+    )
+}
+
+impl PoseStampedMsg {
+    /// The pose (`header.frame_id` ← the body) as a nalgebra isometry ([`isometry`]).
+    pub fn isometry(&self) -> nalgebra::Isometry3<f64> {
+        isometry(&self.position, &self.orientation)
+    }
+}
+
 impl RosMessage<'_> for PoseStampedMsg {
     const TYPE_NAME: &'static str = "geometry_msgs/msg/PoseStamped";
     const SCHEMA: &'static str = schema!(
@@ -776,6 +792,13 @@ pub struct TransformStampedMsg {
     pub translation: Vector3,
     /// `transform.rotation`.
     pub rotation: Quaternion,
+}
+
+impl TransformStampedMsg {
+    /// The transform (parent ← child) as a nalgebra isometry ([`isometry`]).
+    pub fn isometry(&self) -> nalgebra::Isometry3<f64> {
+        isometry(&self.translation, &self.rotation)
+    }
 }
 
 impl TransformStampedMsg {
