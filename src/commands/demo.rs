@@ -1715,12 +1715,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let _ = writeln!(
         r,
         "- VIO counters: `vio_initializations`: {}, `vio_untracked_keyframes`: {}, `vio_alignment_failures`: {}, \
-         `vio_init_restarts`: {}, `vio_solve_failures`: {}; inputs refused: {vio_refused}",
+         `vio_init_restarts`: {}, `vio_solve_failures`: {}, `vio_withheld_keyframes`: {} (dead reckoning beyond {:.1} s: \
+         no estimate); inputs refused: {vio_refused}",
         vio_counters.initializations,
         vio_counters.untracked_keyframes,
         vio_counters.alignment_failures,
         vio_counters.init_restarts,
-        vio_counters.solve_failures
+        vio_counters.solve_failures,
+        vio_counters.withheld_keyframes,
+        vio_driver.vio().map_or(f64::NAN, |v| v.config().max_dead_reckoning_s)
     );
     let _ = writeln!(
         r,

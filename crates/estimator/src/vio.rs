@@ -36,7 +36,11 @@
 //! only). After [`VioConfig::max_imu_only_s`] without tracking (or a failed solve) the window is
 //! dropped and initialization starts again from the IMU-propagated pose, without a restart of
 //! the process; during that reinitialization the estimates are the visual odometry poses
-//! chained to that pose (status degraded).
+//! chained to that pose (status degraded). A VIO that has had neither tracked landmarks nor
+//! GNSS for longer than [`VioConfig::max_dead_reckoning_s`] gives no estimate (its IMU-only
+//! pose drifts quadratically in time: hundreds of metres in a minute) until tracking or GNSS
+//! constrains it again; the state is still propagated meanwhile, so the trajectory goes on
+//! where it was.
 //!
 //! **GNSS** ([`gnss_fusion`], driven by [`crate::driver::Driver`] in its `Vio` mode):
 //! [`gnss_align`] takes the VIO trajectory into the world ENU frame (ψ and the anchor from SPP
@@ -90,6 +94,10 @@ pub struct VioConfig {
     pub min_tracked: usize,
     /// IMU-only propagation lasts at most this long before reinitializing, s (2).
     pub max_imu_only_s: f64,
+    /// A degraded VIO with neither tracked landmarks nor GNSS for longer than this gives no
+    /// estimate (counted in [`VioCounters::withheld_keyframes`]) until it is constrained again,
+    /// s (5; `f64::INFINITY`: always give one).
+    pub max_dead_reckoning_s: f64,
     /// Prior σ of the first keyframe (δφ rad, δv m/s, δp m).
     pub init_nav_sigmas: [f64; 9],
     /// Prior σ of the biases (accel m/s², gyro rad/s).
@@ -120,6 +128,7 @@ impl Default for VioConfig {
             max_gravity_error_mps2: 0.5,
             min_tracked: 12,
             max_imu_only_s: 2.0,
+            max_dead_reckoning_s: 5.0,
             init_nav_sigmas: [0.01, 0.01, 0.01, 0.05, 0.05, 0.05, 0.01, 0.01, 0.01],
             init_bias_sigmas: [0.1, 0.1, 0.1, 0.005, 0.005, 0.005],
             huber_px: 2.0,
@@ -216,6 +225,9 @@ impl VioConfig {
                 return Err(format!("{name} {v} must be positive"));
             }
         }
+        if self.max_dead_reckoning_s.is_nan() || self.max_dead_reckoning_s <= 0.0 {
+            return Err(format!("max_dead_reckoning_s {} must be positive (or infinite)", self.max_dead_reckoning_s));
+        }
         if self.init_nav_sigmas.iter().chain(&self.init_bias_sigmas).any(|s| !(s.is_finite() && *s > 0.0)) {
             return Err("init_nav_sigmas and init_bias_sigmas must be positive".into());
         }
@@ -246,6 +258,8 @@ pub struct VioCounters {
     pub gnss_epochs_attached: u64,
     /// GNSS epochs not attached (no keyframe near enough in time, or one already with an epoch).
     pub gnss_epochs_unattached: u64,
+    /// Keyframes without an estimate: dead reckoning beyond [`VioConfig::max_dead_reckoning_s`].
+    pub withheld_keyframes: u64,
 }
 
 /// The GNSS side of a tightly coupled window: the anchor and ψ to start a window with.
@@ -298,6 +312,9 @@ pub struct Vio {
     pending_gnss: Vec<(f64, Vec<GnssMeasurement>)>,
     /// GNSS measurements attached with the newest keyframe's step.
     gnss_used: usize,
+    /// The last keyframe time with tracked landmarks, visual odometry or GNSS (or the first
+    /// start); `None` before the first keyframe.
+    last_constrained_s: Option<f64>,
 }
 
 impl std::fmt::Debug for Vio {
@@ -395,6 +412,7 @@ impl Vio {
             coupling: None,
             pending_gnss: Vec::new(),
             gnss_used: 0,
+            last_constrained_s: None,
         })
     }
 
@@ -620,10 +638,29 @@ impl Vio {
         self.last_keyframe_s = Some(time_s);
         self.counters.keyframes += 1;
         let obs: Vec<FeatureObservation> = obs.iter().filter(|o| o.is_valid()).copied().collect();
-        if matches!(self.phase, Phase::Init { .. }) {
-            return Ok(self.init_keyframe(time_s, obs));
+        let est = if matches!(self.phase, Phase::Init { .. }) {
+            self.init_keyframe(time_s, obs)
+        } else {
+            Some(self.running_keyframe(time_s, &obs))
+        };
+        Ok(self.withhold_dead_reckoning(time_s, est))
+    }
+
+    /// `est`, or `None` when the VIO has been dead reckoning (no tracked landmarks, no visual
+    /// odometry, no GNSS) for longer than [`VioConfig::max_dead_reckoning_s`].
+    fn withhold_dead_reckoning(&mut self, t: f64, est: Option<Estimate>) -> Option<Estimate> {
+        let est = est?;
+        let since = t - self.last_constrained_s.unwrap_or(t);
+        if !matches!(est.status, Status::Degraded(_)) || since <= self.cfg.max_dead_reckoning_s {
+            return Some(est);
         }
-        Ok(Some(self.running_keyframe(time_s, &obs)))
+        self.counters.withheld_keyframes += 1;
+        self.status = Status::Degraded(format!(
+            "lost: {since:.1} s without tracked landmarks or GNSS; no estimate after {:.1} s of IMU only ({})",
+            self.cfg.max_dead_reckoning_s,
+            est.status.reason()
+        ));
+        None
     }
 
     /// The IMU preintegrated over `[t0, t1]` about `bias` (the reading at or before a time holds
@@ -731,6 +768,8 @@ impl Vio {
             }
         }
         kfs.push(InitKeyframe { t, camera, obs });
+        // A visual odometry pose (or the first keyframe of one, with enough depth).
+        self.last_constrained_s = Some(t);
         let n = kfs.len();
         if n < self.cfg.init_keyframes {
             if self.anchor.is_none() {
@@ -879,6 +918,9 @@ impl Vio {
         match started {
             Ok(window) => {
                 self.counters.initializations += 1;
+                if first {
+                    self.last_constrained_s = Some(t);
+                }
                 self.anchor = None;
                 self.tracked = 0;
                 self.phase = Phase::Running { window: Box::new(window), last_tracked_s: t };
@@ -995,6 +1037,9 @@ impl Vio {
             window.solve().map_err(|e| e.to_string())?;
             let tracked = window.visual_status().map_or(0, |s| s.newest_keyframe_tracked);
             self.tracked = tracked;
+            if self.gnss_used > 0 {
+                self.last_constrained_s = Some(t);
+            }
             Ok(tracked >= self.cfg.min_tracked)
         })();
         let tracked = match step {
@@ -1011,6 +1056,7 @@ impl Vio {
         match tracked {
             Some(true) => {
                 *last_tracked_s = t;
+                self.last_constrained_s = Some(t);
                 self.status = Status::Ok;
             }
             Some(false) => {

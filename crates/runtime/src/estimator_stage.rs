@@ -169,6 +169,10 @@ pub struct EstimatorStageConfig {
     /// `vio`: a keyframe with fewer tracked landmarks than this is `degraded` (its camera pose
     /// is not sent), count (12, chiro-estimator's default; `chiro demo` uses 8 at 160x120).
     pub vio_min_tracked: usize,
+    /// `vio`: after this long without tracked landmarks or GNSS, the VIO sends no pose until
+    /// it is constrained again (its IMU-only pose drifts by hundreds of metres in a minute), s
+    /// (5, chiro-estimator's default).
+    pub vio_max_dead_reckoning_s: f64,
 }
 
 impl Default for EstimatorStageConfig {
@@ -201,6 +205,7 @@ impl Default for EstimatorStageConfig {
             rgbd_use_window: true,
             vio_imu_start: true,
             vio_min_tracked: 12,
+            vio_max_dead_reckoning_s: 5.0,
         }
     }
 }
@@ -228,6 +233,7 @@ impl EstimatorStageConfig {
             ("init_min_excitation_mps", self.init_min_excitation_mps),
             ("imu_keyframe_period_s", self.imu_keyframe_period_s),
             ("gnss_timeout_s", self.gnss_timeout_s),
+            ("vio_max_dead_reckoning_s", self.vio_max_dead_reckoning_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -828,6 +834,7 @@ impl EstimatorStage {
                             window: WindowConfig { relative_tolerance: 1e-9, ..dc.window },
                             body_from_camera: self.body_from_camera,
                             min_tracked: self.cfg.vio_min_tracked,
+                            max_dead_reckoning_s: self.cfg.vio_max_dead_reckoning_s,
                             imu_start: self.cfg.vio_imu_start.then(ImuStartConfig::default),
                             ..VioConfig::default()
                         };

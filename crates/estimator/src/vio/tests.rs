@@ -827,3 +827,38 @@ fn imu_start_restarts_from_the_imu_after_a_long_dark_stretch() {
     assert!(ate < 0.15, "ATE {ate} m");
     assert!(largest_step < 0.05, "a jump of {largest_step} m");
 }
+
+/// An 8 s dark stretch (9–17 s) with the IMU start: the IMU-only estimates stop once the
+/// VIO has dead reckoned for `max_dead_reckoning_s` (5 s), and they come back with tracking.
+#[test]
+fn dead_reckoning_beyond_the_bound_gives_no_estimate() {
+    let (t0, t1) = (1.0, 24.0);
+    let flight = Flight::new(Scenario::TwoStoryOffice, t1 + 1.0, 11, 20);
+    let cfg = VioConfig { imu_start: Some(ImuStartConfig::default()), ..flight.config() };
+    assert_eq!(cfg.max_dead_reckoning_s, 5.0);
+    let mut vio = Vio::new(cfg, flight.fx).unwrap();
+    let dark = [(9.0, 17.0)];
+    let run = run(&mut vio, &flight, (t0, t1), false, Vector3::zeros(), 1.0, &dark, (200.0, 11));
+    let c = vio.counters();
+    let times: Vec<f64> = run.iter().map(|(e, _)| e.time_s).collect();
+    let statuses = |a: f64, b: f64| -> Vec<&str> {
+        run.iter().filter(|(e, _)| e.time_s >= a && e.time_s <= b).map(|(e, _)| e.status.name()).collect()
+    };
+    eprintln!("dead reckoning: {c:?}; statuses 17-24 s {:?}", statuses(17.0, 24.0));
+    // Keyframes every 0.3 s from 1 s: the last tracked one is at 8.8 s, so the estimates of
+    // 9.1–13.6 s are given (degraded) and those of 13.9–16.9 s withheld, with the one of 17.2 s:
+    // the window restarts there and has no tracked landmark yet.
+    assert!(statuses(9.1, 13.7).len() >= 15 && statuses(9.1, 13.7).iter().all(|s| *s == "degraded"));
+    assert!(!times.iter().any(|t| (13.85..=17.25).contains(t)), "{times:?}");
+    assert_eq!(c.withheld_keyframes, 12, "{c:?}");
+    assert_eq!(run.len() as u64 + c.withheld_keyframes, c.keyframes, "{c:?}");
+    // Tracking again after the dark stretch, from the propagated state.
+    assert!(statuses(19.0, 24.0).iter().all(|s| *s == "ok"), "{:?}", statuses(19.0, 24.0));
+}
+
+#[test]
+fn max_dead_reckoning_must_be_positive_or_infinite() {
+    let bad = |v: f64| VioConfig { max_dead_reckoning_s: v, ..VioConfig::default() }.validate().is_err();
+    assert!(bad(0.0) && bad(-1.0) && bad(f64::NAN));
+    assert!(!bad(f64::INFINITY) && !bad(5.0));
+}
