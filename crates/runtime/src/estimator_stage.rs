@@ -11,8 +11,11 @@
 //! without depth, counted in [`Skips::depth_missing`]), and every frame gets a pose. In mode
 //! `vio` ([`chiro_estimator::vio`], camera + IMU; GNSS only places it in the world) the same colour/depth pairs go through
 //! the front end into the visual–inertial window with the IMU; the IMU is taken on the image
-//! stamp scale (the messages' header stamps, not GPS time), one estimate per keyframe. In the
-//! other modes they are counted only.
+//! stamp scale (the messages' header stamps, not GPS time), one estimate per keyframe (none
+//! while the VIO has dead reckoned on the IMU alone for longer than
+//! [`EstimatorStageConfig::vio_max_dead_reckoning_s`]); below 320 px wide the front end's pixel
+//! sizes are scaled to the image (`FrontEndConfig::for_image_width`). In the other modes they
+//! are counted only.
 //!
 //! Frames in `vio` (ROS REP-105): the VIO's odometry frame `odom` is gravity-aligned with the
 //! first keyframe's yaw and position, and rigid: the map is built there. With GNSS in the log
@@ -51,7 +54,7 @@ use chiro_estimator::gnss::{EphemerisStore, SppConfig, models, ubx};
 use chiro_estimator::preintegration::ImuNoise;
 use chiro_estimator::rgbd::{RgbdConfig, RgbdEstimate, RgbdOdometry};
 use chiro_estimator::vio::{ImuStartConfig, Vio, VioConfig};
-use chiro_estimator::vision::DepthInput;
+use chiro_estimator::vision::{DepthInput, FrontEndConfig};
 use chiro_estimator::window::WindowConfig;
 use chiro_estimator::window::gnss_input::GnssInputConfig;
 use chiro_estimator::window::init::InitConfig;
@@ -835,6 +838,8 @@ impl EstimatorStage {
                             body_from_camera: self.body_from_camera,
                             min_tracked: self.cfg.vio_min_tracked,
                             max_dead_reckoning_s: self.cfg.vio_max_dead_reckoning_s,
+                            // Pixel sizes meant for 320 px, scaled below it (as `chiro demo` does).
+                            front_end: FrontEndConfig::default().for_image_width(cam.width),
                             imu_start: self.cfg.vio_imu_start.then(ImuStartConfig::default),
                             ..VioConfig::default()
                         };
