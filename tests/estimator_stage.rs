@@ -371,6 +371,40 @@ fn vio_through_chiro_run_on_a_rendered_sim_flight() {
     }
 }
 
+/// `mode = "vio"` through `chiro run` at 160×120 (the same flight, no GNSS): the front end's pixel
+/// sizes scaled to the image (`FrontEndConfig::for_image_width`) keep it tracking. Measured
+/// 114 camera poses of 181 frames and 0.543 m ATE over 60 keyframes (`evo_ape -a` against
+/// `/ground_truth/pose`: 0.549 m); with the 320 px sizes it never reached `ok` (no camera pose,
+/// no map) and its IMU-driven poses were 79.9 m off (`evo_ape`).
+#[test]
+fn vio_through_chiro_run_at_160x120() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim_gnss.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "160x120", "-o", s(&sim)]);
+    let log = tmp.path().join("sim.mcap");
+    let no_gnss: Vec<LogMessage> =
+        read_messages(&sim).unwrap().into_iter().filter(|m| m.topic != "/gnss/raw").collect();
+    write_log(&log, &no_gnss);
+    let out = tmp.path().join("out.mcap");
+    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
+    let cfg = tmp.path().join("vio.toml");
+    std::fs::write(&cfg, format!("{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n"))
+        .unwrap();
+    ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    let frames = vio_frames(&read_messages(&out).unwrap());
+    let tum = tmp.path().join("est.tum");
+    ok(&["export", "trajectory", s(&out), "--format", "tum", "-o", s(&tum)]);
+    let est = read_tum(&tum);
+    let (ate, matched) = ate_se3_m(&est, &truth(&log));
+    eprintln!(
+        "vio via chiro run at 160x120: {} camera poses, {matched} estimates, ATE {ate:.3} m",
+        frames.camera.len()
+    );
+    assert!(frames.camera.len() >= 90, "only {} camera poses of 181 frames", frames.camera.len());
+    assert!(matched >= 50 && matched == est.len(), "{matched} of {} estimates matched", est.len());
+    assert!(ate < 1.0, "ATE {ate:.3} m over {matched} estimates");
+}
+
 #[test]
 fn config_is_printed_and_validated() {
     let text = ok(&["run", "--print-config"]);
