@@ -282,26 +282,35 @@ fn ate_se3_m(est: &[[f64; 8]], truth: &BTreeMap<i64, [f64; 3]>) -> (f64, usize) 
     (chiro_estimator::align::ate_rmse_se3_m(&est, &truth).unwrap_or(f64::NAN), est.len())
 }
 
+/// The coarse TSDF map the VIO tests run with (the TSDF stage runs too; at 5 cm it takes most
+/// of the run's time in a debug build).
+const COARSE_TSDF: &str = "\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n";
+
+/// The simulated indoor flight (`two-story-office`, 18 s, rendered at `resolution`) without its
+/// GNSS (the log's `/gnss/raw` taken out), through `chiro run` with configs/vio.toml and the
+/// coarse TSDF map. Returns the input log, the output log and what `chiro run` printed.
+fn vio_run_indoors_without_gnss(dir: &Path, resolution: &str) -> (PathBuf, PathBuf, String) {
+    let sim = dir.join("sim_gnss.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", resolution, "-o", s(&sim)]);
+    let log = dir.join("sim.mcap");
+    let no_gnss: Vec<LogMessage> =
+        read_messages(&sim).unwrap().into_iter().filter(|m| m.topic != "/gnss/raw").collect();
+    write_log(&log, &no_gnss);
+    let out = dir.join("out.mcap");
+    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
+    let cfg = dir.join("vio.toml");
+    std::fs::write(&cfg, format!("{vio}{COARSE_TSDF}")).unwrap();
+    let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    (log, out, text)
+}
+
 /// `mode = "vio"` (configs/vio.toml) through `chiro run` on a simulated indoor flight with
 /// rendered images: camera + IMU, no GNSS (the log's `/gnss/raw` taken out); ATE after SE(3)
 /// alignment against the sim's truth; everything in `odom`, no `world → odom`.
 #[test]
 fn vio_through_chiro_run_on_a_rendered_sim_flight() {
     let tmp = tempfile::tempdir().unwrap();
-    let sim = tmp.path().join("sim_gnss.mcap");
-    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "320x240", "-o", s(&sim)]);
-    let log = tmp.path().join("sim.mcap");
-    let no_gnss: Vec<LogMessage> =
-        read_messages(&sim).unwrap().into_iter().filter(|m| m.topic != "/gnss/raw").collect();
-    write_log(&log, &no_gnss);
-    let out = tmp.path().join("out.mcap");
-    // configs/vio.toml, with a coarse TSDF map (the TSDF stage runs too; at 5 cm it takes
-    // most of the run's time in a debug build).
-    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
-    let cfg = tmp.path().join("vio.toml");
-    std::fs::write(&cfg, format!("{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n"))
-        .unwrap();
-    let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    let (log, out, text) = vio_run_indoors_without_gnss(tmp.path(), "320x240");
     assert!(text.contains("stage estimator"), "{text}");
     // Without GNSS: the camera poses, the poses and the map in `odom`, no `world → odom`.
     let msgs = read_messages(&out).unwrap();
@@ -379,18 +388,7 @@ fn vio_through_chiro_run_on_a_rendered_sim_flight() {
 #[test]
 fn vio_through_chiro_run_at_160x120() {
     let tmp = tempfile::tempdir().unwrap();
-    let sim = tmp.path().join("sim_gnss.mcap");
-    ok(&["sim", "--scenario", "two-story-office", "--duration", "18", "--resolution", "160x120", "-o", s(&sim)]);
-    let log = tmp.path().join("sim.mcap");
-    let no_gnss: Vec<LogMessage> =
-        read_messages(&sim).unwrap().into_iter().filter(|m| m.topic != "/gnss/raw").collect();
-    write_log(&log, &no_gnss);
-    let out = tmp.path().join("out.mcap");
-    let vio = std::fs::read_to_string(repo().join("configs/vio.toml")).unwrap();
-    let cfg = tmp.path().join("vio.toml");
-    std::fs::write(&cfg, format!("{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n"))
-        .unwrap();
-    ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
+    let (log, out, _) = vio_run_indoors_without_gnss(tmp.path(), "160x120");
     let frames = vio_frames(&read_messages(&out).unwrap());
     let tum = tmp.path().join("est.tum");
     ok(&["export", "trajectory", s(&out), "--format", "tum", "-o", s(&tum)]);
@@ -575,13 +573,7 @@ fn vio_with_gnss_keeps_the_map_in_odom_and_sends_world_to_odom() {
     let [lat, lon, h] = sim_origin();
     let vio = vio.replace("[estimator]\n", &format!("[estimator]\norigin_llh = [{lat:.10}, {lon:.10}, {h:.4}]\n"));
     let cfg = tmp.path().join("vio.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "{vio}\n[tsdf]\nvoxel_size_m = 0.25\ntruncation_m = 0.5\nmax_ray_length_m = 3.0\n[hsg]\nenabled = true\n"
-        ),
-    )
-    .unwrap();
+    std::fs::write(&cfg, format!("{vio}{COARSE_TSDF}[hsg]\nenabled = true\n")).unwrap();
     let text = ok(&["run", s(&log), "-o", s(&out), "-c", s(&cfg), "--pace", "lockstep"]);
     let msgs = read_messages(&out).unwrap();
     let input = read_messages(&log).unwrap();
