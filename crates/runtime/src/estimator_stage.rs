@@ -1178,6 +1178,11 @@ mod tests {
         assert!(e.contains("estimator.pseudorange_sigma_m"), "{e}");
         let e = EstimatorStageConfig { vio_min_tracked: 0, ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.vio_min_tracked"), "{e}");
+        for bad in [0.0, -1.0, f64::NAN] {
+            let e =
+                EstimatorStageConfig { vio_max_dead_reckoning_s: bad, ..Default::default() }.validate().unwrap_err();
+            assert!(e.contains("estimator.vio_max_dead_reckoning_s"), "{e}");
+        }
         let e = EstimatorStageConfig { origin_llh: vec![1.0], ..Default::default() }.validate().unwrap_err();
         assert!(e.contains("estimator.origin_llh"), "{e}");
         assert!(EstimatorStageConfig { origin_llh: vec![35.0, 139.0, 40.0], ..Default::default() }.validate().is_ok());
