@@ -68,7 +68,24 @@ fn init_logging(verbose: u8) {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
 }
 
+/// A closed stdout (`chiro info LOG | head -1`) ends the process quietly, killed by SIGPIPE as a
+/// Unix filter is, instead of a panic on the next `println!` ("failed printing to stdout: Broken
+/// pipe", exit 101): Rust's runtime ignores SIGPIPE, which turns every write to a closed pipe
+/// into an `EPIPE` error. The commands print their results after their output files are
+/// finished. iceoryx2 registers no SIGPIPE handler, and its socket sends (unix datagrams, a
+/// stream pair with `MSG_NOSIGNAL`) do not raise it.
+#[cfg(unix)]
+fn die_on_closed_pipe() {
+    // SAFETY: called first in `main`, before any thread exists; SIG_DFL installs no handler
+    // code, and the previous disposition (SIG_IGN, set by the runtime) is not needed.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
+    #[cfg(unix)]
+    die_on_closed_pipe();
     let cli = Cli::parse();
     init_logging(cli.verbose);
     let outcome = match cli.command {

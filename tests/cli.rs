@@ -158,3 +158,56 @@ fn run_reads_a_log_with_configured_topic_names() {
     assert!(mesh(&configured) > 0);
     assert_eq!(std::fs::read(p("a.mcap")).unwrap(), std::fs::read(p("c.mcap")).unwrap());
 }
+
+/// A 1 s simulated flight at 32x24 (11 frames, 2 GNSS epochs): a small log for the commands below.
+fn small_sim_log(dir: &std::path::Path) -> std::path::PathBuf {
+    let log = dir.join("small.mcap");
+    let out = chiro(&["sim", "--duration", "1", "--resolution", "32x24", "-o", log.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    log
+}
+
+/// Issue 20: `chiro info LOG | head -1` and `chiro run --print-config | head -1` panicked
+/// ("failed printing to stdout: Broken pipe", exit 101). Here their stdout is a pipe whose read
+/// end is closed before they start, so their first write finds it closed: they must end as a
+/// Unix filter does, killed by SIGPIPE, with nothing on stderr. Then `chiro info` as `| head -1`
+/// runs it: one line read, the pipe closed, and no panic whichever of the two is first.
+#[cfg(unix)]
+#[test]
+fn closed_stdout_ends_quietly_without_a_panic() {
+    use std::io::BufRead as _;
+    use std::os::unix::process::ExitStatusExt as _;
+    use std::process::Stdio;
+    /// SIGPIPE's number on Linux, macOS and the BSDs.
+    const SIGPIPE: i32 = 13;
+    let tmp = tempfile::tempdir().unwrap();
+    let log = small_sim_log(tmp.path());
+    let log = log.to_str().unwrap();
+    let mut checked = 0;
+    for args in [&["info", log][..], &["run", "--print-config"][..]] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let out = Command::new(env!("CARGO_BIN_EXE_chiro")).args(args).stdout(writer).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_ne!(out.status.code(), Some(101), "chiro {args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "chiro {args:?}: {stderr}");
+        assert_eq!(out.status.signal(), Some(SIGPIPE), "chiro {args:?} ends as a filter does: {:?}", out.status);
+        assert_eq!(stderr, "", "chiro {args:?} says nothing on stderr");
+        checked += 1;
+    }
+    assert_eq!(checked, 2);
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_chiro"))
+        .args(["info", log])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    assert!(first.starts_with("file:") && first.contains("small.mcap"), "{first}");
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(out.status.success() || out.status.signal() == Some(SIGPIPE), "{:?}: {stderr}", out.status);
+}
