@@ -211,3 +211,34 @@ fn closed_stdout_ends_quietly_without_a_panic() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(out.status.success() || out.status.signal() == Some(SIGPIPE), "{:?}: {stderr}", out.status);
 }
+
+/// Issue 20: `chiro demo --duration 3` simulated, labelled and fused the whole flight, then
+/// failed with "4 epochs given, 5 needed" (`window::init` needs 5 GNSS epochs; the simulator
+/// gives one a second from 0 s, so 4 s is the shortest flight). Shorter ones are a usage error
+/// now, naming the minimum, before anything runs. The small resolution and true labels keep a
+/// demo that did start (the bug) short.
+#[test]
+fn demo_refuses_a_flight_too_short_for_the_ldmf_window() {
+    let tmp = tempfile::tempdir().unwrap();
+    let output = tmp.path().join("demo");
+    let output = output.to_str().unwrap();
+    let mut checked = 0;
+    for duration in ["1", "3.99", "NaN", "-5"] {
+        // `=`: clap would take a separate `-5` for a flag.
+        let arg = format!("--duration={duration}");
+        let out = chiro(&["demo", &arg, "--resolution", "32x24", "--true-labels", "-o", output]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--duration {duration}: {stderr}");
+        assert!(stderr.contains("--duration") && stderr.contains("at least 4 s"), "--duration {duration}: {stderr}");
+        assert!(stderr.contains("5 GNSS epochs"), "{stderr}");
+        checked += 1;
+    }
+    assert_eq!(checked, 4);
+    assert!(!tmp.path().join("demo").exists(), "the refused demo wrote nothing");
+    // The minimum itself parses (clap checks `--duration 4` before `--help` ends the command).
+    let out = chiro(&["demo", "--duration", "4", "--help"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("at least 4"));
+    let out = chiro(&["demo", "--duration", "3", "--help"]);
+    assert_eq!(out.status.code(), Some(2), "and 3 does not");
+}

@@ -54,8 +54,28 @@ pub struct DemoArgs {
     /// Output folder.
     #[arg(short, long, default_value = "out/demo")]
     pub output: PathBuf,
-    /// Simulated flight duration, seconds.
-    #[arg(long = "duration", default_value_t = 40.0)]
+    /// Simulated flight duration, seconds: at least 4 (the LDMF window's `window::init` needs 5
+    /// GNSS epochs, and the simulator gives one a second from 0 s).
+    #[arg(
+        long = "duration",
+        default_value_t = 40.0,
+        // The minimum from its sources, chiro-estimator's `InitConfig` and chiro-sim's GNSS rate:
+        // a shorter flight simulates, labels and fuses everything before `window::init` refuses it.
+        value_parser = |text: &str| -> Result<f64, String> {
+            let duration_s: f64 = text.parse().map_err(|e| format!("`{text}` is not a number of seconds: {e}"))?;
+            let min_epochs = chiro_estimator::window::init::InitConfig::default().min_epochs;
+            let gnss_rate_hz = SimConfig::default().gnss.rate_hz;
+            let min_s = min_epochs.saturating_sub(1) as f64 / gnss_rate_hz;
+            if duration_s.is_finite() && duration_s >= min_s {
+                Ok(duration_s)
+            } else {
+                Err(format!(
+                    "the demo needs at least {min_s} s: its LDMF window initializes on {min_epochs} GNSS epochs, \
+                     simulated at {gnss_rate_hz} Hz from 0 s"
+                ))
+            }
+        }
+    )]
     pub duration_s: f64,
     /// Camera resolution, WxH.
     #[arg(long, default_value = "160x120")]
