@@ -242,3 +242,35 @@ fn demo_refuses_a_flight_too_short_for_the_ldmf_window() {
     let out = chiro(&["demo", "--duration", "3", "--help"]);
     assert_eq!(out.status.code(), Some(2), "and 3 does not");
 }
+
+/// Issue 20: every command that opens an iceoryx2 node printed iceoryx2's "No config file was
+/// loaded, a config with default values will be used." on stderr (this machine has no iceoryx2
+/// config file, nor has CI's). The lookup is quiet now; with `IOX2_LOG_LEVEL` set iceoryx2 logs
+/// as asked, which shows the warning is there to be hidden.
+#[test]
+fn run_prints_no_iceoryx2_config_warning() {
+    const WARNING: &str = "No config file was loaded";
+    let tmp = tempfile::tempdir().unwrap();
+    let log = small_sim_log(tmp.path());
+    let run = |output: &str, log_level: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_chiro"));
+        cmd.args(["run", log.to_str().unwrap(), "-o", output, "--pace", "lockstep"]);
+        match log_level {
+            Some(level) => cmd.env("IOX2_LOG_LEVEL", level),
+            None => cmd.env_remove("IOX2_LOG_LEVEL"),
+        };
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!stderr.contains("panicked"), "{stderr}");
+        // The pipeline ran and finished its output (the 1 s flight is too short for the VIO to
+        // give the map a pose, so the run itself reports a stage that did no work).
+        let read = |p: &str| chiro_runtime::log::read_messages(std::path::Path::new(p)).unwrap().len();
+        assert!(read(output) >= read(log.to_str().unwrap()), "{stderr}");
+        stderr
+    };
+    let quiet = run(tmp.path().join("quiet.mcap").to_str().unwrap(), None);
+    assert!(quiet.contains("chiro run: estimator:"), "{quiet}");
+    assert!(!quiet.contains(WARNING), "{quiet}");
+    let asked = run(tmp.path().join("asked.mcap").to_str().unwrap(), Some("warn"));
+    assert!(asked.contains(WARNING), "IOX2_LOG_LEVEL=warn shows iceoryx2's lookup: {asked}");
+}

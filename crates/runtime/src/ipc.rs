@@ -210,6 +210,35 @@ fn setup(what: &'static str, name: &str, cause: impl std::fmt::Debug) -> IpcErro
     IpcError::Setup { what, name: name.to_owned(), cause: format!("{cause:?}") }
 }
 
+/// iceoryx2's log-level variable (read by [`set_log_level_from_env_or_default`]).
+const ICEORYX2_LOG_LEVEL_ENV: &str = "IOX2_LOG_LEVEL";
+
+/// iceoryx2's global configuration (the first config file it finds: `config/iceoryx2.toml` in
+/// the working directory, the user's, `/etc/iceoryx2/iceoryx2.toml`; else its defaults),
+/// looked up once per process.
+///
+/// Without a config file, the normal case (chiro needs none), iceoryx2's first lookup warns "No
+/// config file was loaded" on stderr, on every run. The lookup is done here with iceoryx2's log
+/// level at `Error`, so that neither it nor a later `Config::global_config()` of the process
+/// (which finds the lookup done) prints it; with `IOX2_LOG_LEVEL` set, iceoryx2 logs at that
+/// level, the lookup included. The configuration itself is still the global one, the same for
+/// every process of a pipeline and for the node lists.
+fn iceoryx2_config() -> &'static iceoryx2::config::Config {
+    static LOOKUP: std::sync::Once = std::sync::Once::new();
+    LOOKUP.call_once(|| {
+        if std::env::var_os(ICEORYX2_LOG_LEVEL_ENV).is_some() {
+            set_log_level_from_env_or_default();
+            iceoryx2::config::Config::global_config();
+        } else {
+            set_log_level(LogLevel::Error);
+            iceoryx2::config::Config::global_config();
+            // iceoryx2's default level (chiro sets it nowhere else).
+            set_log_level(LogLevel::Info);
+        }
+    });
+    iceoryx2::config::Config::global_config()
+}
+
 impl ChiroNode {
     /// Creates a node named `name` and removes what dead nodes of its scope (the part of the
     /// name after `@`) left behind, with a warning for each.
@@ -218,7 +247,7 @@ impl ChiroNode {
         // iceoryx2 by default removes every dead node (of any pipeline) when a node is created
         // or dropped and when a service is opened: then the recorder of the pipeline whose
         // stage died might never see it. Cleanup is scoped to the pipeline here instead.
-        let mut config = iceoryx2::config::Config::global_config().clone();
+        let mut config = iceoryx2_config().clone();
         config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         config.global.service.cleanup_dead_nodes_on_open = false;
