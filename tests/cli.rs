@@ -152,8 +152,14 @@ fn run_reads_a_log_with_configured_topic_names() {
     let mesh = |msgs: &[chiro_runtime::log::LogMessage]| msgs.iter().filter(|m| m.topic.contains("mesh")).count();
     let original = run(&p("in.mcap"), &p("a.mcap"), None);
     assert!(mesh(&original) > 0, "the original log makes a mesh");
-    let blind = run(&p("renamed.mcap"), &p("b.mcap"), None);
-    assert_eq!(mesh(&blind), 0, "without the topics config the camera is not found");
+    // Without the topics config the camera is not found: no depth, no map, and the run warns
+    // that its TSDF stage had nothing to map.
+    let blind = chiro(&["run", &p("renamed.mcap"), "-o", &p("b.mcap")]);
+    let stderr = String::from_utf8_lossy(&blind.stderr);
+    assert!(blind.status.success(), "{stderr}");
+    assert!(stderr.contains("warning: stage tsdf did no work: no depth images came on"), "{stderr}");
+    let blind = chiro_runtime::log::read_messages(std::path::Path::new(&p("b.mcap"))).unwrap();
+    assert_eq!(mesh(&blind), 0);
     let configured = run(&p("renamed.mcap"), &p("c.mcap"), Some(&p("topics.toml")));
     assert!(mesh(&configured) > 0);
     assert_eq!(std::fs::read(p("a.mcap")).unwrap(), std::fs::read(p("c.mcap")).unwrap());

@@ -32,11 +32,20 @@ fn sim_log(dir: &Path, scenario: &str) -> PathBuf {
     log
 }
 
-/// Runs `log` in lock-step twice with `config`; asserts the outputs are the same bytes.
-/// Returns the output and the run's summary.
+/// `config` with every other value at its default, written out whole: nothing is left for
+/// `chiro run` to choose from the log (these tests look at one stage at the simulator's true
+/// poses, not at the whole system it runs by default).
+fn whole_config(dir: &Path, name: &str, config: &str) -> PathBuf {
+    let path = dir.join(name);
+    let cfg = chiro_runtime::config::Config::from_toml_str(config, name).unwrap();
+    std::fs::write(&path, cfg.to_toml_string()).unwrap();
+    path
+}
+
+/// Runs `log` in lock-step twice with `config` ([`whole_config`]); asserts the outputs are the
+/// same bytes. Returns the output and the run's summary.
 fn run_twice(dir: &Path, log: &Path, config: &str) -> (PathBuf, String) {
-    let cfg = dir.join("config.toml");
-    std::fs::write(&cfg, config).unwrap();
+    let cfg = whole_config(dir, "config.toml", config);
     let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
     let summary = ok(&["run", s(log), "-o", s(&a), "-c", s(&cfg), "--pace", "lockstep"]);
     ok(&["run", s(log), "-o", s(&b), "-c", s(&cfg), "--pace", "lockstep"]);
@@ -77,7 +86,8 @@ fn hsg_stage_publishes_a_scene_graph_with_a_story() {
 
     // Without [hsg] nothing is published, and export says so.
     let plain = tmp.path().join("plain.mcap");
-    ok(&["run", s(&log), "-o", s(&plain), "--pace", "lockstep"]);
+    let defaults = whole_config(tmp.path(), "defaults.toml", "");
+    ok(&["run", s(&log), "-o", s(&plain), "-c", s(&defaults), "--pace", "lockstep"]);
     let e = chiro(&["export", "hsg", s(&plain), "-o", s(&json)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("/chiro/hsg"));
 }
@@ -143,7 +153,8 @@ fn tsdf_block_budget_is_kept_and_counted() {
     let tmp = tempfile::tempdir().unwrap();
     let log = sim_log(tmp.path(), "apartment");
     let free = tmp.path().join("free.mcap");
-    ok(&["run", s(&log), "-o", s(&free), "--pace", "lockstep"]);
+    let defaults = whole_config(tmp.path(), "defaults.toml", "");
+    ok(&["run", s(&log), "-o", s(&free), "-c", s(&defaults), "--pace", "lockstep"]);
     let c = final_stage_diagnostics(&free, "tsdf")["counters"].clone();
     let peak = c["peak_blocks"].as_u64().unwrap();
     assert_eq!(c["frames_integrated"], 11, "{c}");
@@ -154,8 +165,7 @@ fn tsdf_block_budget_is_kept_and_counted() {
     assert!(c["blocks"].as_u64().unwrap() <= budget, "{c}");
     assert!(c["dropped_over_budget"].as_u64().unwrap() > 0, "{c}");
     assert_eq!(c["dropped_beyond_radius"], 0, "{c}");
-    let radius = tmp.path().join("radius.toml");
-    std::fs::write(&radius, "[tsdf]\nkeep_radius_m = 1.0\nintegrator = \"merged\"\n").unwrap();
+    let radius = whole_config(tmp.path(), "radius.toml", "[tsdf]\nkeep_radius_m = 1.0\nintegrator = \"merged\"\n");
     let r = tmp.path().join("r.mcap");
     ok(&["run", s(&log), "-o", s(&r), "-c", s(&radius), "--pace", "lockstep"]);
     let c = final_stage_diagnostics(&r, "tsdf")["counters"].clone();
@@ -356,4 +366,60 @@ fn segnet_stage_runs_as_its_own_process() {
         assert!(img.data.iter().all(|&l| usize::from(l) < classes), "label out of range (classes {classes})");
     }
     assert_eq!(msgs.iter().filter(|m| m.topic == topics::LABEL_MAP).count(), 1);
+}
+
+/// `chiro run` with no config on a simulated log runs the whole system (issue 18): the
+/// estimator (vio) makes the poses, segnet the probabilities and labels with the simulator's
+/// model, the TSDF fuses them at the estimated poses (never the truth), and the scene graph is
+/// built while the log plays; `--print-config LOG` shows those choices.
+#[test]
+fn run_without_a_config_is_the_whole_system_on_estimated_poses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("office.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "8", "--resolution", "160x120", "-o", s(&log)]);
+    let printed = ok(&["run", s(&log), "--print-config"]);
+    for line in ["pose_source = \"estimator\"", "mode = \"vio\"", "batnet-tiny-sim.onnx"] {
+        assert!(printed.contains(line), "{line} in\n{printed}");
+    }
+    let out = tmp.path().join("out.mcap");
+    let text = ok(&["run", s(&log), "-o", s(&out)]);
+    assert!(text.contains("chiro run: poses: the estimator's camera poses"), "{text}");
+    for stage in ["stage estimator", "stage segnet", "stage tsdf"] {
+        assert!(text.contains(stage), "{stage} in\n{text}");
+    }
+    let msgs = chiro_runtime::log::read_messages(&out).unwrap();
+    let count = |t: &str| msgs.iter().filter(|m| m.topic == t).count();
+    let frames = count(topics::DEPTH);
+    assert_eq!(count(topics::PROBABILITIES), frames, "probabilities for every frame");
+    assert_eq!(count(topics::LABELS), frames);
+    let camera_poses = count(chiro_runtime::estimator_stage::CAMERA_POSE);
+    eprintln!("{frames} frames, {} poses, {camera_poses} camera poses", count(topics::POSE));
+    // Measured: 44 of 81 (the take-off gives few features with depth).
+    assert!(count(topics::POSE) > 0 && camera_poses > frames * 2 / 5, "{camera_poses} camera poses of {frames} frames");
+    assert!(count(chiro_runtime::tsdf_stage::MESH_TOPIC) > 0, "no mesh at the estimated poses");
+    // The scene graph during the run (every 5 s of log time) and at the end, not only once.
+    assert!(count(topics::HSG) >= 2, "{} scene graphs", count(topics::HSG));
+    let c = final_stage_diagnostics(&out, "tsdf")["counters"].clone();
+    let fused = c["frames_integrated"].as_u64().unwrap();
+    eprintln!("tsdf: {c}");
+    assert!(fused as usize > frames * 2 / 5, "{fused} of {frames} frames fused: {c}");
+    // The map's poses are the estimator's: the truth's topic is not a TSDF input.
+    assert_eq!(c["poses_received"].as_u64().unwrap() as usize, count(chiro_runtime::estimator_stage::CAMERA_POSE));
+}
+
+/// A stage that takes input and emits nothing fails the run loudly (issue 18: the TSDF stage
+/// with depth but no poses); the output is still finished.
+#[test]
+fn a_stage_that_emits_nothing_fails_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = sim_log(tmp.path(), "apartment");
+    let cfg = whole_config(tmp.path(), "c.toml", "[runtime]\npose_source = \"/no/such/pose\"\n");
+    let out = tmp.path().join("out.mcap");
+    let e = chiro(&["run", s(&log), "-o", s(&out), "-c", s(&cfg)]);
+    let stderr = String::from_utf8_lossy(&e.stderr);
+    assert_eq!(e.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("stage tsdf took") && stderr.contains("inputs and emitted nothing"), "{stderr}");
+    assert!(stderr.contains("\"depth_frames\":11") && stderr.contains("\"poses_received\":0"), "{stderr}");
+    assert!(stderr.contains("stage pose took no input"), "{stderr}");
+    assert!(chiro_runtime::log::read_messages(&out).is_ok(), "the output is finished");
 }

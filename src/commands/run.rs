@@ -20,11 +20,15 @@ pub struct RunArgs {
     /// Output MCAP log: inputs passed through plus poses, labels, mesh, scene graph, diagnostics.
     #[arg(short, long)]
     pub output: Option<PathBuf>,
-    /// Configuration file (TOML, one table per crate); defaults apply to absent fields.
+    /// Configuration file (TOML, one table per crate). What it leaves out is chosen from the
+    /// log: with a camera and an IMU the estimator (vio) makes the poses, segnet runs on colour
+    /// images (the model whose label map is the log's), and the TSDF and the scene graph map at
+    /// the estimated poses; `--print-config LOG` shows the result.
     #[arg(short, long)]
     pub config: Option<PathBuf>,
-    /// Pacing of the log.
-    #[arg(long, value_enum, default_value_t = Pace::Fast)]
+    /// Pacing of the log: lock-step (the default for a file: every message through every
+    /// stage, byte-identical output), or real time / as fast as possible with drops.
+    #[arg(long, value_enum, default_value_t = Pace::Lockstep)]
     pub pace: Pace,
     /// Start this many seconds after the log's first message.
     #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
@@ -32,7 +36,8 @@ pub struct RunArgs {
     /// Play the log N times (each pass shifted in log time after the previous one).
     #[arg(long = "loop", default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
     pub loops: u32,
-    /// Print the effective configuration (file values over defaults) as TOML and exit.
+    /// Print the effective configuration as TOML and exit: the file's values over the defaults,
+    /// and with a LOG what is chosen from it.
     #[arg(long)]
     pub print_config: bool,
 }
@@ -40,10 +45,23 @@ pub struct RunArgs {
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
     use anyhow::Context;
     use chiro_runtime::config::Config;
+    use chiro_runtime::fit::{self, Explicit, LogContents};
     use chiro_runtime::pipeline;
-    let cfg = match &args.config {
-        Some(path) => Config::load(path)?,
-        None => Config::default(),
+    let (mut cfg, explicit) = match &args.config {
+        Some(path) => {
+            let cfg = Config::load(path)?;
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            (cfg, Explicit::of_toml(&text))
+        }
+        None => (Config::default(), Explicit::default()),
+    };
+    let said = match &args.log {
+        Some(log) => {
+            let contents = LogContents::read(log, &cfg).with_context(|| format!("reading {}", log.display()))?;
+            anyhow::ensure!(!contents.topics.is_empty(), "{}: the log has no messages; nothing to run", log.display());
+            fit::fit(&mut cfg, &explicit, &contents)
+        }
+        None => Vec::new(),
     };
     if args.print_config {
         print!("{}", cfg.to_toml_string());
@@ -51,6 +69,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     let log = args.log.context("an input log is required (chiro run LOG.mcap -o OUT.mcap)")?;
     let output = args.output.context("an output log is required (-o OUT.mcap)")?;
+    for line in &said {
+        eprintln!("chiro run: {line}");
+    }
     let pace = match args.pace {
         Pace::Realtime => pipeline::Pace::Realtime,
         Pace::Fast => pipeline::Pace::Fast,
@@ -84,5 +105,24 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             s.stage, s.processed, s.dropped, s.emitted
         );
     }
+    // A stage that took input and gave nothing, or took nothing at all, did not do its job:
+    // the output is finished (nothing lost), but the run says so and fails.
+    for s in &report.stages {
+        if let Some(why) = &s.idle_reason {
+            eprintln!("chiro run: warning: stage {} did no work: {why}", s.stage);
+        }
+    }
+    let problems = pipeline::idle_stages(&report);
+    for p in &problems {
+        eprintln!("chiro run: {p}");
+    }
+    anyhow::ensure!(
+        problems.is_empty(),
+        "{} of {} stages did no work on {} (the output {} is finished; see above)",
+        problems.len(),
+        report.stages.len(),
+        log.display(),
+        output.display()
+    );
     Ok(())
 }

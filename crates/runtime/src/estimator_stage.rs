@@ -176,6 +176,13 @@ pub struct EstimatorStageConfig {
     /// it is constrained again (its IMU-only pose drifts by hundreds of metres in a minute), s
     /// (5, chiro-estimator's default).
     pub vio_max_dead_reckoning_s: f64,
+    /// `vio`: the front end's feature grid cell at 320 px image width, px (scaled with the
+    /// width; default 32, chiro-estimator's; `chiro run` takes 16 on a simulated log, whose
+    /// flat-shaded surfaces give few corners).
+    pub vio_grid_cell_px: usize,
+    /// `vio`: the front end's absolute corner threshold (smaller structure-tensor eigenvalue,
+    /// grey levels² per px²; default 2, chiro-estimator's; 0.5 on a simulated log).
+    pub vio_min_corner_score: f64,
 }
 
 impl Default for EstimatorStageConfig {
@@ -209,6 +216,8 @@ impl Default for EstimatorStageConfig {
             vio_imu_start: true,
             vio_min_tracked: 12,
             vio_max_dead_reckoning_s: 5.0,
+            vio_grid_cell_px: FrontEndConfig::default().grid_cell_px,
+            vio_min_corner_score: FrontEndConfig::default().min_corner_score,
         }
     }
 }
@@ -251,6 +260,15 @@ impl EstimatorStageConfig {
         }
         if self.max_iterations == 0 {
             return Err("estimator.max_iterations must be at least 1".into());
+        }
+        if !(4..=512).contains(&self.vio_grid_cell_px) {
+            return Err(format!("estimator.vio_grid_cell_px must be in 4..=512, is {}", self.vio_grid_cell_px));
+        }
+        if !(self.vio_min_corner_score.is_finite() && self.vio_min_corner_score > 0.0) {
+            return Err(format!(
+                "estimator.vio_min_corner_score must be finite and > 0, is {}",
+                self.vio_min_corner_score
+            ));
         }
         if !(1..=10_000).contains(&self.vio_min_tracked) {
             return Err(format!("estimator.vio_min_tracked must be in 1..=10000, is {}", self.vio_min_tracked));
@@ -839,7 +857,12 @@ impl EstimatorStage {
                             min_tracked: self.cfg.vio_min_tracked,
                             max_dead_reckoning_s: self.cfg.vio_max_dead_reckoning_s,
                             // Pixel sizes meant for 320 px, scaled below it (as `chiro demo` does).
-                            front_end: FrontEndConfig::default().for_image_width(cam.width),
+                            front_end: FrontEndConfig {
+                                grid_cell_px: self.cfg.vio_grid_cell_px,
+                                min_corner_score: self.cfg.vio_min_corner_score,
+                                ..FrontEndConfig::default()
+                            }
+                            .for_image_width(cam.width),
                             imu_start: self.cfg.vio_imu_start.then(ImuStartConfig::default),
                             ..VioConfig::default()
                         };

@@ -62,6 +62,9 @@ pub mod topics {
     pub const LABEL_MAP: &str = "/chiro/label_map";
     /// Label images (`sensor_msgs/Image`, `mono8`: one class id per pixel).
     pub const LABELS: &str = "/chiro/labels";
+    /// The segmentation's class probabilities (`chiro_msgs/ClassProbabilities`: one byte per
+    /// class and pixel, the [`LABEL_MAP`]'s classes), what the TSDF stage fuses.
+    pub const PROBABILITIES: &str = "/chiro/probabilities";
 }
 
 /// The message encoding of raw UBX frames.

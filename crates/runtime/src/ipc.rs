@@ -605,6 +605,7 @@ pub fn service_topics(cfg: &crate::pipeline::RuntimeConfig) -> Vec<ServiceTopic>
             SMALL,
         ),
         ServiceTopic::ros::<I<'static>>(t::LABELS, IMG),
+        ServiceTopic::ros::<crate::wire::ClassProbabilitiesMsg<'static>>(t::PROBABILITIES, IMG),
         ServiceTopic::ros::<S>(t::LABEL_MAP, SMALL),
         ServiceTopic::raw(
             crate::tsdf_stage::MESH_TOPIC,

@@ -82,6 +82,7 @@
 pub mod config;
 pub mod estimator_stage;
 pub mod export;
+pub mod fit;
 pub mod import;
 pub mod ipc;
 pub mod log;

@@ -16,6 +16,9 @@ use std::path::{Path, PathBuf};
 
 use crate::wire::{CDR_ENCODING, ROS2MSG_SCHEMA_ENCODING, RosMessage};
 
+mod stream;
+pub use stream::{LogPlan, OrderedMessages};
+
 /// Why a log cannot be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum LogError {
@@ -141,16 +144,13 @@ pub struct LogSummary {
     pub damage: Option<LogError>,
 }
 
-/// Reads a whole file (logs are read in memory: they are bounded by what a flight records).
-fn read_file(path: &Path) -> Result<Vec<u8>, LogError> {
-    std::fs::read(path).map_err(|cause| LogError::Io { path: path.to_owned(), cause })
-}
-
 /// Scans `path`. An unreadable file is an error; a damaged one gives a partial summary with
 /// [`LogSummary::damage`] set.
 pub fn summarize(path: &Path) -> Result<LogSummary, LogError> {
-    let buf = read_file(path)?;
-    Ok(summarize_bytes(&buf, path))
+    let file_bytes = std::fs::metadata(path).map_err(|cause| LogError::Io { path: path.to_owned(), cause })?.len();
+    let mut summary = Summarizer::default();
+    let scan = scan_file(path, |id, ch, t, data| summary.add(id, ch, t, data));
+    Ok(summary.finish(path, file_bytes, scan))
 }
 
 /// Largest uncompressed chunk accepted, bytes. Recorders (ours: 1 MiB) write far smaller ones.
@@ -170,6 +170,11 @@ mod op {
 
 /// CRC-32 (IEEE, as MCAP's CRCs), table driven.
 fn crc32(bytes: &[u8]) -> u32 {
+    !crc32_update(!0u32, bytes)
+}
+
+/// The CRC-32 register after `bytes`, from `c` (start with `!0`, finish with `!`).
+fn crc32_update(c: u32, bytes: &[u8]) -> u32 {
     const TABLE: [u32; 256] = {
         let mut t = [0u32; 256];
         let mut i = 0;
@@ -185,11 +190,172 @@ fn crc32(bytes: &[u8]) -> u32 {
         }
         t
     };
-    let mut c = !0u32;
+    let mut c = c;
     for &b in bytes {
         c = TABLE[usize::from((c as u8) ^ b)] ^ (c >> 8);
     }
-    !c
+    c
+}
+
+/// Where the scanner's bytes come from: a whole buffer ([`SliceSource`]), or a file read one
+/// top-level record at a time ([`FileSource`], so memory stays at one chunk). Records are asked
+/// for in file order.
+trait Source<'a> {
+    /// Whether the bytes start with the MCAP magic.
+    fn starts_with_magic(&mut self) -> Result<bool, LogError>;
+    /// The whole record at `at` (opcode, length, body); `None` if the bytes end inside it.
+    fn record(&mut self, at: usize) -> Result<Option<std::borrow::Cow<'a, [u8]>>, LogError>;
+    /// CRC-32 of the bytes before `at`, the start of the record last returned.
+    fn crc_before(&mut self, at: usize) -> u32;
+    /// CRC-32 of `from..to`; `None` if out of range.
+    fn crc_of(&mut self, from: usize, to: usize) -> Result<Option<u32>, LogError>;
+    /// Whether the bytes from `at` are exactly `magic` and nothing after it.
+    fn is_end_magic(&mut self, at: usize, magic: &[u8]) -> Result<bool, LogError>;
+}
+
+/// A log in memory.
+struct SliceSource<'a>(&'a [u8]);
+
+impl<'a> Source<'a> for SliceSource<'a> {
+    fn starts_with_magic(&mut self) -> Result<bool, LogError> {
+        Ok(self.0.starts_with(mcap::MAGIC))
+    }
+    fn record(&mut self, at: usize) -> Result<Option<std::borrow::Cow<'a, [u8]>>, LogError> {
+        let buf = self.0;
+        let Some(len) = buf.get(at + 1..at + 9).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes) else {
+            return Ok(None);
+        };
+        let end = usize::try_from(len).ok().and_then(|l| l.checked_add(at + 9)).filter(|&e| e <= buf.len());
+        Ok(end.and_then(|end| buf.get(at..end)).map(std::borrow::Cow::Borrowed))
+    }
+    fn crc_before(&mut self, at: usize) -> u32 {
+        crc32(self.0.get(..at).unwrap_or(self.0))
+    }
+    fn crc_of(&mut self, from: usize, to: usize) -> Result<Option<u32>, LogError> {
+        Ok(self.0.get(from..to).map(crc32))
+    }
+    fn is_end_magic(&mut self, at: usize, magic: &[u8]) -> Result<bool, LogError> {
+        Ok(self.0.get(at..) == Some(magic))
+    }
+}
+
+/// A log file read record by record; a running CRC covers what was read.
+struct FileSource {
+    file: std::io::BufReader<File>,
+    path: PathBuf,
+    /// Bytes consumed from the start.
+    pos: usize,
+    /// CRC register of the bytes before the record last returned, and that record's start.
+    crc: u32,
+    crc_at: usize,
+    /// The bytes of the record last returned (added to the CRC when the next one is asked for).
+    last: Vec<u8>,
+    /// Set by the reader's owner to end the scan early (an [`OrderedMessages`] dropped).
+    cancel: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+}
+
+impl FileSource {
+    fn open(path: &Path) -> Result<Self, LogError> {
+        let file = File::open(path).map_err(|cause| LogError::Io { path: path.to_owned(), cause })?;
+        Ok(FileSource {
+            file: std::io::BufReader::with_capacity(1 << 16, file),
+            path: path.to_owned(),
+            pos: 0,
+            crc: !0,
+            crc_at: 0,
+            last: Vec::new(),
+            cancel: None,
+        })
+    }
+
+    fn io(&self, cause: std::io::Error) -> LogError {
+        LogError::Io { path: self.path.clone(), cause }
+    }
+
+    /// Reads up to `buf.len()` bytes; how many there were (fewer only at the end).
+    fn read_up_to(&mut self, buf: &mut [u8]) -> Result<usize, LogError> {
+        use std::io::Read;
+        let mut n = 0;
+        while n < buf.len() {
+            match self.file.read(&mut buf[n..]) {
+                Ok(0) => break,
+                Ok(k) => n += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(self.io(e)),
+            }
+        }
+        self.pos += n;
+        Ok(n)
+    }
+}
+
+impl Source<'static> for FileSource {
+    fn starts_with_magic(&mut self) -> Result<bool, LogError> {
+        let mut m = vec![0u8; mcap::MAGIC.len()];
+        let n = self.read_up_to(&mut m)?;
+        self.crc = crc32_update(self.crc, &m[..n]);
+        self.crc_at = n;
+        Ok(n == m.len() && m == mcap::MAGIC)
+    }
+    fn record(&mut self, at: usize) -> Result<Option<std::borrow::Cow<'static, [u8]>>, LogError> {
+        if at != self.pos {
+            return Ok(None);
+        }
+        if self.cancel.as_ref().is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
+            let cause = std::io::Error::new(std::io::ErrorKind::Interrupted, "reading cancelled");
+            return Err(self.io(cause));
+        }
+        self.crc = crc32_update(self.crc, &std::mem::take(&mut self.last));
+        self.crc_at = at;
+        let mut head = [0u8; 9];
+        if self.read_up_to(&mut head)? < head.len() {
+            return Ok(None);
+        }
+        let len = u64::from_le_bytes([head[1], head[2], head[3], head[4], head[5], head[6], head[7], head[8]]);
+        // A length past the file's end means an unfinished file, not an allocation to try.
+        let left = self.file.get_ref().metadata().map_err(|e| self.io(e))?.len().saturating_sub(self.pos as u64);
+        let Some(len) = usize::try_from(len).ok().filter(|&l| l as u64 <= left) else { return Ok(None) };
+        let mut rec = vec![0u8; 9 + len];
+        rec[..9].copy_from_slice(&head);
+        if self.read_up_to(&mut rec[9..])? < len {
+            return Ok(None);
+        }
+        self.last.clone_from(&rec);
+        Ok(Some(std::borrow::Cow::Owned(rec)))
+    }
+    fn crc_before(&mut self, at: usize) -> u32 {
+        if at == self.crc_at { !self.crc } else { 0 }
+    }
+    fn crc_of(&mut self, from: usize, to: usize) -> Result<Option<u32>, LogError> {
+        use std::io::{Read, Seek, SeekFrom};
+        if from > to {
+            return Ok(None);
+        }
+        let f = self.file.get_mut();
+        f.seek(SeekFrom::Start(from as u64)).map_err(|e| LogError::Io { path: self.path.clone(), cause: e })?;
+        let mut c = !0u32;
+        let mut left = to - from;
+        let mut buf = vec![0u8; 1 << 16];
+        while left > 0 {
+            let n = left.min(buf.len());
+            if f.read_exact(&mut buf[..n]).is_err() {
+                return Ok(None);
+            }
+            c = crc32_update(c, &buf[..n]);
+            left -= n;
+        }
+        // Back to where the scan was, through the reader so its buffer is dropped.
+        self.file.seek(SeekFrom::Start(self.pos as u64)).map_err(|e| self.io(e))?;
+        Ok(Some(!c))
+    }
+    fn is_end_magic(&mut self, at: usize, magic: &[u8]) -> Result<bool, LogError> {
+        if at != self.pos {
+            return Ok(false);
+        }
+        let mut m = vec![0u8; magic.len() + 1];
+        let n = self.read_up_to(&mut m)?;
+        Ok(n == magic.len() && &m[..n] == magic)
+    }
 }
 
 /// A schema as the scan links it to channels.
@@ -224,8 +390,8 @@ struct Scan {
 /// The scanner: walks the top-level records itself with every length checked against the
 /// bytes there are, and opens each chunk with mcap's sans-io reader limited to the chunk's own
 /// uncompressed size (so no corrupt length can make it reserve more than that).
-struct Scanner<'a, F> {
-    buf: &'a [u8],
+struct Scanner<'a, F, S> {
+    source: S,
     path: &'a Path,
     schemas: BTreeMap<u16, std::sync::Arc<ScanSchema>>,
     channels: BTreeMap<u16, ScanChannel>,
@@ -233,7 +399,7 @@ struct Scanner<'a, F> {
     on_message: F,
 }
 
-impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
+impl<'a, 'b, F: FnMut(u16, &ScanChannel, u64, &[u8]), S: Source<'b>> Scanner<'a, F, S> {
     fn damaged(&self, offset: usize, what: impl Into<String>) -> LogError {
         LogError::Damaged {
             path: self.path.to_owned(),
@@ -360,9 +526,8 @@ impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
     }
 
     fn walk(&mut self) -> Result<(), LogError> {
-        let buf = self.buf;
         let magic = mcap::MAGIC;
-        if !buf.starts_with(magic) {
+        if !self.source.starts_with_magic()? {
             return Err(self.damaged(0, "no MCAP magic at the start (not an MCAP file)"));
         }
         let mut at = magic.len();
@@ -375,16 +540,13 @@ impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
                 offset: at as u64,
                 messages_read: s.scan.messages_read,
             };
-            let (Some(&opcode), Some(len)) =
-                (buf.get(at), buf.get(at + 1..at + 9).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes))
-            else {
+            let Some(rec) = self.source.record(at)? else {
                 return Err(unfinished(self));
             };
-            let end = usize::try_from(len).ok().and_then(|l| l.checked_add(at + 9)).filter(|&e| e <= buf.len());
-            let Some(end) = end else {
+            let (record, end) = (&rec[..], at + rec.len());
+            let (Some(&opcode), Some(body)) = (record.first(), record.get(9..)) else {
                 return Err(unfinished(self));
             };
-            let (record, body) = (&buf[at..end], &buf[at + 9..end]);
             if first && opcode != op::HEADER {
                 return Err(self.damaged(at, format!("first record is 0x{opcode:02x}, not a header")));
             }
@@ -401,13 +563,13 @@ impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
                         Ok(mcap::records::Record::Footer(f)) => f,
                         _ => return Err(self.damaged(at, "footer record does not parse")),
                     };
-                    if buf.get(end..) != Some(magic) {
+                    if !self.source.is_end_magic(end, magic)? {
                         return Err(self.damaged(end, "no end magic after the footer"));
                     }
                     if footer.summary_crc != 0 {
                         // From the summary start through the footer's fields before the CRC.
                         let from = usize::try_from(footer.summary_start).ok().filter(|&f| f > 0 && f <= at);
-                        let calculated = buf.get(from.unwrap_or(at)..end - 4).map(crc32);
+                        let calculated = self.source.crc_of(from.unwrap_or(at), end - 4)?;
                         if calculated != Some(footer.summary_crc) {
                             return Err(self.damaged(at, "summary section CRC differs from the footer's"));
                         }
@@ -419,7 +581,7 @@ impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
                     // The CRC of everything before this record (0: not computed).
                     let saved = body.get(..4).and_then(|b| b.try_into().ok()).map_or(0, u32::from_le_bytes);
                     if saved != 0 {
-                        let calculated = crc32(&buf[..at]);
+                        let calculated = self.source.crc_before(at);
                         if calculated != saved {
                             return Err(self.damaged(
                                 at,
@@ -446,15 +608,57 @@ impl<'a, F: FnMut(u16, &ScanChannel, u64, &[u8])> Scanner<'a, F> {
 
 /// Scans MCAP bytes, calling `on_message` for every message before the first damage.
 fn scan_bytes(buf: &[u8], path: &Path, on_message: impl FnMut(u16, &ScanChannel, u64, &[u8])) -> Scan {
-    Scanner { buf, path, schemas: BTreeMap::new(), channels: BTreeMap::new(), scan: Scan::default(), on_message }.run()
+    scan_source(SliceSource(buf), path, on_message)
+}
+
+fn scan_source<'b>(
+    source: impl Source<'b>,
+    path: &Path,
+    on_message: impl FnMut(u16, &ScanChannel, u64, &[u8]),
+) -> Scan {
+    Scanner { source, path, schemas: BTreeMap::new(), channels: BTreeMap::new(), scan: Scan::default(), on_message }
+        .run()
+}
+
+/// Scans the file at `path` one top-level record (chunk) at a time, calling `on_message` for
+/// every message before the first damage: memory stays at one chunk whatever the file's size.
+fn scan_file(path: &Path, on_message: impl FnMut(u16, &ScanChannel, u64, &[u8])) -> Scan {
+    scan_file_until(path, None, on_message)
+}
+
+/// [`scan_file`] that ends (with an `Interrupted` I/O error) once `cancel` is set.
+fn scan_file_until(
+    path: &Path,
+    cancel: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+    on_message: impl FnMut(u16, &ScanChannel, u64, &[u8]),
+) -> Scan {
+    match FileSource::open(path) {
+        Ok(mut source) => {
+            source.cancel = cancel;
+            scan_source(source, path, on_message)
+        }
+        Err(e) => Scan { damage: Some(e), ..Scan::default() },
+    }
 }
 
 /// Scans MCAP bytes (`path` names them in errors).
 pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
-    let mut channels: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
-    let (mut start_ns, mut end_ns): (Option<u64>, Option<u64>) = (None, None);
-    let scan = scan_bytes(buf, path, |id, ch, t, data| {
-        let entry = channels.entry(id).or_insert_with(|| ChannelSummary {
+    let mut summary = Summarizer::default();
+    let scan = scan_bytes(buf, path, |id, ch, t, data| summary.add(id, ch, t, data));
+    summary.finish(path, buf.len() as u64, scan)
+}
+
+/// The per-channel counts of a scan.
+#[derive(Default)]
+struct Summarizer {
+    channels: BTreeMap<u16, ChannelSummary>,
+    start_ns: Option<u64>,
+    end_ns: Option<u64>,
+}
+
+impl Summarizer {
+    fn add(&mut self, id: u16, ch: &ScanChannel, t: u64, data: &[u8]) {
+        let entry = self.channels.entry(id).or_insert_with(|| ChannelSummary {
             id,
             topic: ch.topic.clone(),
             message_encoding: ch.message_encoding.clone(),
@@ -469,21 +673,24 @@ pub fn summarize_bytes(buf: &[u8], path: &Path) -> LogSummary {
         entry.payload_bytes += data.len() as u64;
         entry.first_log_time_ns = Some(entry.first_log_time_ns.map_or(t, |x| x.min(t)));
         entry.last_log_time_ns = Some(entry.last_log_time_ns.map_or(t, |x| x.max(t)));
-        start_ns = Some(start_ns.map_or(t, |x| x.min(t)));
-        end_ns = Some(end_ns.map_or(t, |x| x.max(t)));
-    });
-    LogSummary {
-        path: path.to_owned(),
-        file_bytes: buf.len() as u64,
-        profile: scan.profile,
-        library: scan.library,
-        channels,
-        message_count: scan.messages_read,
-        start_ns,
-        end_ns,
-        chunk_compressions: scan.chunk_compressions,
-        summary_message_count: scan.summary_message_count,
-        damage: scan.damage,
+        self.start_ns = Some(self.start_ns.map_or(t, |x| x.min(t)));
+        self.end_ns = Some(self.end_ns.map_or(t, |x| x.max(t)));
+    }
+
+    fn finish(self, path: &Path, file_bytes: u64, scan: Scan) -> LogSummary {
+        LogSummary {
+            path: path.to_owned(),
+            file_bytes,
+            profile: scan.profile,
+            library: scan.library,
+            channels: self.channels,
+            message_count: scan.messages_read,
+            start_ns: self.start_ns,
+            end_ns: self.end_ns,
+            chunk_compressions: scan.chunk_compressions,
+            summary_message_count: scan.summary_message_count,
+            damage: scan.damage,
+        }
     }
 }
 
@@ -720,9 +927,8 @@ pub struct LogMessage {
 /// Reads all messages of a log in file order. Damage (an unfinished file included) stops the
 /// read with an error that says where and how many messages came before it.
 pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
-    let buf = read_file(path)?;
     let mut out = Vec::new();
-    let scan = scan_bytes(&buf, path, |_, ch, t, data| {
+    let scan = scan_file(path, |_, ch, t, data| {
         let schema = ch.schema.as_ref();
         out.push(LogMessage {
             topic: ch.topic.clone(),
@@ -737,6 +943,22 @@ pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
     match scan.damage {
         Some(e) => Err(e),
         None => Ok(out),
+    }
+}
+
+/// The payload of the first message on `topic` in file order (`None` if it has none); damage
+/// before it is an error.
+pub fn first_message(path: &Path, topic: &str) -> Result<Option<Vec<u8>>, LogError> {
+    let mut first = None;
+    let scan = scan_file(path, |_, ch, _, data| {
+        if first.is_none() && ch.topic == topic {
+            first = Some(data.to_vec());
+        }
+    });
+    match (first, scan.damage) {
+        (Some(data), _) => Ok(Some(data)),
+        (None, Some(e)) => Err(e),
+        (None, None) => Ok(None),
     }
 }
 

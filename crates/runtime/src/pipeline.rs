@@ -13,7 +13,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use crate::import::topics;
-use crate::log::{LogError, LogMessage, LogWriter};
+use crate::log::{LogError, LogMessage, LogPlan, LogWriter, OrderedMessages};
 use crate::wire::{self, Header, PoseStampedMsg, RosMessage, TfMessage, TransformStampedMsg, WireError};
 
 /// How a log is paced.
@@ -45,6 +45,15 @@ pub enum PipelineError {
         log_time_ns: u64,
         /// What went wrong.
         cause: String,
+    },
+    /// The input log is damaged part way: the messages before the damage went through every
+    /// stage and the output log is finished with them.
+    #[error("{cause}; the {messages} messages before it were processed and the output is finished")]
+    InputDamaged {
+        /// The damage.
+        cause: LogError,
+        /// Input messages processed.
+        messages: u64,
     },
     /// A stage thread panicked (a bug, reported rather than hidden).
     #[error("stage {0} thread panicked")]
@@ -144,6 +153,11 @@ pub trait Stage: Send {
     /// Called once after the last message; may emit final outputs.
     fn stop(&mut self, _out: &mut Vec<Envelope>) -> Result<(), String> {
         Ok(())
+    }
+    /// Why emitting nothing is normal for the inputs seen so far (the TSDF stage on a log
+    /// without depth images), or `None` when an idle stage means the run failed. Default: none.
+    fn idle_reason(&self) -> Option<String> {
+        None
     }
     /// The stage's own counters (the TSDF stage's blocks and pruning, say), published with its
     /// [`StageStats`] as `counters`. Default: none.
@@ -295,6 +309,9 @@ pub struct StageStats {
     /// Worst processing time, µs (likewise).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_latency_us: Option<f64>,
+    /// Why the stage did no work and that is normal ([`Stage::idle_reason`]; final only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub idle_reason: Option<String>,
     /// The stage's own counters ([`Stage::counters`]; in `fast`/`realtime` pacing only in the
     /// final diagnostics).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -312,6 +329,36 @@ pub struct RunReport {
     pub input_messages: u64,
     /// Per stage.
     pub stages: Vec<StageStats>,
+}
+
+/// The stages of a finished run that did no work, one line each saying how: a stage that took
+/// no input (none of its topics in the log, and no earlier stage gave it any), or one that took
+/// input and emitted nothing (the TSDF stage with depth but no pose at the depth's stamps,
+/// say; its counters are in the line). Every chiro stage emits on its inputs, so either means
+/// the run did not do what its configuration asked.
+pub fn idle_stages(report: &RunReport) -> Vec<String> {
+    report
+        .stages
+        .iter()
+        .filter(|s| s.idle_reason.is_none())
+        .filter_map(|s| {
+            let counters = s.counters.as_ref().map(|c| format!("; its counters: {c}")).unwrap_or_default();
+            if s.processed == 0 {
+                Some(format!(
+                    "stage {} took no input: none of the topics it reads is in the log (rename the log's topics in \
+                     [runtime.topics]; `chiro info LOG` lists them){counters}",
+                    s.stage
+                ))
+            } else if s.emitted == 0 {
+                Some(format!(
+                    "stage {} took {} inputs and emitted nothing ({} failed){counters}",
+                    s.stage, s.processed, s.failed
+                ))
+            } else {
+                None
+            }
+        })
+        .collect()
 }
 
 /// The pose stage: turns a pose channel of the log (`pose_source`) into chiro's trajectory
@@ -582,49 +629,124 @@ pub fn run(
     run_with(input, output, stages, &RunOptions { pace, ..Default::default() }, cfg)
 }
 
-/// The input messages of a run: the log sorted by log time and sought, played `loops` times
-/// (the passes are made on the fly, so a long loop does not grow memory).
+/// How many input messages the log reader may be ahead of the pipeline (the run's bounded
+/// read-ahead: at 320×240 a few MB).
+pub const READ_AHEAD_MESSAGES: usize = 64;
+
+/// The input messages of a run: the log in log-time order (streamed, [`OrderedMessages`]),
+/// sought, renamed to chiro's topics, and played `loops` times.
 struct Inputs {
-    once: Vec<Envelope>,
-    period_ns: u64,
+    path: std::path::PathBuf,
+    plan: LogPlan,
+    seek_from_ns: u64,
     loops: u64,
+    topics: InputTopics,
 }
 
 impl Inputs {
     fn load(input: &Path, opts: &RunOptions<'_>, input_topics: &InputTopics) -> Result<Self, PipelineError> {
-        let mut schemas = Vec::new();
-        let mut messages = crate::log::read_messages(input)?;
-        input_topics.apply(&mut messages);
-        // Log order (stable): the order stages see and the recorder writes.
-        messages.sort_by_key(|m| m.log_time_ns);
-        let first = messages.first().map_or(0, |m| m.log_time_ns);
+        let plan = LogPlan::of(input)?;
+        if plan.disorder_ns > 0 {
+            tracing::info!(
+                "{}: messages up to {:.3} s out of log-time order; they are put in order as they are read",
+                input.display(),
+                plan.disorder_ns as f64 * 1e-9
+            );
+        }
         let seek_ns = if opts.seek_s.is_finite() && opts.seek_s > 0.0 { (opts.seek_s * 1e9) as u64 } else { 0 };
-        messages.retain(|m| m.log_time_ns >= first.saturating_add(seek_ns));
-        let once: Vec<Envelope> = messages.into_iter().map(|m| Envelope::from_log(m, &mut schemas)).collect();
-        let (start, end) = (once.first().map_or(0, |e| e.log_time_ns), once.last().map_or(0, |e| e.log_time_ns));
-        Ok(Inputs { once, period_ns: end - start + LOOP_GAP_NS, loops: u64::from(opts.loops.max(1)) })
-    }
-
-    fn len(&self) -> usize {
-        self.once.len().saturating_mul(self.loops as usize)
-    }
-
-    /// Every message of every pass with its index in one pass, shifted to its pass.
-    fn iter(&self) -> impl Iterator<Item = (usize, Envelope)> + '_ {
-        (0..self.loops).flat_map(move |pass| {
-            self.once
-                .iter()
-                .enumerate()
-                .map(move |(j, e)| (j, Envelope { log_time_ns: e.log_time_ns + pass * self.period_ns, ..e.clone() }))
+        Ok(Inputs {
+            path: input.to_owned(),
+            seek_from_ns: plan.first_ns.unwrap_or(0).saturating_add(seek_ns),
+            plan,
+            loops: u64::from(opts.loops.max(1)),
+            topics: input_topics.clone(),
         })
     }
 
-    /// The log time of the `n`-th message (0-based) over all passes.
-    fn time_of(&self, n: usize) -> Option<u64> {
-        let per = self.once.len();
-        let pass = n.checked_div(per)?;
-        (pass < self.loops as usize)
-            .then(|| self.once.get(n % per).map(|e| e.log_time_ns + pass as u64 * self.period_ns))?
+    /// Every message of every pass, shifted to its pass; a read error ends it.
+    fn stream(&self) -> InputStream<'_> {
+        InputStream {
+            inputs: self,
+            pass: 0,
+            current: None,
+            start_ns: None,
+            schemas: Vec::new(),
+            converted: crate::normalize::Converted::default(),
+        }
+    }
+}
+
+/// [`Inputs::stream`].
+struct InputStream<'a> {
+    inputs: &'a Inputs,
+    pass: u64,
+    current: Option<OrderedMessages>,
+    /// The first sought message's log time (a pass lasts from it to the log's last, plus
+    /// [`LOOP_GAP_NS`]).
+    start_ns: Option<u64>,
+    schemas: Vec<Arc<(String, String, Vec<u8>)>>,
+    converted: crate::normalize::Converted,
+}
+
+impl InputStream<'_> {
+    fn period_ns(&self) -> u64 {
+        let start = self.start_ns.unwrap_or(0);
+        self.inputs.plan.last_ns.unwrap_or(start).saturating_sub(start) + LOOP_GAP_NS
+    }
+}
+
+impl Iterator for InputStream<'_> {
+    type Item = Result<Envelope, LogError>;
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if self.current.is_none() {
+                if self.pass >= self.inputs.loops {
+                    return None;
+                }
+                match OrderedMessages::open(&self.inputs.path, &self.inputs.plan, READ_AHEAD_MESSAGES) {
+                    Ok(s) => self.current = Some(s),
+                    Err(e) => {
+                        self.pass = self.inputs.loops;
+                        return Some(Err(e));
+                    }
+                }
+            }
+            let next = self.current.as_mut().and_then(Iterator::next);
+            let mut m = match next {
+                None => {
+                    self.current = None;
+                    self.pass += 1;
+                    if self.pass == 1 && self.converted != crate::normalize::Converted::default() {
+                        tracing::info!(
+                            "converted {} color images to rgb8 and {} depth images from 32FC1 to 16UC1 mm",
+                            self.converted.color,
+                            self.converted.depth
+                        );
+                    }
+                    continue;
+                }
+                Some(Err(e)) => {
+                    self.current = None;
+                    self.pass = self.inputs.loops;
+                    return Some(Err(e));
+                }
+                Some(Ok(m)) => m,
+            };
+            if m.log_time_ns < self.inputs.seek_from_ns {
+                continue;
+            }
+            match self.inputs.topics.rename(&m.topic) {
+                None => continue,
+                Some(ours) if ours != m.topic => m.topic = ours.to_owned(),
+                Some(_) => {}
+            }
+            let n = crate::normalize::normalize(std::slice::from_mut(&mut m));
+            self.converted.color += n.color;
+            self.converted.depth += n.depth;
+            self.start_ns.get_or_insert(m.log_time_ns);
+            m.log_time_ns += self.pass * self.period_ns();
+            return Some(Ok(Envelope::from_log(m, &mut self.schemas)));
+        }
     }
 }
 
@@ -639,18 +761,37 @@ pub fn run_with(
     let inputs = Inputs::load(input, opts, &cfg.topics)?;
     let mut w = LogWriter::create_with(output, crate::log::Compression::Zstd, cfg.chunk_bytes)?;
     let stopped = |i: usize| i.is_multiple_of(16) && opts.stop.is_some_and(|s| s.load(Ordering::Relaxed));
-    let (stats, read) = match opts.pace {
+    let (stats, played) = match opts.pace {
         Pace::Lockstep => run_lockstep(&inputs, stages, &mut w, cfg, &stopped)?,
         Pace::Fast | Pace::Realtime => run_threaded(&inputs, stages, &mut w, opts.pace, cfg, &stopped)?,
     };
-    let last_time = read.checked_sub(1).and_then(|n| inputs.time_of(n)).unwrap_or(0);
-    let stopped_early = read < inputs.len();
-    let diag = serde_json::json!({
-        "pace": opts.pace, "input_messages": read, "stopped_early": stopped_early, "final": true, "stages": stats
+    let mut diag = serde_json::json!({
+        "pace": opts.pace, "input_messages": played.read, "stopped_early": played.stopped, "final": true,
+        "stages": stats
     });
-    write_envelope(&mut w, &Envelope::json(topics::DIAGNOSTICS, last_time, &diag))?;
+    if let Some(e) = &played.damage {
+        diag["input_error"] = serde_json::Value::String(e.to_string());
+    }
+    write_envelope(&mut w, &Envelope::json(topics::DIAGNOSTICS, played.last_time_ns, &diag))?;
     w.finish()?;
-    Ok(RunReport { input_messages: read as u64, stages: stats })
+    match played.damage {
+        // What came before the damage went through every stage and is in the finished output.
+        Some(cause) => Err(PipelineError::InputDamaged { cause, messages: played.read as u64 }),
+        None => Ok(RunReport { input_messages: played.read as u64, stages: stats }),
+    }
+}
+
+/// How far a run got through its input.
+#[derive(Debug, Default)]
+struct Played {
+    /// Input messages read.
+    read: usize,
+    /// The last one's log time, ns.
+    last_time_ns: u64,
+    /// Stopped from outside before the end.
+    stopped: bool,
+    /// The input's damage that ended the reading.
+    damage: Option<LogError>,
 }
 
 /// Whether a diagnostics message is due at `t` (period boundary of log time crossed).
@@ -687,7 +828,7 @@ fn run_lockstep(
     w: &mut LogWriter,
     cfg: &RuntimeConfig,
     stopped: &dyn Fn(usize) -> bool,
-) -> Result<(Vec<StageStats>, usize), PipelineError> {
+) -> Result<(Vec<StageStats>, Played), PipelineError> {
     let mut stats: Vec<StageStats> =
         stages.iter().map(|s| StageStats { stage: s.name().to_owned(), ..Default::default() }).collect();
     for s in stages.iter_mut() {
@@ -695,12 +836,22 @@ fn run_lockstep(
     }
     let mut out = Vec::new();
     let mut next_diag = None;
-    let mut read = 0;
-    for (i, (_, e)) in inputs.iter().enumerate() {
+    let mut played = Played::default();
+    for (i, e) in inputs.stream().enumerate() {
         if stopped(i) {
+            played.stopped = true;
             break;
         }
-        read += 1;
+        let e = match e {
+            Ok(e) => e,
+            Err(damage) => {
+                played.damage = Some(damage);
+                break;
+            }
+        };
+        played.read += 1;
+        played.last_time_ns = e.log_time_ns;
+        let read = played.read;
         write_envelope(w, &e)?;
         let input_time_ns = e.log_time_ns;
         // The input, then (in order) what stages emit on their routed topics, each through the
@@ -769,8 +920,9 @@ fn run_lockstep(
     }
     for (s, st) in stages.iter().zip(stats.iter_mut()) {
         st.counters = s.counters();
+        st.idle_reason = s.idle_reason();
     }
-    Ok((stats, read))
+    Ok((stats, played))
 }
 
 /// One producer of queue `j` is done; the last one closes it.
@@ -814,7 +966,7 @@ fn run_threaded(
     pace: Pace,
     cfg: &RuntimeConfig,
     stopped: &(dyn Fn(usize) -> bool + Sync),
-) -> Result<(Vec<StageStats>, usize), PipelineError> {
+) -> Result<(Vec<StageStats>, Played), PipelineError> {
     // The recorder's queue blocks instead of dropping: results are never lost, a slow disk
     // slows the stages, whose own queues then drop.
     let (to_recorder, recorder_rx) = std::sync::mpsc::sync_channel::<Envelope>(cfg.queue_capacity * 4);
@@ -822,27 +974,29 @@ fn run_threaded(
         stages.iter().map(|_| Arc::new(BoundedQueue::new(cfg.queue_capacity))).collect();
     let counters: Vec<Arc<LiveCounters>> = stages.iter().map(|_| Arc::new(LiveCounters::default())).collect();
     let names: Vec<String> = stages.iter().map(|s| s.name().to_owned()).collect();
-    // Per stage and input: 0 not accepted, 1 accepted, 2 accepted and lossless.
-    let accepts: Vec<Vec<u8>> = {
-        let topics: Vec<&str> = inputs.once.iter().map(|e| &*e.topic).collect();
-        stages
-            .iter()
-            .map(|s| {
-                topics
-                    .iter()
-                    .map(|t| {
-                        if !s.accepts(t) {
-                            0
-                        } else if s.lossless(t) {
-                            2
-                        } else {
-                            1
-                        }
-                    })
-                    .collect()
-            })
-            .collect()
-    };
+    // Per input topic (chiro's names), per stage: 0 not accepted, 1 accepted, 2 accepted and
+    // lossless.
+    let accepts: std::collections::BTreeMap<String, Vec<u8>> = inputs
+        .plan
+        .topics
+        .iter()
+        .filter_map(|t| inputs.topics.rename(t))
+        .map(|t| {
+            let row = stages
+                .iter()
+                .map(|s| {
+                    if !s.accepts(t) {
+                        0
+                    } else if s.lossless(t) {
+                        2
+                    } else {
+                        1
+                    }
+                })
+                .collect();
+            (t.to_owned(), row)
+        })
+        .collect();
     // Routed outputs: stage i's outputs on its `outputs()` topics go to the later stages that
     // accept them. A stage's queue closes once the source and every stage routing to it are done.
     let routes: Vec<Vec<(&'static str, Vec<usize>)>> = stages
@@ -860,7 +1014,7 @@ fn run_threaded(
             Arc::new(std::sync::atomic::AtomicUsize::new(1 + upstream))
         })
         .collect();
-    std::thread::scope(|scope| -> Result<(Vec<StageStats>, usize), PipelineError> {
+    std::thread::scope(|scope| -> Result<(Vec<StageStats>, Played), PipelineError> {
         let mut handles = Vec::new();
         for (i, ((mut stage, q), live)) in
             stages.into_iter().zip(queues.iter().cloned()).zip(counters.iter().cloned()).enumerate()
@@ -920,6 +1074,7 @@ fn run_threaded(
                 st.dropped = q.dropped();
                 st.failed = stage.failed();
                 st.counters = stage.counters();
+                st.idle_reason = stage.idle_reason();
                 if st.processed > 0 {
                     st.mean_latency_us = Some(total_us / st.processed as f64);
                     st.max_latency_us = Some(max_us);
@@ -931,27 +1086,39 @@ fn run_threaded(
         let source_tx = to_recorder.clone();
         drop(to_recorder);
         let queues_src = queues.clone();
-        let source = scope.spawn(move || -> usize {
+        let source = scope.spawn(move || -> Played {
             let t0 = Instant::now();
-            let first = inputs.once.first().map_or(0, |e| e.log_time_ns);
+            let mut first = None;
             let mut next_diag = None;
-            let mut read = 0;
-            for (i, (j, e)) in inputs.iter().enumerate() {
+            let mut played = Played::default();
+            for (i, e) in inputs.stream().enumerate() {
                 if stopped(i) {
+                    played.stopped = true;
                     break;
                 }
+                let e = match e {
+                    Ok(e) => e,
+                    Err(damage) => {
+                        played.damage = Some(damage);
+                        break;
+                    }
+                };
+                let first = *first.get_or_insert(e.log_time_ns);
                 if pace == Pace::Realtime {
                     let due = Duration::from_nanos(e.log_time_ns.saturating_sub(first));
                     if let Some(wait) = due.checked_sub(t0.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
-                read += 1;
+                played.read += 1;
+                played.last_time_ns = e.log_time_ns;
+                let read = played.read;
                 let _ = source_tx.send(e.clone());
-                for (q, acc) in queues_src.iter().zip(&accepts) {
-                    match acc.get(j) {
-                        Some(1) => q.push(e.clone()),
-                        Some(2) => q.push_lossless(e.clone()),
+                let row = accepts.get(&*e.topic).map_or(&[][..], Vec::as_slice);
+                for (q, acc) in queues_src.iter().zip(row) {
+                    match acc {
+                        1 => q.push(e.clone()),
+                        2 => q.push_lossless(e.clone()),
                         _ => {}
                     }
                 }
@@ -972,6 +1139,7 @@ fn run_threaded(
                                 mean_latency_us: (processed > 0).then(|| total_ns as f64 * 1e-3 / processed as f64),
                                 max_latency_us: (processed > 0).then(|| c.max_ns.load(Ordering::Relaxed) as f64 * 1e-3),
                                 counters: None,
+                                idle_reason: None,
                             }
                         })
                         .collect();
@@ -982,7 +1150,7 @@ fn run_threaded(
             for j in 0..queues_src.len() {
                 release(&queues_src, &producers, j);
             }
-            read
+            played
         });
         let mut write_result = Ok(());
         for e in recorder_rx.iter() {
@@ -994,14 +1162,14 @@ fn run_threaded(
                 break;
             }
         }
-        let read = source.join().map_err(|_| PipelineError::Panicked("source".to_owned()))?;
+        let played = source.join().map_err(|_| PipelineError::Panicked("source".to_owned()))?;
         let mut stats = Vec::new();
         for h in handles {
             let name = format!("#{}", stats.len());
             stats.push(h.join().map_err(|_| PipelineError::Panicked(name))??);
         }
         write_result?;
-        Ok((stats, read))
+        Ok((stats, played))
     })
 }
 

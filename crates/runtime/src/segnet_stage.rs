@@ -1,10 +1,15 @@
-//! The segnet stage: BatNet (chiro-segnet) on each color frame, the class ids out as a
-//! `sensor_msgs/Image` `mono8` on [`topics::LABELS`] with the input's header (same stamp),
-//! and the model's label map once, before the first label image, as a `std_msgs/String` on
-//! [`topics::LABEL_MAP`].
+//! The segnet stage: BatNet (chiro-segnet) on each color frame. Per frame it publishes, with
+//! the input's header (same stamp):
+//! - the class probabilities on [`topics::PROBABILITIES`] (`chiro_msgs/ClassProbabilities`, one
+//!   byte per class and pixel at the image's size), which the TSDF stage fuses (the paper's
+//!   Eqs. 12–13);
+//! - the class ids as a `sensor_msgs/Image` `mono8` on [`topics::LABELS`] (for Foxglove and
+//!   `chiro export labels`);
 //!
-//! Both go on to the later stages ([`Stage::outputs`]): the TSDF stage fuses the labels when
-//! it is told to (`chiro run` does so when `runtime.labels_source` is empty).
+//! and the model's label map once, before the first frame, as a `std_msgs/String` on
+//! [`topics::LABEL_MAP`] (its [`wire::label_map_id`] is in every probabilities message).
+//!
+//! All three go on to the later stages ([`Stage::outputs`]).
 //!
 //! A frame that cannot be segmented (not rgb8, a buffer too short for its size, an empty
 //! image) is a drop: counted in [`SegnetStage::frames_dropped`], warned about, never a panic.
@@ -16,7 +21,7 @@ use chiro_types::{ImageView, Rgb8};
 
 use crate::import::topics;
 use crate::pipeline::{Envelope, Stage};
-use crate::wire::{self, ImageMsg, StringMsg};
+use crate::wire::{self, ClassProbabilitiesMsg, ImageMsg, StringMsg};
 
 /// The `[segnet]` table of the config.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -90,6 +95,11 @@ impl SegnetStageConfig {
 pub struct SegnetStage {
     segmenter: Segmenter,
     label_map_sent: bool,
+    /// JSON of the model's label map and its [`wire::label_map_id`].
+    label_map_json: String,
+    label_map_id: String,
+    /// Scratch: the quantized probabilities of the frame being published.
+    quantized: Vec<u8>,
     /// Frames segmented.
     pub frames_segmented: u64,
     /// Frames that could not be segmented.
@@ -111,10 +121,21 @@ impl SegnetStage {
     pub fn new(cfg: &SegnetStageConfig) -> Result<Self, String> {
         cfg.validate()?;
         let segmenter = Segmenter::load(&cfg.model, &cfg.segnet_config()).map_err(|e| e.to_string())?;
-        Ok(SegnetStage { segmenter, label_map_sent: false, frames_segmented: 0, frames_dropped: 0 })
+        let label_map_json = segmenter.labels().to_json_string();
+        let label_map_id = wire::label_map_id(&label_map_json);
+        Ok(SegnetStage {
+            segmenter,
+            label_map_sent: false,
+            label_map_json,
+            label_map_id,
+            quantized: Vec::new(),
+            frames_segmented: 0,
+            frames_dropped: 0,
+        })
     }
 
-    fn segment(&mut self, input: &Envelope) -> Result<Envelope, String> {
+    /// The label image and the class probabilities of one color frame.
+    fn segment(&mut self, input: &Envelope) -> Result<[Envelope; 2], String> {
         let img: ImageMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
         let view = ImageView::<Rgb8>::from_ros(img.width, img.height, &img.encoding, false, img.step, img.data)
             .map_err(|e| format!("{}x{} {}: {e}", img.width, img.height, img.encoding))?;
@@ -128,7 +149,19 @@ impl SegnetStage {
             step: seg.width(),
             data: seg.labels(),
         };
-        Ok(Envelope::ros(topics::LABELS, input.log_time_ns, &labels))
+        wire::quantize_probabilities(seg.probability_data(), &mut self.quantized);
+        let probabilities = ClassProbabilitiesMsg {
+            header: img.header.clone(),
+            label_map_id: self.label_map_id.clone(),
+            classes: u32::try_from(self.segmenter.labels().len()).map_err(|e| e.to_string())?,
+            height: seg.height(),
+            width: seg.width(),
+            data: &self.quantized,
+        };
+        Ok([
+            Envelope::ros(topics::PROBABILITIES, input.log_time_ns, &probabilities),
+            Envelope::ros(topics::LABELS, input.log_time_ns, &labels),
+        ])
     }
 }
 
@@ -140,20 +173,20 @@ impl Stage for SegnetStage {
         topic == topics::COLOR
     }
     fn outputs(&self) -> &[&'static str] {
-        &[topics::LABELS, topics::LABEL_MAP]
+        &[topics::PROBABILITIES, topics::LABELS, topics::LABEL_MAP]
     }
     fn failed(&self) -> u64 {
         self.frames_dropped
     }
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
         match self.segment(input) {
-            Ok(e) => {
+            Ok(frame) => {
                 if !self.label_map_sent {
-                    let map = StringMsg { data: self.segmenter.labels().to_json_string() };
+                    let map = StringMsg { data: self.label_map_json.clone() };
                     out.push(Envelope::ros(topics::LABEL_MAP, input.log_time_ns, &map));
                     self.label_map_sent = true;
                 }
-                out.push(e);
+                out.extend(frame);
                 self.frames_segmented += 1;
             }
             Err(cause) => {
@@ -230,12 +263,31 @@ mod tests {
         assert_eq!((stage.failed(), out.len()), (4, 0));
         stage.process(&image(40, 30, "rgb8", &px), &mut out).unwrap();
         assert_eq!((stage.failed(), stage.frames_segmented), (4, 1));
-        assert_eq!(out.iter().map(|e| &*e.topic).collect::<Vec<_>>(), [topics::LABEL_MAP, topics::LABELS]);
-        let labels: ImageMsg = wire::decode(&out[1].data).unwrap();
+        assert_eq!(
+            out.iter().map(|e| &*e.topic).collect::<Vec<_>>(),
+            [topics::LABEL_MAP, topics::PROBABILITIES, topics::LABELS]
+        );
+        let labels: ImageMsg = wire::decode(&out[2].data).unwrap();
         assert_eq!((labels.width, labels.height, labels.step, labels.encoding.as_str()), (40, 30, 40, "mono8"));
-        assert_eq!((labels.header, out[1].log_time_ns), (header, 7));
+        assert_eq!((labels.header.clone(), out[2].log_time_ns), (header.clone(), 7));
         let classes = stage.segmenter.labels().len();
         assert!(labels.data.len() == 1200 && labels.data.iter().all(|&l| usize::from(l) < classes));
+        // The probabilities: the label map's id, one plane per class, each pixel's label the
+        // most probable class (ties aside), and the quantized planes summing to 1 within the
+        // rounding of each class (±0.5/255).
+        let map: StringMsg = wire::decode(&out[0].data).unwrap();
+        let p: ClassProbabilitiesMsg = wire::decode(&out[1].data).unwrap();
+        assert_eq!((&p.header, p.label_map_id.as_str()), (&header, wire::label_map_id(&map.data).as_str()));
+        assert_eq!((p.classes as usize, p.width, p.height, p.data.len()), (classes, 40, 30, classes * 1200));
+        let mut f = Vec::new();
+        p.dequantize_into(&mut f).unwrap();
+        for px in 0..1200 {
+            let column: Vec<f32> = (0..classes).map(|c| f[c * 1200 + px]).collect();
+            let sum: f32 = column.iter().sum();
+            assert!((sum - 1.0).abs() <= 0.5 * classes as f32 / 255.0 + 1e-4, "pixel {px}: sum {sum}");
+            let best = column.iter().copied().fold(0.0f32, f32::max);
+            assert!(column[usize::from(labels.data[px])] >= best - 1.0 / 255.0, "pixel {px}");
+        }
     }
 
     #[test]

@@ -32,7 +32,7 @@ fn tsdf(cfg: &Config) -> Result<TsdfStage, String> {
     if !cfg.runtime.labels_source.is_empty() {
         tsdf = tsdf.with_labels(&cfg.runtime.labels_source, &cfg.runtime.label_map_source);
     } else if cfg.segnet.enabled {
-        tsdf = tsdf.with_labels(topics::LABELS, topics::LABEL_MAP);
+        tsdf = tsdf.with_probabilities(topics::PROBABILITIES, topics::LABEL_MAP);
     }
     Ok(tsdf)
 }

@@ -2,13 +2,16 @@
 //! into chiro-tsdf's volume; each changed block's mesh published as a Foxglove `SceneUpdate`
 //! (JSON) entity named after the block, so a viewer replaces exactly the blocks that changed.
 //!
-//! Semantics: with [`TsdfStage::with_labels`] the stage also reads `mono8` class-id images
-//! from a log channel (e.g. a simulator's ground-truth labels) and their label map (a
-//! `std_msgs/String` of label-map JSON), and fuses each frame's labels as probabilities
-//! ([`TRUE_CLASS_PROBABILITY`] on the labelled class), or the segnet stage's `/chiro/labels`
-//! (routed to this stage by the pipeline). Once the label map is known a frame waits for its
-//! label image too (in `fast`/`realtime` pacing a frame whose labels were dropped is not fused;
-//! frames fused before the label map arrived stay without semantics).
+//! Semantics: with [`TsdfStage::with_probabilities`] the stage fuses the segnet stage's class
+//! probabilities (`chiro_msgs/ClassProbabilities` on `/chiro/probabilities`, routed to this
+//! stage by the pipeline) as the network gave them, in log space (the paper's Eqs. 12–13),
+//! after checking that they refer to the label map it received (their `label_map_id`). With
+//! [`TsdfStage::with_labels`] it reads `mono8` class-id images from a log channel instead (a
+//! simulator's ground-truth labels, an annotated data set): such an image carries no
+//! confidence, so each pixel's class is fused at [`LABEL_IMAGE_CONFIDENCE`]. Either way the
+//! label map comes as a `std_msgs/String` of label-map JSON. Once the label map is known a
+//! frame waits for its semantics too (in `fast`/`realtime` pacing a frame whose semantics were
+//! dropped is not fused; frames fused before the label map arrived stay without semantics).
 //!
 //! The scene graph ([`TsdfStage::with_hsg`], the `[hsg]` table): every `period_s` of log time,
 //! and once more at the end, chiro-hsg's [`Builder`] runs over the map (an ESDF updated over
@@ -36,10 +39,21 @@ use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Vector3};
 
 use crate::import::topics;
 use crate::pipeline::{Envelope, Stage};
-use crate::wire::{self, CameraInfoMsg, ImageMsg, PoseStampedMsg, StringMsg};
+use crate::wire::{self, CameraInfoMsg, ClassProbabilitiesMsg, ImageMsg, PoseStampedMsg, StringMsg};
 
-/// The probability a fused label image gives its pixel's class (the rest shared by the others).
-pub const TRUE_CLASS_PROBABILITY: f32 = 0.9;
+/// The probability a log's label image (`runtime.labels_source`: annotations, the simulator's
+/// true labels) gives its pixel's class, the rest shared by the others. A label image has no
+/// confidence of its own; the segnet stage's probabilities are fused as the network gave them.
+pub const LABEL_IMAGE_CONFIDENCE: f32 = 0.9;
+
+/// What the semantics channel carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SemanticsKind {
+    /// `chiro_msgs/ClassProbabilities` (the segnet stage's).
+    Probabilities,
+    /// `sensor_msgs/Image` `mono8` class ids.
+    LabelImages,
+}
 
 /// The `[hsg]` table of the config.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -99,6 +113,10 @@ pub struct TsdfStageConfig {
     pub max_blocks: usize,
     /// Keep radius around the camera, m (0: none).
     pub keep_radius_m: f64,
+    /// Log time between mesh updates, s: the blocks changed since the last update are meshed
+    /// and published once each, at the time of the update (and those left at the end). 0: after
+    /// every frame (each frame re-meshes every block in view). Default 1 s, voxblox's rate.
+    pub mesh_period_s: f64,
 }
 
 impl Default for TsdfStageConfig {
@@ -109,6 +127,7 @@ impl Default for TsdfStageConfig {
             allocation_stride: DEFAULT_ALLOCATION_STRIDE,
             max_blocks: 0,
             keep_radius_m: 0.0,
+            mesh_period_s: 1.0,
         }
     }
 }
@@ -121,6 +140,7 @@ struct StageKeys {
     allocation_stride: usize,
     max_blocks: usize,
     keep_radius_m: f64,
+    mesh_period_s: f64,
 }
 
 impl Default for StageKeys {
@@ -131,11 +151,12 @@ impl Default for StageKeys {
             allocation_stride: d.allocation_stride,
             max_blocks: d.max_blocks,
             keep_radius_m: d.keep_radius_m,
+            mesh_period_s: d.mesh_period_s,
         }
     }
 }
 
-const STAGE_KEYS: [&str; 4] = ["integrator", "allocation_stride", "max_blocks", "keep_radius_m"];
+const STAGE_KEYS: [&str; 5] = ["integrator", "allocation_stride", "max_blocks", "keep_radius_m", "mesh_period_s"];
 
 impl serde::Serialize for TsdfStageConfig {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
@@ -149,6 +170,7 @@ impl serde::Serialize for TsdfStageConfig {
             allocation_stride: self.allocation_stride,
             max_blocks: self.max_blocks,
             keep_radius_m: self.keep_radius_m,
+            mesh_period_s: self.mesh_period_s,
         };
         if let toml::Value::Table(k) = toml::Value::try_from(&keys).map_err(S::Error::custom)? {
             t.extend(k);
@@ -176,6 +198,7 @@ impl<'de> serde::Deserialize<'de> for TsdfStageConfig {
             allocation_stride: keys.allocation_stride,
             max_blocks: keys.max_blocks,
             keep_radius_m: keys.keep_radius_m,
+            mesh_period_s: keys.mesh_period_s,
         })
     }
 }
@@ -191,6 +214,12 @@ impl TsdfStageConfig {
             return Err(format!(
                 "tsdf.keep_radius_m must be finite and >= 0 (0: no radius), is {}",
                 self.keep_radius_m
+            ));
+        }
+        if !(self.mesh_period_s.is_finite() && self.mesh_period_s >= 0.0) {
+            return Err(format!(
+                "tsdf.mesh_period_s must be finite and >= 0 (0: every frame), is {}",
+                self.mesh_period_s
             ));
         }
         Ok(())
@@ -237,6 +266,11 @@ pub struct TsdfCounters {
     pub dropped_over_budget: u64,
     /// Scene graphs published.
     pub graphs_published: u64,
+    /// Depth images received (a frame is fused when its pose, camera info and, with
+    /// semantics, its probabilities came at the same stamp).
+    pub depth_frames: u64,
+    /// Poses received from the pose source.
+    pub poses_received: u64,
 }
 
 /// The scene-graph state kept between builds.
@@ -268,6 +302,9 @@ pub struct TsdfStage {
     integrator: Integrator,
     bound: Option<(f64, usize)>,
     publish_mesh: bool,
+    /// [`TsdfStageConfig::mesh_period_s`] in ns, and the log time of the next mesh update.
+    mesh_period_ns: u64,
+    next_mesh_ns: Option<u64>,
     name: &'static str,
     counters: TsdfCounters,
     mesher: Mesher,
@@ -279,12 +316,17 @@ pub struct TsdfStage {
     /// The frame of the poses fused (`world` until the first).
     map_frame: String,
     labels_source: Option<(String, String)>,
+    semantics_kind: SemanticsKind,
+    /// [`wire::label_map_id`] of the label map in use.
+    label_map_id: String,
     labels: BTreeMap<u64, Arc<[u8]>>,
     classes: usize,
     probabilities: Vec<f32>,
     hsg: Option<HsgState>,
     /// Frames fused.
     pub frames_integrated: u64,
+    /// The log time of the last frame fused, ns.
+    last_fused_ns: u64,
     /// Scene graphs published.
     pub graphs_published: u64,
 }
@@ -316,6 +358,8 @@ impl TsdfStage {
             integrator,
             bound,
             publish_mesh: true,
+            mesh_period_ns: (cfg.mesh_period_s * 1e9).round() as u64,
+            next_mesh_ns: None,
             name: "tsdf",
             counters: TsdfCounters::default(),
             mesher: Mesher::default(),
@@ -325,19 +369,33 @@ impl TsdfStage {
             poses: BTreeMap::new(),
             map_frame: "world".to_owned(),
             labels_source: None,
+            semantics_kind: SemanticsKind::LabelImages,
+            label_map_id: String::new(),
             labels: BTreeMap::new(),
             classes: 0,
             probabilities: Vec::new(),
             hsg: None,
             frames_integrated: 0,
+            last_fused_ns: 0,
             graphs_published: 0,
         })
     }
 
     /// Also fuses `mono8` class-id images from `labels_topic`, with the label map (JSON in a
     /// `std_msgs/String`) from `label_map_topic`.
+    /// Each labelled pixel is fused at [`LABEL_IMAGE_CONFIDENCE`].
     pub fn with_labels(mut self, labels_topic: &str, label_map_topic: &str) -> Self {
         self.labels_source = Some((labels_topic.to_owned(), label_map_topic.to_owned()));
+        self.semantics_kind = SemanticsKind::LabelImages;
+        self
+    }
+
+    /// Also fuses class probabilities (`chiro_msgs/ClassProbabilities`, the segnet stage's)
+    /// from `probabilities_topic`, with the label map (JSON in a `std_msgs/String`) from
+    /// `label_map_topic`; probabilities of another label map are refused.
+    pub fn with_probabilities(mut self, probabilities_topic: &str, label_map_topic: &str) -> Self {
+        self.labels_source = Some((probabilities_topic.to_owned(), label_map_topic.to_owned()));
+        self.semantics_kind = SemanticsKind::Probabilities;
         self
     }
 
@@ -390,12 +448,44 @@ impl TsdfStage {
             return Ok(());
         }
         self.classes = map.len();
+        self.label_map_id = wire::label_map_id(&msg.data);
         self.map = VolumetricMap::with_semantics(self.map.config().clone(), map).map_err(|e| e.to_string())?;
         Ok(())
     }
 
-    /// One-hot-ish planar probabilities from a label image of the depth's size, or `None`.
+    /// The planar probabilities of the frame at `t` (the depth's size) into
+    /// `self.probabilities`; false (with a warning) when they do not fit the frame.
     fn fill_probabilities(&mut self, t: u64, width: u32, height: u32) -> Result<bool, String> {
+        match self.semantics_kind {
+            SemanticsKind::Probabilities => self.fill_from_probabilities(t, width, height),
+            SemanticsKind::LabelImages => self.fill_from_label_image(t, width, height),
+        }
+    }
+
+    /// The segnet stage's probabilities, dequantized.
+    fn fill_from_probabilities(&mut self, t: u64, width: u32, height: u32) -> Result<bool, String> {
+        let Some(bytes) = self.labels.get(&t) else { return Ok(false) };
+        let p: ClassProbabilitiesMsg = wire::decode(bytes).map_err(|e| e.to_string())?;
+        if p.label_map_id != self.label_map_id || p.classes as usize != self.classes {
+            return Err(format!(
+                "class probabilities at {t} ns are of label map {} ({} classes), the map's is {} ({} classes)",
+                p.label_map_id, p.classes, self.label_map_id, self.classes
+            ));
+        }
+        if (p.width, p.height) != (width, height) {
+            tracing::warn!(
+                "tsdf: class probabilities at {t} ns are {}x{}, not the depth's {width}x{height}",
+                p.width,
+                p.height
+            );
+            return Ok(false);
+        }
+        p.dequantize_into(&mut self.probabilities).map_err(|e| e.to_string())?;
+        Ok(true)
+    }
+
+    /// One-hot-ish planar probabilities from a label image ([`LABEL_IMAGE_CONFIDENCE`]).
+    fn fill_from_label_image(&mut self, t: u64, width: u32, height: u32) -> Result<bool, String> {
         let Some(bytes) = self.labels.get(&t) else { return Ok(false) };
         let l: ImageMsg = wire::decode(bytes).map_err(|e| e.to_string())?;
         let (w, h, step) = (l.width as usize, l.height as usize, l.step as usize);
@@ -405,13 +495,13 @@ impl TsdfStage {
         }
         let plane = w * h;
         let classes = self.classes;
-        let rest = if classes > 1 { (1.0 - TRUE_CLASS_PROBABILITY) / (classes - 1) as f32 } else { 0.0 };
+        let rest = if classes > 1 { (1.0 - LABEL_IMAGE_CONFIDENCE) / (classes - 1) as f32 } else { 0.0 };
         self.probabilities.clear();
         self.probabilities.resize(classes * plane, rest);
         for (y, row) in l.data.chunks(step).take(h).enumerate() {
             for (x, &label) in row.iter().take(w).enumerate() {
                 if let Some(p) = self.probabilities.get_mut(usize::from(label) * plane + y * w + x) {
-                    *p = TRUE_CLASS_PROBABILITY;
+                    *p = LABEL_IMAGE_CONFIDENCE;
                 }
             }
         }
@@ -503,16 +593,26 @@ impl TsdfStage {
             self.map_frame = frame;
         }
         self.frames_integrated += 1;
+        self.last_fused_ns = t;
         self.counters.peak_blocks = self.counters.peak_blocks.max(self.map.tsdf().block_count() as u64);
         if let Some((radius_m, budget)) = self.bound {
             let st = self.map.prune(&Point3::from(pose.translation.vector), radius_m, budget);
             self.counters.dropped_beyond_radius += st.beyond_radius as u64;
             self.counters.dropped_over_budget += st.over_budget as u64;
         }
-        if !self.publish_mesh {
-            self.forget_until(t);
-            return Ok(());
+        if self.publish_mesh {
+            let next = *self.next_mesh_ns.get_or_insert(t);
+            if t >= next {
+                self.next_mesh_ns = Some(t.saturating_add(self.mesh_period_ns));
+                self.publish_mesh_update(t, out);
+            }
         }
+        self.forget_until(t);
+        Ok(())
+    }
+
+    /// Meshes the blocks changed since the last update and publishes each as a `SceneUpdate`.
+    fn publish_mesh_update(&mut self, t: u64, out: &mut Vec<Envelope>) {
         let changed = self.mesher.update(self.map.tsdf(), self.map.semantic());
         for b in changed {
             let id = format!("block_{}_{}_{}", b.x, b.y, b.z);
@@ -525,8 +625,6 @@ impl TsdfStage {
             )));
             out.push(e);
         }
-        self.forget_until(t);
-        Ok(())
     }
 
     /// Everything at or before a fused frame has been used or will never match now.
@@ -562,6 +660,7 @@ impl Stage for TsdfStage {
         let t = input.log_time_ns;
         match &*input.topic {
             topics::DEPTH => {
+                self.counters.depth_frames += 1;
                 self.depth.insert(t, input.data.clone());
                 keep_recent(&mut self.depth);
             }
@@ -586,6 +685,7 @@ impl Stage for TsdfStage {
             topic if topic == self.pose_source => {
                 let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
                 let iso = p.isometry();
+                self.counters.poses_received += 1;
                 let frame = if p.header.frame_id.is_empty() { "world".to_owned() } else { p.header.frame_id };
                 self.poses.insert(t, (iso, frame));
                 keep_recent(&mut self.poses);
@@ -595,7 +695,17 @@ impl Stage for TsdfStage {
         self.try_integrate(t, out)?;
         self.maybe_build_graph(t, out)
     }
+    fn idle_reason(&self) -> Option<String> {
+        (self.counters.depth_frames == 0).then(|| {
+            format!("no depth images came on {}: there is nothing to map (a log without a depth camera)", topics::DEPTH)
+        })
+    }
     fn stop(&mut self, out: &mut Vec<Envelope>) -> Result<(), String> {
+        // The blocks changed since the last mesh update.
+        if self.publish_mesh && self.frames_integrated > 0 {
+            let t = self.last_fused_ns;
+            self.publish_mesh_update(t, out);
+        }
         match &self.hsg {
             Some(h) if self.frames_integrated > h.frames_at_last_build || self.graphs_published == 0 => {
                 let t = h.last_t;

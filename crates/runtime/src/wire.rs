@@ -1082,6 +1082,109 @@ impl RosMessage<'_> for StringMsg {
     }
 }
 
+/// `chiro_msgs/ClassProbabilities`: a segmentation network's per-pixel class probabilities,
+/// quantized to one byte per class and pixel (`p ≈ data / 255`), class-major planes as the
+/// network emits them (`data[(c·height + y)·width + x]`), the image's header.
+///
+/// Why u8: the TSDF floors probabilities at 1e-3 before the log (chiro-tsdf's
+/// `PROBABILITY_FLOOR`), so a step of 1/255 changes a fused log-probability by at most a few
+/// hundredths of a nat, at a quarter of f32's bytes (a 12-class 160×120 frame: 230 kB, not
+/// 922 kB) and with no half-float dependency. `label_map_id` names the label map the class
+/// ids refer to ([`label_map_id`] of the map's JSON, as sent on `/chiro/label_map`): a consumer
+/// refuses probabilities of another map.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ClassProbabilitiesMsg<'a> {
+    /// `header` (the segmented image's stamp and frame).
+    pub header: Header,
+    /// [`label_map_id`] of the label map.
+    pub label_map_id: String,
+    /// Classes (planes).
+    pub classes: u32,
+    /// Rows.
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// `classes × height × width` bytes, class-major.
+    pub data: &'a [u8],
+}
+
+impl<'a> RosMessage<'a> for ClassProbabilitiesMsg<'a> {
+    const TYPE_NAME: &'static str = "chiro_msgs/msg/ClassProbabilities";
+    const SCHEMA: &'static str = schema!(
+        "# Per-pixel class probabilities, p = data / 255, class-major planes:\n# data[(c * height + y) * width + x].\nstd_msgs/Header header\nstring label_map_id\nuint32 classes\nuint32 height\nuint32 width\nuint8[] data\n",
+        "std_msgs/Header" => "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "builtin_interfaces/Time" => "int32 sec\nuint32 nanosec\n",
+    );
+    fn write(&self, w: &mut CdrWriter) {
+        self.header.write(w);
+        w.string(&self.label_map_id);
+        w.u32(self.classes);
+        w.u32(self.height);
+        w.u32(self.width);
+        w.bytes(self.data);
+    }
+    fn read(r: &mut CdrReader<'a>) -> Result<Self, WireError> {
+        Ok(ClassProbabilitiesMsg {
+            header: Header::read(r)?,
+            label_map_id: r.string("label_map_id")?,
+            classes: r.u32("classes")?,
+            height: r.u32("height")?,
+            width: r.u32("width")?,
+            data: r.bytes("data")?,
+        })
+    }
+}
+
+impl ClassProbabilitiesMsg<'_> {
+    /// The planes as f32 probabilities (`data / 255`) into `out` (cleared first), after
+    /// checking the sizes; the format change the TSDF's planar f32 view needs.
+    pub fn dequantize_into(&self, out: &mut Vec<f32>) -> Result<(), WireError> {
+        let needed = (self.classes as usize)
+            .checked_mul(self.height as usize)
+            .and_then(|n| n.checked_mul(self.width as usize))
+            .ok_or(WireError::Invalid {
+                message: Self::TYPE_NAME,
+                field: "data",
+                offset: 0,
+                reason: "classes × height × width overflows".into(),
+            })?;
+        if needed == 0 || self.data.len() != needed {
+            return Err(WireError::Invalid {
+                message: Self::TYPE_NAME,
+                field: "data",
+                offset: 0,
+                reason: format!(
+                    "{} bytes of data for {} classes of {}x{}, {needed} expected",
+                    self.data.len(),
+                    self.classes,
+                    self.width,
+                    self.height
+                ),
+            });
+        }
+        out.clear();
+        out.extend(self.data.iter().map(|&q| f32::from(q) * (1.0 / 255.0)));
+        Ok(())
+    }
+}
+
+/// Quantizes planar f32 probabilities to bytes (`round(p · 255)`, clamped; NaN → 0) into `out`.
+pub fn quantize_probabilities(probabilities: &[f32], out: &mut Vec<u8>) {
+    out.clear();
+    out.extend(probabilities.iter().map(|&p| if p.is_nan() { 0 } else { (p.clamp(0.0, 1.0) * 255.0).round() as u8 }));
+}
+
+/// The id of a label map: FNV-1a (64 bit) of its JSON text, as 16 hex digits. Stable across
+/// runs and machines; any change of a class name, id, colour or role changes it.
+pub fn label_map_id(label_map_json: &str) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in label_map_json.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
 /// One tracked signal of a receiver epoch (`chiro_msgs/GnssObservation`); NaN = not measured.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct GnssObservationMsg {
