@@ -24,7 +24,13 @@ fn bench(c: &mut Criterion) {
     for &size in &SIZES {
         g.throughput(Throughput::Bytes(size as u64));
         let name = format!("chiro-bench/{}/{size}", std::process::id());
-        let sizing = ServiceSizing { max_frame_bytes: size, max_subscribers: 1, subscriber_buffer: 2, max_loans: 2 };
+        let sizing = ServiceSizing {
+            max_frame_bytes: size,
+            max_subscribers: 1,
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            max_loans: 2,
+        };
         let mut publisher = node.publisher(&name, sizing).expect("publisher");
         let subscriber = node.subscriber(&name, sizing).expect("subscriber");
         g.bench_with_input(BenchmarkId::new("iceoryx2", size), &size, |b, &size| {

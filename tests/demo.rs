@@ -166,7 +166,7 @@ fn demo_without_onnx_runtime_fails_with_instructions() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let output = Command::new(env!("CARGO_BIN_EXE_chiro"))
-        .args(["demo", "--duration", "1", "--resolution", "32x24", "-o"])
+        .args(["demo", "--duration", "4", "--resolution", "32x24", "-o"])
         .arg(&out)
         .env("ORT_DYLIB_PATH", dir.path().join("no-such-libonnxruntime.so"))
         .output()

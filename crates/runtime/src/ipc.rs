@@ -115,18 +115,27 @@ pub struct ServiceSizing {
     pub max_subscribers: usize,
     /// Samples each subscriber may hold unread (the oldest is overwritten beyond it).
     pub subscriber_buffer: usize,
+    /// Samples each subscriber may hold received at once (a stage that keeps frames until
+    /// they pair up: the TSDF stage's depth, colour and probabilities).
+    pub subscriber_borrowed: usize,
     /// Samples the publisher may hold loaned at once.
     pub max_loans: usize,
 }
 
 impl ServiceSizing {
     /// One 640×480 RGB frame per sample, 4 subscribers, 2 buffered each, 2 loans.
-    pub const VGA_RGB: ServiceSizing =
-        ServiceSizing { max_frame_bytes: 640 * 480 * 3, max_subscribers: 4, subscriber_buffer: 2, max_loans: 2 };
+    pub const VGA_RGB: ServiceSizing = ServiceSizing {
+        max_frame_bytes: 640 * 480 * 3,
+        max_subscribers: 4,
+        subscriber_buffer: 2,
+        subscriber_borrowed: 2,
+        max_loans: 2,
+    };
 
-    /// Samples in the publisher's pool.
+    /// Samples in the publisher's pool (iceoryx2's count: each subscriber's buffer and
+    /// borrowed samples, and the publisher's loans).
     pub fn samples(&self) -> usize {
-        self.max_subscribers * self.subscriber_buffer + self.max_loans
+        self.max_subscribers * (self.subscriber_buffer + self.subscriber_borrowed) + self.max_loans
     }
 
     /// Shared memory the publisher's data segment takes, bytes (payload and header per sample).
@@ -139,7 +148,7 @@ impl ServiceSizing {
 /// on Ctrl-C / SIGTERM.
 #[derive(Debug)]
 pub struct ChiroNode {
-    node: Node<ipc::Service>,
+    node: Node<ipc_threadsafe::Service>,
     /// The part of the node name after `@` (the pipeline's prefix; empty without one): only
     /// dead nodes of the same scope are reported and cleaned by this node.
     scope: String,
@@ -184,14 +193,14 @@ fn stage_of(name: &str) -> String {
 /// A frame service's publisher.
 pub struct FramePublisher {
     name: String,
-    publisher: Publisher<ipc::Service, [u8], FrameHeader>,
+    publisher: Publisher<ipc_threadsafe::Service, [u8], FrameHeader>,
     sequence: u64,
 }
 
 /// A frame service's subscriber.
 pub struct FrameSubscriber {
     name: String,
-    subscriber: Subscriber<ipc::Service, [u8], FrameHeader>,
+    subscriber: Subscriber<ipc_threadsafe::Service, [u8], FrameHeader>,
 }
 
 impl std::fmt::Debug for FramePublisher {
@@ -254,7 +263,7 @@ impl ChiroNode {
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(&config)
-            .create::<ipc::Service>()
+            .create::<ipc_threadsafe::Service>()
             .map_err(|e| setup("node", name, e))?;
         let mut me = ChiroNode { node, scope: scope_of(name).to_owned(), dead_at_start: Vec::new() };
         let dead = me.remove_dead_nodes();
@@ -289,7 +298,7 @@ impl ChiroNode {
     pub fn remove_dead_nodes(&self) -> Vec<DeadStage> {
         use iceoryx2::node::NodeView;
         let mut dead = Vec::new();
-        let listed = Node::<ipc::Service>::list(self.node.config(), |state| {
+        let listed = Node::<ipc_threadsafe::Service>::list(self.node.config(), |state| {
             if let NodeState::Dead(view) = state {
                 let Some(details) = view.details().clone() else { return CallbackProgression::Continue };
                 let name = details.name().as_str().to_owned();
@@ -314,7 +323,7 @@ impl ChiroNode {
         use iceoryx2::node::NodeView;
         let mut alive = Vec::new();
         let me = *self.node.id();
-        let listed = Node::<ipc::Service>::list(self.node.config(), |state| {
+        let listed = Node::<ipc_threadsafe::Service>::list(self.node.config(), |state| {
             if let NodeState::Alive(view) = state
                 && *view.id() != me
                 && let Some(details) = view.details().clone()
@@ -343,7 +352,7 @@ impl ChiroNode {
         name: &str,
         sizing: ServiceSizing,
     ) -> Result<
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], FrameHeader>,
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc_threadsafe::Service, [u8], FrameHeader>,
         IpcError,
     > {
         let service_name = ServiceName::new(name).map_err(|e| setup("service name", name, e))?;
@@ -354,6 +363,7 @@ impl ChiroNode {
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(sizing.max_subscribers)
             .subscriber_max_buffer_size(sizing.subscriber_buffer)
+            .subscriber_max_borrowed_samples(sizing.subscriber_borrowed.max(1))
             .history_size(0)
             .enable_safe_overflow(true)
             .open_or_create()
@@ -430,16 +440,26 @@ impl FramePublisher {
         frame.send()
     }
 
-    /// Publishes a copy of `bytes` (for sources that hold the frame elsewhere already).
-    pub fn publish(&mut self, header: FrameHeader, bytes: &[u8]) -> Result<(), IpcError> {
-        self.publish_with(header, bytes.len(), |dst| dst.copy_from_slice(bytes))
+    /// Publishes `bytes`, written once into an uninitialized loan (the one copy a producer
+    /// that holds the frame elsewhere makes; no zeroing first).
+    pub fn publish(&mut self, mut header: FrameHeader, bytes: &[u8]) -> Result<(), IpcError> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| IpcError::Transfer { name: self.name.clone(), cause: format!("{e:?}") })?;
+        header.wire_version = WIRE_VERSION;
+        header.sequence = self.sequence;
+        *sample.user_header_mut() = header;
+        self.sequence += 1;
+        let sample = sample.write_from_slice(bytes);
+        sample.send().map(|_| ()).map_err(|e| IpcError::Transfer { name: self.name.clone(), cause: format!("{e:?}") })
     }
 }
 
 /// A frame being written in the publisher's shared memory.
 pub struct LoanedFrame {
     name: String,
-    sample: iceoryx2::sample_mut::SampleMut<ipc::Service, [u8], FrameHeader>,
+    sample: iceoryx2::sample_mut::SampleMut<ipc_threadsafe::Service, [u8], FrameHeader>,
 }
 
 impl std::fmt::Debug for LoanedFrame {
@@ -459,10 +479,18 @@ impl LoanedFrame {
     }
 }
 
-/// A received frame, read in place in shared memory.
+/// A received frame, read in place in shared memory (held, it stays borrowed from the
+/// publisher's pool until dropped).
 pub struct Frame {
-    sample: Sample<ipc::Service, [u8], FrameHeader>,
+    sample: Sample<ipc_threadsafe::Service, [u8], FrameHeader>,
 }
+
+// SAFETY: a received sample is immutable: `Frame` only ever reads its header and payload
+// through `&self` (`Sample::user_header`, `Sample::payload`, plain loads of shared memory the
+// publisher no longer writes), and the sample is released once, by its single owner's drop
+// (`Frame` is not `Clone`; shared, it sits behind an `Arc`). Reads from several threads at once
+// are then reads of unchanging memory. `Sample` itself is `Send` for `ipc_threadsafe`.
+unsafe impl Sync for Frame {}
 
 impl std::fmt::Debug for Frame {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -642,7 +670,13 @@ fn sizing_for(initial: usize) -> ServiceSizing {
     // not lose inputs when the CPU is busy), a stage STAGE_FRAME_BUFFER (a slow stage drops
     // the oldest and counts it).
     let subscriber_buffer = if is_small(initial) { SMALL_MESSAGE_BUFFER } else { RECORDER_FRAME_BUFFER };
-    ServiceSizing { max_frame_bytes: initial, max_subscribers: 8, subscriber_buffer, max_loans: 2 }
+    ServiceSizing {
+        max_frame_bytes: initial,
+        max_subscribers: 8,
+        subscriber_buffer,
+        subscriber_borrowed: 2,
+        max_loans: 2,
+    }
 }
 
 fn is_small(initial: usize) -> bool {
@@ -847,7 +881,7 @@ pub fn record(
 pub fn dead_node_pids(prefix: &str) -> Vec<i64> {
     use iceoryx2::node::NodeView;
     let mut pids = Vec::new();
-    let listed = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+    let listed = Node::<ipc_threadsafe::Service>::list(iceoryx2::config::Config::global_config(), |state| {
         if let NodeState::Dead(view) = state
             && let Some(details) = view.details().clone()
             && scope_of(details.name().as_str()) == prefix
@@ -1033,7 +1067,7 @@ mod tests {
         use iceoryx2::service::port_factory::PortFactory as _;
         let last = services.last().expect("services");
         let name = ServiceName::new(&service_name(prefix, &last.topic)).unwrap();
-        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let node = NodeBuilder::new().create::<ipc_threadsafe::Service>().unwrap();
         let deadline = std::time::Instant::now() + Duration::from_secs(30);
         loop {
             let opened = node.service_builder(&name).publish_subscribe::<[u8]>().user_header::<FrameHeader>().open();
@@ -1217,13 +1251,20 @@ mod tests {
     fn larger_frames_grow_the_slice() {
         let name = unique("grow");
         let node = ChiroNode::new("chiro-test-grow").unwrap();
-        let sizing = ServiceSizing { max_frame_bytes: 1024, max_subscribers: 1, subscriber_buffer: 2, max_loans: 1 };
+        let sizing = ServiceSizing {
+            max_frame_bytes: 1024,
+            max_subscribers: 1,
+            subscriber_buffer: 2,
+            subscriber_borrowed: 2,
+            max_loans: 1,
+        };
         let mut publisher = node.publisher(&name, sizing).unwrap();
         let sub = node.subscriber(&name, sizing).unwrap();
         publisher.publish(FrameHeader::default(), &vec![7u8; 5000]).unwrap();
         let f = sub.receive().unwrap().unwrap();
         assert_eq!(f.bytes().len(), 5000);
         assert!(f.bytes().iter().all(|b| *b == 7));
-        assert_eq!(sizing.shared_memory_bytes(), 3 * (1024 + std::mem::size_of::<FrameHeader>()));
+        // One subscriber with 2 buffered and 2 borrowed, plus the loan.
+        assert_eq!(sizing.shared_memory_bytes(), 5 * (1024 + std::mem::size_of::<FrameHeader>()));
     }
 }

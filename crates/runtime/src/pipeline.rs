@@ -12,6 +12,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+mod bus;
+
 use crate::import::topics;
 use crate::log::{LogError, LogMessage, LogPlan, LogWriter, OrderedMessages};
 use crate::wire::{self, Header, PoseStampedMsg, RosMessage, TfMessage, TransformStampedMsg, WireError};
@@ -60,6 +62,73 @@ pub enum PipelineError {
     Panicked(String),
 }
 
+/// A message's bytes: built on the heap (a stage's output, a message read from a log), or a
+/// sample in iceoryx2 shared memory that every stage reads in place. Cloning shares the bytes
+/// (a stage that keeps a frame until it pairs up keeps the sample, not a copy); the bytes
+/// themselves are reached through `Deref<Target = [u8]>`.
+#[derive(Clone)]
+pub struct Payload(PayloadBytes);
+
+#[derive(Clone)]
+enum PayloadBytes {
+    Heap(Arc<[u8]>),
+    Shared(Arc<crate::ipc::Frame>),
+}
+
+impl Payload {
+    /// Whether the bytes are a sample in iceoryx2 shared memory (read in place, not copied).
+    pub fn is_shared_memory(&self) -> bool {
+        matches!(self.0, PayloadBytes::Shared(_))
+    }
+}
+
+impl std::ops::Deref for Payload {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match &self.0 {
+            PayloadBytes::Heap(b) => b,
+            PayloadBytes::Shared(f) => f.bytes(),
+        }
+    }
+}
+
+impl std::fmt::Debug for Payload {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let place = if self.is_shared_memory() { "shared memory" } else { "heap" };
+        write!(f, "Payload({} bytes, {place})", self.len())
+    }
+}
+
+impl PartialEq for Payload {
+    fn eq(&self, other: &Self) -> bool {
+        **self == **other
+    }
+}
+
+impl From<Vec<u8>> for Payload {
+    fn from(v: Vec<u8>) -> Self {
+        Payload(PayloadBytes::Heap(v.into()))
+    }
+}
+
+impl From<&[u8]> for Payload {
+    fn from(v: &[u8]) -> Self {
+        Payload(PayloadBytes::Heap(v.into()))
+    }
+}
+
+impl From<Arc<[u8]>> for Payload {
+    fn from(v: Arc<[u8]>) -> Self {
+        Payload(PayloadBytes::Heap(v))
+    }
+}
+
+impl From<crate::ipc::Frame> for Payload {
+    fn from(f: crate::ipc::Frame) -> Self {
+        Payload(PayloadBytes::Shared(Arc::new(f)))
+    }
+}
+
 /// One message between stages: a topic with its encoding and schema, a time and the bytes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Envelope {
@@ -72,7 +141,7 @@ pub struct Envelope {
     /// Log time, ns.
     pub log_time_ns: u64,
     /// The payload (shared, never copied between stages).
-    pub data: Arc<[u8]>,
+    pub data: Payload,
 }
 
 impl Envelope {
@@ -822,6 +891,9 @@ fn stage_err(stage: &dyn Stage, e: Option<&Envelope>, cause: String) -> Pipeline
     }
 }
 
+/// Lock-step: every message through every stage in a fixed order, on the run's iceoryx2
+/// services ([`bus`]): each message a stage takes is written once into shared memory and read
+/// there in place.
 fn run_lockstep(
     inputs: &Inputs,
     mut stages: Vec<Box<dyn Stage>>,
@@ -834,7 +906,7 @@ fn run_lockstep(
     for s in stages.iter_mut() {
         s.start().map_err(|c| stage_err(s.as_ref(), None, c))?;
     }
-    let mut out = Vec::new();
+    let mut bus = bus::Bus::new()?;
     let mut next_diag = None;
     let mut played = Played::default();
     for (i, e) in inputs.stream().enumerate() {
@@ -851,78 +923,86 @@ fn run_lockstep(
         };
         played.read += 1;
         played.last_time_ns = e.log_time_ns;
-        let read = played.read;
         write_envelope(w, &e)?;
         let input_time_ns = e.log_time_ns;
-        // The input, then (in order) what stages emit on their routed topics, each through the
-        // stages after its producer.
-        let mut work: VecDeque<(Envelope, usize)> = VecDeque::from([(e, 0)]);
-        while let Some((e, first)) = work.pop_front() {
-            for (k, (s, st)) in stages.iter_mut().zip(stats.iter_mut()).enumerate().skip(first) {
-                if !s.accepts(&e.topic) {
-                    continue;
-                }
-                out.clear();
-                s.process(&e, &mut out).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
-                st.processed += 1;
-                st.emitted += out.len() as u64;
-                st.failed = s.failed();
-                for o in out.drain(..) {
-                    write_envelope(w, &o)?;
-                    if s.outputs().contains(&&*o.topic) {
-                        work.push_back((o, k + 1));
-                    }
-                }
-            }
-        }
+        bus.publish(&e, 0, &stages)?;
+        flow(VecDeque::from([(e, 0)]), &mut stages, &mut stats, &mut bus, w)?;
         // Counters only (no timings): the output stays byte-identical.
         if diagnostics_due(&mut next_diag, input_time_ns, cfg.diagnostics_period_s) {
             for (s, st) in stages.iter().zip(stats.iter_mut()) {
                 st.counters = s.counters();
             }
-            let diag = serde_json::json!({ "pace": Pace::Lockstep, "input_messages": read, "stages": stats });
+            let diag = serde_json::json!({ "pace": Pace::Lockstep, "input_messages": played.read, "stages": stats });
             write_envelope(w, &Envelope::json(topics::DIAGNOSTICS, input_time_ns, &diag))?;
         }
     }
     for k in 0..stages.len() {
         let Some(s) = stages.get_mut(k) else { continue };
-        out.clear();
+        let mut out = Vec::new();
         s.stop(&mut out).map_err(|c| stage_err(s.as_ref(), None, c))?;
         if let Some(st) = stats.get_mut(k) {
             st.emitted += out.len() as u64;
         }
-        let mut work: VecDeque<(Envelope, usize)> = VecDeque::new();
-        for o in out.drain(..) {
-            write_envelope(w, &o)?;
-            if s.outputs().contains(&&*o.topic) {
-                work.push_back((o, k + 1));
-            }
-        }
         // A stopping stage's routed outputs still go through the stages after it.
-        while let Some((e, first)) = work.pop_front() {
-            for (j, (s, st)) in stages.iter_mut().zip(stats.iter_mut()).enumerate().skip(first) {
-                if !s.accepts(&e.topic) {
-                    continue;
-                }
-                let mut more = Vec::new();
-                s.process(&e, &mut more).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
-                st.processed += 1;
-                st.emitted += more.len() as u64;
-                st.failed = s.failed();
-                for o in more {
-                    write_envelope(w, &o)?;
-                    if s.outputs().contains(&&*o.topic) {
-                        work.push_back((o, j + 1));
-                    }
-                }
-            }
-        }
+        let routed = route(k, out, &stages, &mut bus, w)?;
+        flow(routed, &mut stages, &mut stats, &mut bus, w)?;
     }
     for (s, st) in stages.iter().zip(stats.iter_mut()) {
         st.counters = s.counters();
         st.idle_reason = s.idle_reason();
     }
+    tracing::debug!("lock-step: {} inputs delivered in place through iceoryx2", bus.delivered);
     Ok((stats, played))
+}
+
+/// Records the outputs of stage `k`; those on its routed topics are published for the stages
+/// after it and returned as work.
+fn route(
+    k: usize,
+    out: Vec<Envelope>,
+    stages: &[Box<dyn Stage>],
+    bus: &mut bus::Bus,
+    w: &mut LogWriter,
+) -> Result<VecDeque<(Envelope, usize)>, PipelineError> {
+    let mut work = VecDeque::new();
+    for o in out {
+        write_envelope(w, &o)?;
+        if stages.get(k).is_some_and(|s| s.outputs().contains(&&*o.topic)) {
+            bus.publish(&o, k + 1, stages)?;
+            work.push_back((o, k + 1));
+        }
+    }
+    Ok(work)
+}
+
+/// Runs the work items (a message and the first stage it may go to), in order, through every
+/// stage from there that accepts it; routed outputs join the queue.
+fn flow(
+    mut work: VecDeque<(Envelope, usize)>,
+    stages: &mut [Box<dyn Stage>],
+    stats: &mut [StageStats],
+    bus: &mut bus::Bus,
+    w: &mut LogWriter,
+) -> Result<(), PipelineError> {
+    while let Some((e, first)) = work.pop_front() {
+        for k in first..stages.len() {
+            let Some(s) = stages.get_mut(k) else { continue };
+            if !s.accepts(&e.topic) {
+                continue;
+            }
+            let input = bus.take(&e, k, s.as_ref())?;
+            let mut out = Vec::new();
+            s.process(&input, &mut out).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
+            drop(input);
+            if let Some(st) = stats.get_mut(k) {
+                st.processed += 1;
+                st.emitted += out.len() as u64;
+                st.failed = s.failed();
+            }
+            work.extend(route(k, out, stages, bus, w)?);
+        }
+    }
+    Ok(())
 }
 
 /// One producer of queue `j` is done; the last one closes it.
@@ -1312,6 +1392,62 @@ mod tests {
             assert_eq!(msgs.iter().filter(|m| m.topic == "/routed").count(), 6, "{pace:?}");
             assert_eq!(msgs.iter().filter(|m| m.topic == "/recorded").count(), 5, "{pace:?}");
         }
+    }
+
+    /// Keeps every input it takes (as the TSDF stage keeps frames until they pair up) and
+    /// notes where its bytes were when it got them.
+    #[derive(Default)]
+    struct Keeper {
+        kept: Vec<(Payload, usize)>,
+    }
+    impl Stage for Keeper {
+        fn name(&self) -> &str {
+            "keeper"
+        }
+        fn accepts(&self, topic: &str) -> bool {
+            topic == "/img"
+        }
+        fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
+            self.kept.push((input.data.clone(), input.data.as_ptr() as usize));
+            out.push(Envelope::json("/seen", input.log_time_ns, &serde_json::json!({})));
+            Ok(())
+        }
+        fn stop(&mut self, _: &mut Vec<Envelope>) -> Result<(), String> {
+            // Regression guard against a copying transport: every frame a stage received is a
+            // sample in iceoryx2 shared memory, still where it was when received, with its bytes.
+            for (i, (p, at)) in self.kept.iter().enumerate() {
+                if !p.is_shared_memory() || p.as_ptr() as usize != *at || p.len() != 100_000 {
+                    return Err(format!("frame {i}: {p:?} at {:#x}, received at {at:#x}", p.as_ptr() as usize));
+                }
+                if p.iter().any(|&b| b != i as u8) {
+                    return Err(format!("frame {i}: its bytes changed"));
+                }
+            }
+            Ok(())
+        }
+    }
+
+    /// Lock-step over iceoryx2: a stage reads each frame in place in shared memory, can keep
+    /// it, and the kept frames are distinct samples (no copy, no reuse while held).
+    #[test]
+    fn lockstep_stages_read_frames_in_place_in_shared_memory() {
+        let tmp = tempfile::tempdir().unwrap();
+        let input = tmp.path().join("in.mcap");
+        let mut w = LogWriter::create(&input).unwrap();
+        let img = w.channel("/img", "cdr", None).unwrap();
+        for t in 0..8u64 {
+            w.write(img, t * 100_000_000, &vec![t as u8; 100_000]).unwrap();
+        }
+        w.finish().unwrap();
+        let report = run(
+            &input,
+            &tmp.path().join("out.mcap"),
+            vec![Box::new(Keeper::default())],
+            Pace::Lockstep,
+            &RuntimeConfig::default(),
+        )
+        .unwrap();
+        assert_eq!((report.stages[0].processed, report.stages[0].emitted), (8, 8));
     }
 
     #[test]

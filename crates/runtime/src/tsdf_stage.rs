@@ -309,8 +309,8 @@ pub struct TsdfStage {
     counters: TsdfCounters,
     mesher: Mesher,
     camera: Option<PinholeCamera>,
-    depth: BTreeMap<u64, Arc<[u8]>>,
-    color: BTreeMap<u64, Arc<[u8]>>,
+    depth: BTreeMap<u64, crate::pipeline::Payload>,
+    color: BTreeMap<u64, crate::pipeline::Payload>,
     /// The poses waiting for their depth image, with their frame.
     poses: BTreeMap<u64, (Isometry3<f64>, String)>,
     /// The frame of the poses fused (`world` until the first).
@@ -319,7 +319,7 @@ pub struct TsdfStage {
     semantics_kind: SemanticsKind,
     /// [`wire::label_map_id`] of the label map in use.
     label_map_id: String,
-    labels: BTreeMap<u64, Arc<[u8]>>,
+    labels: BTreeMap<u64, crate::pipeline::Payload>,
     classes: usize,
     probabilities: Vec<f32>,
     hsg: Option<HsgState>,
