@@ -1,7 +1,9 @@
-//! chiro-runtime: iceoryx2 publish→receive latency of a frame against a copy through a std
-//! channel, 64 KiB to 8 MiB (the 640×480 RGB frame is 921,600 B). Each iteration loans and
-//! fills the frame outside the timed span (the producer writes it once either way), then
-//! times send → receive → read the last byte; the baseline times clone → send → recv → read.
+//! chiro-runtime: iceoryx2 publish→receive latency of a frame written in place, 64 KiB to
+//! 8 MiB (the 640×480 RGB frame is 921,600 B). Each iteration loans and fills the frame outside
+//! the timed span (the producer writes it once either way), then times send → receive → read
+//! the last byte. Baselines in the same run: the copy-in/copy-out hop (publish a copy of the
+//! bytes, copy the received sample into an `Arc`), a plain `memcpy` of the frame, and
+//! clone → send → recv → read through a std channel.
 //!
 //! MCAP throughput on the shared files (`../shared/data/mcap`, or `CHIRO_DATA_DIR`): reading
 //! (the scan behind `chiro info`, in memory; MB/s of file bytes), and writing their messages
@@ -48,8 +50,25 @@ fn bench(c: &mut Criterion) {
                 total
             })
         });
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(2);
+        // The old hop of `chiro node` (before the in-place path): the producer's bytes copied
+        // into the loan, the received sample copied out into an `Arc`.
         let src = vec![1u8; size];
+        g.bench_with_input(BenchmarkId::new("iceoryx2_copy_in_out", size), &size, |b, &size| {
+            b.iter(|| {
+                publisher.publish(FrameHeader::default(), &src).expect("publish");
+                let f = subscriber.receive().expect("receive").expect("a frame");
+                let owned: std::sync::Arc<[u8]> = f.bytes().into();
+                black_box(owned[size - 1]);
+            })
+        });
+        let mut dst = vec![0u8; size];
+        g.bench_with_input(BenchmarkId::new("memcpy", size), &size, |b, &size| {
+            b.iter(|| {
+                dst.copy_from_slice(black_box(&src));
+                black_box(dst[size - 1]);
+            })
+        });
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(2);
         g.bench_with_input(BenchmarkId::new("std_channel_copy", size), &size, |b, &size| {
             b.iter(|| {
                 tx.send(src.clone()).expect("send");

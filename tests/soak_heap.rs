@@ -66,8 +66,8 @@ static ALLOCATOR: Counting = Counting;
 
 const PASSES: u32 = 6;
 
-/// Samples the live heap at the first message of each pass (last in the pipeline, so every
-/// stage has finished the previous pass).
+/// Samples the live heap once a pass (last in the pipeline, so every stage has finished the
+/// messages before).
 struct Probe {
     first_ns: u64,
     period_ns: u64,
@@ -83,9 +83,15 @@ impl Stage for Probe {
         true
     }
     fn process(&mut self, input: &Envelope, _out: &mut Vec<Envelope>) -> Result<(), String> {
-        let pass = (input.log_time_ns - self.first_ns) / self.period_ns;
-        if self.pass != Some(pass) {
+        // Half way through each pass: the log reader (its own thread, streaming the file with a
+        // bounded read-ahead) reopens the file at each pass start, so there its queue is at a
+        // random fill. Half way, after a moment to settle, it waits on a full queue of the same
+        // messages every pass.
+        let into = input.log_time_ns - self.first_ns;
+        let pass = into / self.period_ns;
+        if self.pass != Some(pass) && into % self.period_ns >= self.period_ns / 2 {
             self.pass = Some(pass);
+            std::thread::sleep(std::time::Duration::from_millis(100));
             let live = LIVE.load(Ordering::Relaxed);
             self.samples.lock().unwrap().push(live);
         }

@@ -82,8 +82,11 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     match args.what {
         ExportWhat::Trajectory { log, format: TrajectoryFormat::Tum, topic, frame, output } => {
             let mut poses: Vec<PoseStampedMsg> = Vec::new();
+            // The channel's type decides how it reads (PoseStamped, PoseWithCovarianceStamped,
+            // Odometry); any other type is refused, naming it.
             for m in chiro_runtime::log::read_messages(&log)?.iter().filter(|m| m.topic == topic) {
-                poses.push(wire::decode(&m.data).with_context(|| format!("{}: a {topic} message", log.display()))?);
+                let pose = wire::pose_from(&topic, m.schema_name.as_deref(), &m.data);
+                poses.push(pose.with_context(|| format!("{}: a {topic} message", log.display()))?);
             }
             anyhow::ensure!(!poses.is_empty(), "{}: no {topic} messages", log.display());
             let frames: std::collections::BTreeSet<String> = poses.iter().map(|p| p.header.frame_id.clone()).collect();

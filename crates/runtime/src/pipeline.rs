@@ -16,7 +16,7 @@ mod bus;
 
 use crate::import::topics;
 use crate::log::{LogError, LogMessage, LogPlan, LogWriter, OrderedMessages};
-use crate::wire::{self, Header, PoseStampedMsg, RosMessage, TfMessage, TransformStampedMsg, WireError};
+use crate::wire::{self, Header, PoseStampedMsg, RosMessage, TfMessage, TransformStampedMsg};
 
 /// How a log is paced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -452,7 +452,10 @@ impl Stage for PoseStage {
         topic == self.source_topic
     }
     fn process(&mut self, input: &Envelope, out: &mut Vec<Envelope>) -> Result<(), String> {
-        let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e: WireError| e.to_string())?;
+        // The channel's type decides how it reads (PoseStamped, PoseWithCovarianceStamped,
+        // Odometry); another type is an error naming topic, found and expected types.
+        let schema = input.schema.as_ref().map(|s| s.0.as_str());
+        let p = wire::pose_from(&input.topic, schema, &input.data).map_err(|e| e.to_string())?;
         let q = &p.orientation;
         let norm = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
         if !(norm.is_finite() && (norm - 1.0).abs() < 1e-3) {

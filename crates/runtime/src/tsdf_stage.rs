@@ -39,7 +39,7 @@ use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Vector3};
 
 use crate::import::topics;
 use crate::pipeline::{Envelope, Stage};
-use crate::wire::{self, CameraInfoMsg, ClassProbabilitiesMsg, ImageMsg, PoseStampedMsg, StringMsg};
+use crate::wire::{self, CameraInfoMsg, ClassProbabilitiesMsg, ImageMsg, StringMsg};
 
 /// The probability a log's label image (`runtime.labels_source`: annotations, the simulator's
 /// true labels) gives its pixel's class, the rest shared by the others. A label image has no
@@ -683,7 +683,8 @@ impl Stage for TsdfStage {
                 return self.maybe_build_graph(t, out);
             }
             topic if topic == self.pose_source => {
-                let p: PoseStampedMsg = wire::decode(&input.data).map_err(|e| e.to_string())?;
+                let schema = input.schema.as_ref().map(|s| s.0.as_str());
+                let p = wire::pose_from(&input.topic, schema, &input.data).map_err(|e| e.to_string())?;
                 let iso = p.isometry();
                 self.counters.poses_received += 1;
                 let frame = if p.header.frame_id.is_empty() { "world".to_owned() } else { p.header.frame_id };
@@ -1059,8 +1060,8 @@ mod tests {
             step: 2 * w,
             data: &depth,
         };
-        let pose = PoseStampedMsg { header: Header::new(Stamp::ZERO, pose_frame), ..Default::default() };
-        let pose = PoseStampedMsg { orientation: wire::Quaternion { w: 1.0, ..pose.orientation }, ..pose };
+        let pose = wire::PoseStampedMsg { header: Header::new(Stamp::ZERO, pose_frame), ..Default::default() };
+        let pose = wire::PoseStampedMsg { orientation: wire::Quaternion { w: 1.0, ..pose.orientation }, ..pose };
         let mut out = Vec::new();
         for e in [
             Envelope::ros(topics::COLOR_INFO, 1, &info),

@@ -404,6 +404,9 @@ macro_rules! schema {
     };
 }
 
+mod poses;
+pub use poses::{OdometryMsg, POSE_INPUT_TYPES, PoseInputError, PoseWithCovarianceStampedMsg, pose_from};
+
 #[cfg(test)]
 const HEADER_DEF: &str = "builtin_interfaces/Time stamp\nstring frame_id\n";
 #[cfg(test)]
