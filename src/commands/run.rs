@@ -94,14 +94,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         output.display(),
         t_start.elapsed().as_secs_f64()
     );
-    for s in &report.stages {
+    for (i, s) in report.stages.iter().enumerate() {
+        let busy = report.busy_s.get(i).map_or_else(String::new, |b| format!(", busy {b:.2} s"));
         let failed = if s.failed > 0 { format!(", {} failed", s.failed) } else { String::new() };
         let latency = match (s.mean_latency_us, s.max_latency_us) {
             (Some(mean), Some(max)) => format!(", latency mean {mean:.0} us, max {max:.0} us"),
             _ => String::new(),
         };
         println!(
-            "  stage {}: {} processed, {} dropped, {} emitted{failed}{latency}",
+            "  stage {}: {} processed, {} dropped, {} emitted{failed}{latency}{busy}",
             s.stage, s.processed, s.dropped, s.emitted
         );
     }

@@ -51,7 +51,7 @@ pub mod sim_topics {
 #[command(after_help = "\
 MCAP topics (-o): /camera/color/image_raw (rgb8), /camera/color/camera_info, /camera/depth/image_raw \
 (16UC1 mm, noisy, 0 = invalid), /camera/labels/image_raw (mono8), /camera/instances/image_raw (mono16), \
-/ground_truth/pose (world_from_camera at each frame: `chiro run`'s default pose source), /imu, /gnss/raw \
+/ground_truth/pose (world_from_camera at each frame: for scoring; `chiro run` maps at the estimator's poses unless a config names it), /imu, /gnss/raw \
 (chiro_msgs/GnssEpoch), /sim/truth/state (chiro_msgs/SimState: pose, velocity, IMU biases), /sim/truth/gnss \
 (chiro_msgs/SimGnssTruth: receiver clock bias and drift, per-satellite geometry and errors), /sim/truth/fix, \
 /tf_static, /sim/scene_graph and /sim/label_map (std_msgs/String, once), /gnss/rinex/nav (the broadcast \

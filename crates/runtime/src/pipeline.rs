@@ -398,6 +398,9 @@ pub struct RunReport {
     pub input_messages: u64,
     /// Per stage.
     pub stages: Vec<StageStats>,
+    /// Per stage, the wall time spent in its `process` and `stop` calls, s (not in the output
+    /// log, which stays byte-identical in lock-step).
+    pub busy_s: Vec<f64>,
 }
 
 /// The stages of a finished run that did no work, one line each saying how: a stage that took
@@ -480,10 +483,12 @@ impl Stage for PoseStage {
 pub struct RuntimeConfig {
     /// Input queue length of each stage (oldest dropped beyond it, except in lockstep).
     pub queue_capacity: usize,
-    /// Where the mapping stages take their poses from (`geometry_msgs/PoseStamped`
-    /// `world_from_camera`): `ground_truth` (the log's [`topics::GROUND_TRUTH_POSE`]),
-    /// `estimator` (the estimator stage's camera poses; needs `[estimator] enabled`) or a log
-    /// topic (default: the ground-truth topic).
+    /// Where the mapping stages take their poses from (`world_from_camera` as
+    /// `geometry_msgs/PoseStamped`, `PoseWithCovarianceStamped` or `nav_msgs/Odometry`):
+    /// `ground_truth` (the log's [`topics::GROUND_TRUTH_POSE`]), `estimator` (the estimator
+    /// stage's camera poses; needs `[estimator] enabled`) or a log topic. Default here: the
+    /// ground-truth topic; `chiro run` takes `estimator` on a log with a camera and an IMU when
+    /// the file does not set it ([`crate::fit`]).
     pub pose_source: String,
     /// Output chunk size, bytes (the most a crash loses).
     pub chunk_bytes: u64,
@@ -849,7 +854,14 @@ pub fn run_with(
     match played.damage {
         // What came before the damage went through every stage and is in the finished output.
         Some(cause) => Err(PipelineError::InputDamaged { cause, messages: played.read as u64 }),
-        None => Ok(RunReport { input_messages: played.read as u64, stages: stats }),
+        None => {
+            let busy_s = if played.busy_ns.is_empty() {
+                stats.iter().map(|s| s.mean_latency_us.unwrap_or(0.0) * 1e-6 * s.processed as f64).collect()
+            } else {
+                played.busy_ns.iter().map(|&ns| ns as f64 * 1e-9).collect()
+            };
+            Ok(RunReport { input_messages: played.read as u64, stages: stats, busy_s })
+        }
     }
 }
 
@@ -864,6 +876,8 @@ struct Played {
     stopped: bool,
     /// The input's damage that ended the reading.
     damage: Option<LogError>,
+    /// Lock-step: per stage, ns spent in its calls.
+    busy_ns: Vec<u64>,
 }
 
 /// Whether a diagnostics message is due at `t` (period boundary of log time crossed).
@@ -911,7 +925,7 @@ fn run_lockstep(
     }
     let mut bus = bus::Bus::new()?;
     let mut next_diag = None;
-    let mut played = Played::default();
+    let mut played = Played { busy_ns: vec![0; stages.len()], ..Played::default() };
     for (i, e) in inputs.stream().enumerate() {
         if stopped(i) {
             played.stopped = true;
@@ -929,7 +943,7 @@ fn run_lockstep(
         write_envelope(w, &e)?;
         let input_time_ns = e.log_time_ns;
         bus.publish(&e, 0, &stages)?;
-        flow(VecDeque::from([(e, 0)]), &mut stages, &mut stats, &mut bus, w)?;
+        flow(VecDeque::from([(e, 0)]), &mut stages, &mut stats, &mut played.busy_ns, &mut bus, w)?;
         // Counters only (no timings): the output stays byte-identical.
         if diagnostics_due(&mut next_diag, input_time_ns, cfg.diagnostics_period_s) {
             for (s, st) in stages.iter().zip(stats.iter_mut()) {
@@ -942,13 +956,17 @@ fn run_lockstep(
     for k in 0..stages.len() {
         let Some(s) = stages.get_mut(k) else { continue };
         let mut out = Vec::new();
+        let t0 = Instant::now();
         s.stop(&mut out).map_err(|c| stage_err(s.as_ref(), None, c))?;
+        if let Some(b) = played.busy_ns.get_mut(k) {
+            *b += u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX);
+        }
         if let Some(st) = stats.get_mut(k) {
             st.emitted += out.len() as u64;
         }
         // A stopping stage's routed outputs still go through the stages after it.
         let routed = route(k, out, &stages, &mut bus, w)?;
-        flow(routed, &mut stages, &mut stats, &mut bus, w)?;
+        flow(routed, &mut stages, &mut stats, &mut played.busy_ns, &mut bus, w)?;
     }
     for (s, st) in stages.iter().zip(stats.iter_mut()) {
         st.counters = s.counters();
@@ -984,6 +1002,7 @@ fn flow(
     mut work: VecDeque<(Envelope, usize)>,
     stages: &mut [Box<dyn Stage>],
     stats: &mut [StageStats],
+    busy_ns: &mut [u64],
     bus: &mut bus::Bus,
     w: &mut LogWriter,
 ) -> Result<(), PipelineError> {
@@ -995,7 +1014,11 @@ fn flow(
             }
             let input = bus.take(&e, k, s.as_ref())?;
             let mut out = Vec::new();
+            let t0 = Instant::now();
             s.process(&input, &mut out).map_err(|c| stage_err(s.as_ref(), Some(&e), c))?;
+            if let Some(b) = busy_ns.get_mut(k) {
+                *b += u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            }
             drop(input);
             if let Some(st) = stats.get_mut(k) {
                 st.processed += 1;

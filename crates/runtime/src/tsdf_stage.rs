@@ -524,7 +524,8 @@ impl TsdfStage {
             hi = hi.sup(&(o + Vector3::repeat(bs)));
         }
         let center = nalgebra::center(&lo, &hi);
-        h.esdf.update(self.map.tsdf(), &center, (hi - lo).norm() / 2.0);
+        // Only the blocks a TSDF change since the last build can affect are recomputed.
+        h.esdf.update_incremental(self.map.tsdf(), &center, (hi - lo).norm() / 2.0);
         let volume = TsdfVolume::new(&self.map, &h.esdf);
         let stamp = Stamp::from_nanos(i64::try_from(t).unwrap_or(i64::MAX));
         h.builder.update(&mut h.graph, &volume, stamp).map_err(|e| format!("scene graph: {e}"))?;
