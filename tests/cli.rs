@@ -77,6 +77,7 @@ fn info_on_every_shared_mcap_file_exits_cleanly() {
         .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
         .join("mcap");
     if !dir.is_dir() {
+        assert!(std::env::var_os("CI").is_none(), "the shared data is missing in CI (set CHIRO_DATA_DIR)");
         eprintln!("SKIP: no {} (set CHIRO_DATA_DIR)", dir.display());
         return;
     }
@@ -112,6 +113,7 @@ fn run_reads_a_log_with_configured_topic_names() {
         .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
         .join("rgbd-7scenes");
     if !data.is_dir() {
+        assert!(std::env::var_os("CI").is_none(), "the shared data is missing in CI (set CHIRO_DATA_DIR)");
         eprintln!("SKIP: no {} (set CHIRO_DATA_DIR)", data.display());
         return;
     }
@@ -279,4 +281,40 @@ fn run_prints_no_iceoryx2_config_warning() {
     assert!(!quiet.contains(WARNING), "{quiet}");
     let asked = run(tmp.path().join("asked.mcap").to_str().unwrap(), Some("warn"));
     assert!(asked.contains(WARNING), "IOX2_LOG_LEVEL=warn shows iceoryx2's lookup: {asked}");
+}
+
+/// A rosbag2 directory (`ros2 bag record -s mcap`: `metadata.yaml` beside the `.mcap`) is read
+/// as its MCAP file; one with several files is refused naming them (issue 20: it failed with
+/// "Is a directory").
+#[test]
+fn run_reads_a_rosbag2_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |n: &str| tmp.path().join(n).to_str().unwrap().to_owned();
+    let bag = tmp.path().join("bag");
+    std::fs::create_dir(&bag).unwrap();
+    let sim = chiro(&["sim", "--duration", "1", "--resolution", "32x24", "-o", &p("bag/bag_0.mcap")]);
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    std::fs::write(
+        bag.join("metadata.yaml"),
+        "rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n  relative_file_paths:\n    - bag_0.mcap\n  duration:\n    nanoseconds: 1000000000\n",
+    )
+    .unwrap();
+    // The map at the simulator's poses only (every value written out, nothing chosen).
+    let cfg = chiro_runtime::config::Config::default().to_toml_string();
+    std::fs::write(p("c.toml"), cfg).unwrap();
+    let from_dir = chiro(&["run", &p("bag"), "-o", &p("a.mcap"), "-c", &p("c.toml")]);
+    assert!(from_dir.status.success(), "{}", String::from_utf8_lossy(&from_dir.stderr));
+    let from_file = chiro(&["run", &p("bag/bag_0.mcap"), "-o", &p("b.mcap"), "-c", &p("c.toml")]);
+    assert!(from_file.status.success(), "{}", String::from_utf8_lossy(&from_file.stderr));
+    assert_eq!(std::fs::read(p("a.mcap")).unwrap(), std::fs::read(p("b.mcap")).unwrap());
+    // Split bags: refused, naming the files.
+    std::fs::remove_file(bag.join("metadata.yaml")).unwrap();
+    std::fs::copy(bag.join("bag_0.mcap"), bag.join("bag_1.mcap")).unwrap();
+    let split = chiro(&["run", &p("bag"), "-o", &p("c.mcap")]);
+    let stderr = String::from_utf8_lossy(&split.stderr);
+    assert_eq!(split.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("not a rosbag2 directory of one MCAP file: 2 files") && stderr.contains("bag_1.mcap"),
+        "{stderr}"
+    );
 }

@@ -95,6 +95,8 @@ fn hsg_stage_publishes_a_scene_graph_with_a_story() {
 #[test]
 fn segnet_stage_publishes_label_images() {
     if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+        // `make test` sets it; in CI a missing ONNX Runtime is a failure, not a skip.
+        assert!(std::env::var_os("CI").is_none(), "ORT_DYLIB_PATH is not set in CI (make test sets it)");
         eprintln!("skipping segnet_stage_publishes_label_images: ORT_DYLIB_PATH is not set (make test sets it)");
         return;
     }

@@ -15,7 +15,8 @@ pub enum Pace {
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Input MCAP log (ROS 2 CDR messages and/or raw UBX).
+    /// Input MCAP log (ROS 2 CDR messages and/or raw UBX), or a rosbag2 directory
+    /// (`metadata.yaml` and its `.mcap`).
     pub log: Option<PathBuf>,
     /// Output MCAP log: inputs passed through plus poses, labels, mesh, scene graph, diagnostics.
     #[arg(short, long)]
@@ -55,7 +56,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         None => (Config::default(), Explicit::default()),
     };
-    let said = match &args.log {
+    // A rosbag2 directory stands for its MCAP file.
+    let log_path = args.log.as_deref().map(chiro_runtime::log::resolve_input).transpose()?;
+    let said = match &log_path {
         Some(log) => {
             let contents = LogContents::read(log, &cfg).with_context(|| format!("reading {}", log.display()))?;
             anyhow::ensure!(!contents.topics.is_empty(), "{}: the log has no messages; nothing to run", log.display());
@@ -67,7 +70,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         print!("{}", cfg.to_toml_string());
         return Ok(());
     }
-    let log = args.log.context("an input log is required (chiro run LOG.mcap -o OUT.mcap)")?;
+    let log = log_path.context("an input log is required (chiro run LOG.mcap -o OUT.mcap)")?;
     let output = args.output.context("an output log is required (-o OUT.mcap)")?;
     for line in &said {
         eprintln!("chiro run: {line}");

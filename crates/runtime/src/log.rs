@@ -946,6 +946,62 @@ pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
     }
 }
 
+/// The MCAP file of an input path: the path itself, or for a rosbag2 directory (what
+/// `ros2 bag record -s mcap` writes: `metadata.yaml` beside the `.mcap`) its one MCAP file, as
+/// `metadata.yaml`'s `relative_file_paths` names it (or the directory's only `.mcap` without
+/// one). A bag split into several files is refused, naming them.
+pub fn resolve_input(path: &Path) -> Result<PathBuf, LogError> {
+    if !path.is_dir() {
+        return Ok(path.to_owned());
+    }
+    let io = |cause| LogError::Io { path: path.to_owned(), cause };
+    let not_a_bag = |what: String| {
+        io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("not a rosbag2 directory of one MCAP file: {what}"),
+        ))
+    };
+    let mut files: Vec<PathBuf> = match std::fs::read_to_string(path.join("metadata.yaml")) {
+        Ok(yaml) => bag_files(&yaml).into_iter().map(|f| path.join(f)).collect(),
+        Err(_) => {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+                .map_err(io)?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                .collect();
+            v.sort();
+            v
+        }
+    };
+    match files.len() {
+        1 => Ok(files.remove(0)),
+        0 => Err(not_a_bag("no .mcap file in it (nor in its metadata.yaml)".into())),
+        n => Err(not_a_bag(format!(
+            "{n} files ({}); pass one of them",
+            files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ")
+        ))),
+    }
+}
+
+/// The `relative_file_paths` entries of a rosbag2 `metadata.yaml` (the list under that key,
+/// one `- name` a line).
+fn bag_files(yaml: &str) -> Vec<String> {
+    let mut files = Vec::new();
+    let mut inside = false;
+    for line in yaml.lines() {
+        let t = line.trim();
+        if t.starts_with("relative_file_paths:") {
+            inside = true;
+        } else if inside {
+            match t.strip_prefix("- ") {
+                Some(f) => files.push(f.trim().trim_matches(['"', '\'']).to_owned()),
+                None => break,
+            }
+        }
+    }
+    files
+}
+
 /// The payload of the first message on `topic` in file order (`None` if it has none); damage
 /// before it is an error.
 pub fn first_message(path: &Path, topic: &str) -> Result<Option<Vec<u8>>, LogError> {

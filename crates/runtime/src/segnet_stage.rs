@@ -234,6 +234,8 @@ mod tests {
     #[test]
     fn bad_frames_are_drops_good_ones_labels() {
         if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+            // `make test` sets it; in CI a missing ONNX Runtime is a failure, not a skip.
+            assert!(std::env::var_os("CI").is_none(), "ORT_DYLIB_PATH is not set in CI (make test sets it)");
             eprintln!("skipping bad_frames_are_drops_good_ones_labels: ORT_DYLIB_PATH is not set (make test sets it)");
             return;
         }
