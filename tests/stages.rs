@@ -425,3 +425,60 @@ fn a_stage_that_emits_nothing_fails_the_run() {
     assert!(stderr.contains("stage pose took no input"), "{stderr}");
     assert!(chiro_runtime::log::read_messages(&out).is_ok(), "the output is finished");
 }
+
+/// Depth stamped 4 ms after its colour frame (a RealSense without aligned timestamps): the
+/// estimator pairs them and the TSDF fuses at its poses within `runtime.sync_tolerance_s`
+/// (issue 20: every frame was `depth_missing`, the poses the identity, exit 0). With the
+/// tolerance at 0 nothing pairs, and the run says so and fails.
+#[test]
+fn depth_a_few_ms_after_colour_is_paired() {
+    use chiro_runtime::log::{LogWriter, read_messages};
+    use chiro_runtime::wire::{self, ImageMsg};
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("office.mcap");
+    ok(&["sim", "--scenario", "two-story-office", "--duration", "8", "--resolution", "160x120", "-o", s(&log)]);
+    let shifted = tmp.path().join("shifted.mcap");
+    let mut w = LogWriter::create(&shifted).unwrap();
+    const LATE_NS: u64 = 4_000_000;
+    for m in read_messages(&log).unwrap() {
+        let schema = match (&m.schema_name, &m.schema_encoding, &m.schema_data) {
+            (Some(n), Some(e), Some(d)) => Some((n.as_str(), e.as_str(), &d[..])),
+            _ => None,
+        };
+        let id = w.channel(&m.topic, &m.message_encoding, schema).unwrap();
+        if m.topic == topics::DEPTH {
+            let mut img: ImageMsg = wire::decode(&m.data).unwrap();
+            let ns = u64::from(img.header.nanosec) + LATE_NS;
+            img.header.sec += i32::try_from(ns / 1_000_000_000).unwrap();
+            img.header.nanosec = u32::try_from(ns % 1_000_000_000).unwrap();
+            w.write(id, m.log_time_ns + LATE_NS, &wire::encode(&img)).unwrap();
+        } else {
+            w.write(id, m.log_time_ns, &m.data).unwrap();
+        }
+    }
+    w.finish().unwrap();
+    // The VIO with the simulator's front-end tuning (what `chiro run` picks on a simulated log).
+    let odometry = "[estimator]\nenabled = true\nmode = \"vio\"\nvio_grid_cell_px = 16\nvio_min_corner_score = 0.5\n\
+                    vio_min_tracked = 8\n[runtime]\npose_source = \"estimator\"\n";
+    let (out, summary) = run_twice(tmp.path(), &shifted, odometry);
+    let c = final_stage_diagnostics(&out, "tsdf")["counters"].clone();
+    let frames = c["depth_frames"].as_u64().unwrap();
+    let fused = c["frames_integrated"].as_u64().unwrap();
+    eprintln!("{summary}\ntsdf: {c}");
+    // As many as with equal stamps (run_without_a_config_is_the_whole_system: 44 of 81).
+    assert!(frames >= 80 && fused * 5 >= frames * 2, "{fused} of {frames} frames fused: {c}");
+    let poses: Vec<chiro_runtime::wire::PoseStampedMsg> = read_messages(&out)
+        .unwrap()
+        .iter()
+        .filter(|m| m.topic == chiro_runtime::estimator_stage::CAMERA_POSE)
+        .map(|m| wire::decode(&m.data).unwrap())
+        .collect();
+    let moved = poses.iter().filter(|p| p.position.x.abs() + p.position.y.abs() + p.position.z.abs() > 0.05).count();
+    assert!(moved > poses.len() / 2, "{moved} of {} camera poses moved from the start", poses.len());
+    // Exact stamps only: no depth pairs with its colour, the map gets no pose, the run fails.
+    let exact = whole_config(tmp.path(), "exact.toml", &format!("{odometry}sync_tolerance_s = 0.0\n"));
+    let e = chiro(&["run", s(&shifted), "-o", s(&tmp.path().join("e.mcap")), "-c", s(&exact)]);
+    let stderr = String::from_utf8_lossy(&e.stderr);
+    assert_eq!(e.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("stage tsdf took"), "{stderr}");
+}

@@ -395,6 +395,8 @@ pub struct EstimatorStage {
     rgbd: Option<RgbdOdometry>,
     /// `rgbd-odometry`: the colour frame waiting for its depth image.
     pending_color: Option<Envelope>,
+    /// How far apart a colour frame's and its depth image's stamps may be, ns.
+    sync_tolerance_ns: i64,
     /// `rgbd-odometry`: the latest frame's tracking problem (None: ok; no frame yet: initializing).
     rgbd_status: Option<Option<String>>,
     /// `rgbd-odometry`: the latest estimate's stamp.
@@ -473,6 +475,14 @@ fn quat(q: &UnitQuaternion<f64>) -> wire::Quaternion {
 }
 
 impl EstimatorStage {
+    /// Pairs a colour frame with a depth image whose stamp is within `tolerance_s` of its own
+    /// (`runtime.sync_tolerance_s`); 0 (the default of `new`): the same stamp only.
+    pub fn with_sync_tolerance(mut self, tolerance_s: f64) -> Self {
+        self.sync_tolerance_ns =
+            if tolerance_s.is_finite() && tolerance_s > 0.0 { (tolerance_s * 1e9) as i64 } else { 0 };
+        self
+    }
+
     /// A stage with `cfg` (validated here; a `nav_file` is read here).
     pub fn new(cfg: &EstimatorStageConfig) -> Result<Self, String> {
         cfg.validate()?;
@@ -509,6 +519,7 @@ impl EstimatorStage {
             last_log_time_ns: 0,
             rgbd: None,
             pending_color: None,
+            sync_tolerance_ns: 0,
             rgbd_status: None,
             rgbd_last_stamp: None,
             vio_ready: false,
@@ -917,7 +928,12 @@ impl EstimatorStage {
                 let stamps = wire::decode::<wire::ImageMsg>(&color.data)
                     .and_then(|c| wire::decode::<wire::ImageMsg>(&input.data).map(|d| (c.header, d.header)));
                 match stamps {
-                    Ok((c, d)) if header_stamp(&c) == header_stamp(&d) => self.on_rgbd_frame(&color, Some(input), out),
+                    Ok((c, d))
+                        if (header_stamp(&c).as_nanos() - header_stamp(&d).as_nanos()).abs()
+                            <= self.sync_tolerance_ns =>
+                    {
+                        self.on_rgbd_frame(&color, Some(input), out)
+                    }
                     Ok(_) => {
                         // Not this frame's depth: the colour frame goes without it.
                         self.skip("depth", "the depth image's stamp differs from the colour frame's".into());

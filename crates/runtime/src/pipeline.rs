@@ -505,6 +505,11 @@ pub struct RuntimeConfig {
     /// The log channel with the label map of `labels_source` (`std_msgs/String` of label-map
     /// JSON; default `/sim/label_map`, what `chiro sim` writes).
     pub label_map_source: String,
+    /// How far apart a depth image and the colour, pose and class probabilities it is fused
+    /// with may be, s: the nearest within this are paired, as `message_filters`'
+    /// ApproximateTime pairs them (a RealSense's depth comes a few ms after its colour).
+    /// Default 0.01 s, under a third of a 30 Hz frame period.
+    pub sync_tolerance_s: f64,
 }
 
 /// The topics of the input log that chiro reads (the `[runtime.topics]` table), defaults the
@@ -615,6 +620,7 @@ impl Default for RuntimeConfig {
             topics: InputTopics::default(),
             labels_source: String::new(),
             label_map_source: "/sim/label_map".to_owned(),
+            sync_tolerance_s: 0.01,
         }
     }
 }
@@ -654,6 +660,9 @@ impl RuntimeConfig {
                 "runtime.labels_source must be empty or a topic starting with '/', is {:?}",
                 self.labels_source
             ));
+        }
+        if !(self.sync_tolerance_s.is_finite() && (0.0..=1.0).contains(&self.sync_tolerance_s)) {
+            return Err(format!("runtime.sync_tolerance_s must be in 0..=1 s, is {}", self.sync_tolerance_s));
         }
         if !self.label_map_source.starts_with('/') {
             return Err(format!(

@@ -28,7 +28,9 @@ pub enum StageName {
 
 /// The TSDF stage of `cfg`, with the labels it fuses (a log channel, or segnet's).
 fn tsdf(cfg: &Config) -> Result<TsdfStage, String> {
-    let mut tsdf = TsdfStage::new(&cfg.tsdf, cfg.runtime.pose_topic()).map_err(|e| format!("tsdf stage: {e}"))?;
+    let mut tsdf = TsdfStage::new(&cfg.tsdf, cfg.runtime.pose_topic())
+        .map_err(|e| format!("tsdf stage: {e}"))?
+        .with_sync_tolerance(cfg.runtime.sync_tolerance_s);
     if !cfg.runtime.labels_source.is_empty() {
         tsdf = tsdf.with_labels(&cfg.runtime.labels_source, &cfg.runtime.label_map_source);
     } else if cfg.segnet.enabled {
@@ -38,7 +40,9 @@ fn tsdf(cfg: &Config) -> Result<TsdfStage, String> {
 }
 
 fn estimator(cfg: &Config) -> Result<EstimatorStage, String> {
-    EstimatorStage::new(&cfg.estimator).map_err(|e| format!("estimator stage ([estimator]): {e}"))
+    Ok(EstimatorStage::new(&cfg.estimator)
+        .map_err(|e| format!("estimator stage ([estimator]): {e}"))?
+        .with_sync_tolerance(cfg.runtime.sync_tolerance_s))
 }
 
 fn segnet(cfg: &Config) -> Result<SegnetStage, String> {
@@ -82,7 +86,11 @@ pub fn node_stage(cfg: &Config, name: StageName) -> Result<Box<dyn Stage>, Strin
             if !c.runs() {
                 return Err("the estimator stage needs [estimator] mode other than off".to_owned());
             }
-            Box::new(EstimatorStage::new(&c).map_err(|e| format!("estimator stage ([estimator]): {e}"))?)
+            Box::new(
+                EstimatorStage::new(&c)
+                    .map_err(|e| format!("estimator stage ([estimator]): {e}"))?
+                    .with_sync_tolerance(cfg.runtime.sync_tolerance_s),
+            )
         }
         StageName::Segnet => {
             let c = crate::segnet_stage::SegnetStageConfig { enabled: true, ..cfg.segnet.clone() };

@@ -302,6 +302,8 @@ pub struct TsdfStage {
     integrator: Integrator,
     bound: Option<(f64, usize)>,
     publish_mesh: bool,
+    /// How far apart in log time a depth image and its pose, colour and semantics may be, ns.
+    sync_tolerance_ns: u64,
     /// [`TsdfStageConfig::mesh_period_s`] in ns, and the log time of the next mesh update.
     mesh_period_ns: u64,
     next_mesh_ns: Option<u64>,
@@ -358,6 +360,7 @@ impl TsdfStage {
             integrator,
             bound,
             publish_mesh: true,
+            sync_tolerance_ns: 0,
             mesh_period_ns: (cfg.mesh_period_s * 1e9).round() as u64,
             next_mesh_ns: None,
             name: "tsdf",
@@ -383,6 +386,15 @@ impl TsdfStage {
 
     /// Also fuses `mono8` class-id images from `labels_topic`, with the label map (JSON in a
     /// `std_msgs/String`) from `label_map_topic`.
+    /// Matches a depth image with the pose, colour and semantics nearest in log time within
+    /// `tolerance_s` of it (as `message_filters`' ApproximateTime pairs a RealSense's depth
+    /// with its colour a few ms apart); 0 (the default of `new`): the same log time only.
+    pub fn with_sync_tolerance(mut self, tolerance_s: f64) -> Self {
+        self.sync_tolerance_ns =
+            if tolerance_s.is_finite() && tolerance_s > 0.0 { (tolerance_s * 1e9) as u64 } else { 0 };
+        self
+    }
+
     /// Each labelled pixel is fused at [`LABEL_IMAGE_CONFIDENCE`].
     pub fn with_labels(mut self, labels_topic: &str, label_map_topic: &str) -> Self {
         self.labels_source = Some((labels_topic.to_owned(), label_map_topic.to_owned()));
@@ -550,20 +562,32 @@ impl TsdfStage {
         Ok(())
     }
 
-    fn try_integrate(&mut self, t: u64, out: &mut Vec<Envelope>) -> Result<(), String> {
-        let (Some(depth_bytes), Some(pose), Some(camera)) = (self.depth.get(&t), self.poses.get(&t), self.camera)
-        else {
-            return Ok(());
-        };
+    /// The oldest waiting depth frame whose pose and (with semantics) probabilities came within
+    /// the sync tolerance of it: its time, the pose's and the semantics'.
+    fn matched_frame(&self) -> Option<(u64, u64, Option<u64>)> {
+        let tol = self.sync_tolerance_ns;
+        let semantics = self.map.label_map().is_some();
+        self.depth.keys().copied().find_map(|td| {
+            let tp = nearest(&self.poses, td, tol)?;
+            let tl = if semantics { Some(nearest(&self.labels, td, tol)?) } else { None };
+            Some((td, tp, tl))
+        })
+    }
+
+    fn try_integrate(&mut self, out: &mut Vec<Envelope>) -> Result<(), String> {
+        let Some(camera) = self.camera else { return Ok(()) };
+        let Some((t, tp, tl)) = self.matched_frame() else { return Ok(()) };
+        let tc = nearest(&self.color, t, self.sync_tolerance_ns);
+        let (Some(depth_bytes), Some(pose)) = (self.depth.get(&t), self.poses.get(&tp)) else { return Ok(()) };
         let (depth_bytes, (pose, frame)) = (depth_bytes.clone(), pose.clone());
-        if self.map.label_map().is_some() && !self.labels.contains_key(&t) {
-            return Ok(());
-        }
         let d: ImageMsg = wire::decode(&depth_bytes).map_err(|e| e.to_string())?;
         let depth = ImageView::<DepthMm>::from_ros(d.width, d.height, &d.encoding, d.is_bigendian != 0, d.step, d.data)
             .map_err(|e| format!("depth: {e}"))?;
-        let have_probabilities = self.map.label_map().is_some() && self.fill_probabilities(t, d.width, d.height)?;
-        let color_msg = match self.color.get(&t) {
+        let have_probabilities = match tl {
+            Some(tl) => self.fill_probabilities(tl, d.width, d.height)?,
+            None => false,
+        };
+        let color_msg = match tc.and_then(|tc| self.color.get(&tc)) {
             Some(c) => Some(wire::decode::<ImageMsg>(c).map_err(|e| e.to_string())?),
             None => None,
         };
@@ -608,7 +632,8 @@ impl TsdfStage {
                 self.publish_mesh_update(t, out);
             }
         }
-        self.forget_until(t);
+        // What this frame used, and everything older, will not be matched again.
+        self.forget_until(t.max(tp).max(tl.unwrap_or(0)).max(tc.unwrap_or(0)));
         Ok(())
     }
 
@@ -635,6 +660,13 @@ impl TsdfStage {
         self.poses = self.poses.split_off(&(t + 1));
         self.labels = self.labels.split_off(&(t + 1));
     }
+}
+
+/// The key of `m` nearest to `t` within `tolerance_ns` (the earlier of two as near).
+fn nearest<V>(m: &BTreeMap<u64, V>, t: u64, tolerance_ns: u64) -> Option<u64> {
+    m.range(t.saturating_sub(tolerance_ns)..=t.saturating_add(tolerance_ns))
+        .map(|(k, _)| *k)
+        .min_by_key(|k| k.abs_diff(t))
 }
 
 fn keep_recent<V>(m: &mut BTreeMap<u64, V>) {
@@ -694,7 +726,7 @@ impl Stage for TsdfStage {
             }
             _ => return Ok(()),
         }
-        self.try_integrate(t, out)?;
+        self.try_integrate(out)?;
         self.maybe_build_graph(t, out)
     }
     fn idle_reason(&self) -> Option<String> {
