@@ -762,6 +762,30 @@ pub enum Compression {
 /// Uncompressed bytes after which a chunk is finished and written out: the most a crash loses.
 pub const DEFAULT_CHUNK_BYTES: u64 = 1024 * 1024;
 
+/// The channel metadata key rosbag2 keeps a topic's QoS under (`ros2 bag play` offers it).
+pub const OFFERED_QOS_PROFILES: &str = "offered_qos_profiles";
+
+/// rosbag2's YAML of one QoS profile (the integer form every rosbag2 since Humble reads:
+/// history 1 keep-last / 3 system default, reliability 1 reliable, durability 1
+/// transient-local / 2 volatile, liveliness 1 automatic, durations "infinite").
+macro_rules! qos_yaml {
+    ($history:literal, $depth:literal, $durability:literal) => {
+        concat!(
+            "- history: ", $history, "\n  depth: ", $depth, "\n  reliability: 1\n  durability: ", $durability,
+            "\n  deadline:\n    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807",
+            "\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807",
+            "\n  avoid_ros_namespace_conventions: false\n"
+        )
+    };
+}
+
+/// The QoS a chiro log offers a ROS 2 channel: reliable and volatile (what `ros2 bag record`
+/// saves for sensor and result topics), and `/tf_static` transient-local with a depth of 1, as
+/// tf2's static broadcaster offers it, so that `ros2 bag play` latches it for tf2's listeners.
+fn offered_qos(topic: &str) -> &'static str {
+    if topic == "/tf_static" { qos_yaml!(1, 1, 1) } else { qos_yaml!(3, 0, 2) }
+}
+
 /// Writes a chiro MCAP log: chunked, compressed, indexed, with schemas.
 pub struct LogWriter {
     path: PathBuf,
@@ -833,8 +857,11 @@ impl LogWriter {
             Some((name, encoding, data)) => self.writer.add_schema(name, encoding, data).map_err(|e| self.err(e))?,
             None => 0,
         };
-        let id =
-            self.writer.add_channel(schema_id, topic, message_encoding, &BTreeMap::new()).map_err(|e| self.err(e))?;
+        let mut metadata = BTreeMap::new();
+        if message_encoding == CDR_ENCODING {
+            metadata.insert(OFFERED_QOS_PROFILES.to_owned(), offered_qos(topic).to_owned());
+        }
+        let id = self.writer.add_channel(schema_id, topic, message_encoding, &metadata).map_err(|e| self.err(e))?;
         self.channels.insert(topic.to_owned(), id);
         Ok(id)
     }
@@ -924,22 +951,27 @@ pub struct LogMessage {
     pub data: Vec<u8>,
 }
 
-/// Reads all messages of a log in file order. Damage (an unfinished file included) stops the
-/// read with an error that says where and how many messages came before it.
-pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
-    let mut out = Vec::new();
-    let scan = scan_file(path, |_, ch, t, data| {
+impl LogMessage {
+    /// A message of channel `ch` read by the scan (its bytes copied out of the chunk).
+    fn of(ch: &ScanChannel, log_time_ns: u64, data: &[u8]) -> Self {
         let schema = ch.schema.as_ref();
-        out.push(LogMessage {
+        LogMessage {
             topic: ch.topic.clone(),
             schema_name: schema.map(|s| s.name.clone()),
             schema_encoding: schema.map(|s| s.encoding.clone()),
             schema_data: schema.map(|s| s.data.clone()),
             message_encoding: ch.message_encoding.clone(),
-            log_time_ns: t,
+            log_time_ns,
             data: data.to_vec(),
-        });
-    });
+        }
+    }
+}
+
+/// Reads all messages of a log in file order. Damage (an unfinished file included) stops the
+/// read with an error that says where and how many messages came before it.
+pub fn read_messages(path: &Path) -> Result<Vec<LogMessage>, LogError> {
+    let mut out = Vec::new();
+    let scan = scan_file(path, |_, ch, t, data| out.push(LogMessage::of(ch, t, data)));
     match scan.damage {
         Some(e) => Err(e),
         None => Ok(out),
@@ -1020,6 +1052,31 @@ pub fn first_message(path: &Path, topic: &str) -> Result<Option<Vec<u8>>, LogErr
 
 #[cfg(test)]
 mod tests {
+    /// ROS 2 channels carry rosbag2's QoS metadata; `/tf_static` is transient-local.
+    #[test]
+    fn ros_channels_offer_their_qos() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("q.mcap");
+        let mut w = super::LogWriter::create(&path).unwrap();
+        for topic in ["/tf_static", "/imu"] {
+            let id = w.channel(topic, super::CDR_ENCODING, None).unwrap();
+            w.write(id, 1, &[0, 1, 0, 0]).unwrap();
+        }
+        let json = w.channel("/chiro/diagnostics", "json", None).unwrap();
+        w.write(json, 1, b"{}").unwrap();
+        w.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let qos = |topic: &str| {
+            let c = summary.channels.values().find(|c| c.topic == topic).unwrap();
+            c.metadata.get(super::OFFERED_QOS_PROFILES).cloned()
+        };
+        let tf = qos("/tf_static").unwrap();
+        assert!(tf.contains("durability: 1") && tf.contains("depth: 1"), "{tf}");
+        assert!(qos("/imu").unwrap().contains("durability: 2"));
+        assert_eq!(qos("/chiro/diagnostics"), None, "not a ROS 2 channel");
+    }
+
     #[test]
     fn crc32_check_value() {
         assert_eq!(super::crc32(b"123456789"), 0xcbf4_3926);

@@ -111,16 +111,7 @@ fn read(path: &Path, disorder_ns: u64, tx: &SyncSender<Result<LogMessage, LogErr
         if stop.load(Ordering::Relaxed) {
             return;
         }
-        let schema = ch.schema.as_ref();
-        let m = LogMessage {
-            topic: ch.topic.clone(),
-            schema_name: schema.map(|s| s.name.clone()),
-            schema_encoding: schema.map(|s| s.encoding.clone()),
-            schema_data: schema.map(|s| s.data.clone()),
-            message_encoding: ch.message_encoding.clone(),
-            log_time_ns: t,
-            data: data.to_vec(),
-        };
+        let m = LogMessage::of(ch, t, data);
         newest = newest.max(t);
         heap.push(Reverse(Pending(m, position)));
         position += 1;
