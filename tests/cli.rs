@@ -318,3 +318,25 @@ fn run_reads_a_rosbag2_directory() {
         "{stderr}"
     );
 }
+
+/// A log cut short (a recorder killed mid-flight): `chiro run` processes every message before
+/// the damage, finishes its output with them, and then fails naming the damage.
+#[test]
+fn run_on_a_truncated_log_keeps_what_came_before_the_damage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |n: &str| tmp.path().join(n).to_str().unwrap().to_owned();
+    let sim = chiro(&["sim", "--duration", "3", "--resolution", "160x120", "-o", &p("full.mcap")]);
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let bytes = std::fs::read(p("full.mcap")).unwrap();
+    std::fs::write(p("cut.mcap"), &bytes[..bytes.len() * 2 / 3]).unwrap();
+    std::fs::write(p("c.toml"), chiro_runtime::config::Config::default().to_toml_string()).unwrap();
+    let out = chiro(&["run", &p("cut.mcap"), "-o", &p("out.mcap"), "-c", &p("c.toml")]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("not a finished MCAP file") && stderr.contains("output is finished"), "{stderr}");
+    let n = stderr.split(" messages before it were processed").next().and_then(|s| s.rsplit(' ').next());
+    let processed: usize = n.and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("{stderr}"));
+    let written = chiro_runtime::log::read_messages(std::path::Path::new(&p("out.mcap"))).unwrap();
+    assert!(processed > 100, "{stderr}");
+    assert!(written.len() >= processed, "{} written, {processed} processed", written.len());
+}

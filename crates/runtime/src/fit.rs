@@ -90,8 +90,13 @@ impl LogContents {
     /// Scans `log` for its topics (renamed by `cfg.runtime.topics`) and its label map.
     pub fn read(log: &Path, cfg: &Config) -> Result<Self, LogError> {
         let summary = crate::log::summarize(log)?;
+        // Damage part way: the channels before it decide (the run processes those messages
+        // and then reports the damage); damage before any message is an error.
         if let Some(damage) = summary.damage {
-            return Err(damage);
+            if summary.message_count == 0 {
+                return Err(damage);
+            }
+            tracing::warn!("{damage}: choosing the stages from the channels before it");
         }
         let topics: BTreeSet<String> = summary
             .channels

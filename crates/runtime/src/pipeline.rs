@@ -732,6 +732,9 @@ struct Inputs {
 impl Inputs {
     fn load(input: &Path, opts: &RunOptions<'_>, input_topics: &InputTopics) -> Result<Self, PipelineError> {
         let plan = LogPlan::of(input)?;
+        if let Some(damage) = &plan.damage {
+            tracing::warn!("{damage}: the {} messages before it are processed", plan.messages);
+        }
         if plan.disorder_ns > 0 {
             tracing::info!(
                 "{}: messages up to {:.3} s out of log-time order; they are put in order as they are read",

@@ -31,12 +31,18 @@ pub struct LogPlan {
     pub disorder_ns: u64,
     /// The topics that have messages, sorted.
     pub topics: Vec<String>,
+    /// The damage that ended the scan, when messages came before it (the plan covers those;
+    /// a stream of the file gives them, then the damage as its error).
+    pub damage: Option<String>,
 }
 
 impl LogPlan {
-    /// Scans `path` (one chunk in memory at a time). Damage is an error.
+    /// Scans `path` (one chunk in memory at a time). A file that cannot be read, or damaged
+    /// before its first message (not an MCAP file, say), is an error; damage after messages is
+    /// noted in [`LogPlan::damage`], so that what came before it can still be processed.
     pub fn of(path: &Path) -> Result<Self, LogError> {
-        let mut plan = LogPlan { first_ns: None, last_ns: None, messages: 0, disorder_ns: 0, topics: Vec::new() };
+        let mut plan =
+            LogPlan { first_ns: None, last_ns: None, messages: 0, disorder_ns: 0, topics: Vec::new(), damage: None };
         let mut topics = std::collections::BTreeSet::new();
         let scan = scan_file(path, |id, ch, t, _| {
             if topics.insert(id) {
@@ -52,7 +58,11 @@ impl LogPlan {
         plan.topics.sort();
         plan.topics.dedup();
         match scan.damage {
-            Some(e) => Err(e),
+            Some(e) if plan.messages == 0 => Err(e),
+            Some(e) => {
+                plan.damage = Some(e.to_string());
+                Ok(plan)
+            }
             None => Ok(plan),
         }
     }
@@ -220,7 +230,12 @@ mod tests {
         let bytes = std::fs::read(&path).unwrap();
         let cut = tmp.path().join("cut.mcap");
         std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-        assert!(matches!(LogPlan::of(&cut), Err(LogError::Unfinished { .. })));
+        let cut_plan = LogPlan::of(&cut).unwrap();
+        assert!(cut_plan.damage.as_deref().is_some_and(|d| d.contains("not a finished MCAP")), "{cut_plan:?}");
+        assert!(cut_plan.messages > 10 && cut_plan.messages < 300);
+        std::fs::write(&cut, b"not an mcap file").unwrap();
+        assert!(matches!(LogPlan::of(&cut), Err(LogError::Damaged { .. })), "no message: an error");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
         let items: Vec<_> = OrderedMessages::open(&cut, &plan, 8).unwrap().collect();
         let (ok, err): (Vec<_>, Vec<_>) = items.iter().partition(|r| r.is_ok());
         assert!(ok.len() > 10 && ok.len() < 300, "{}", ok.len());
